@@ -1,0 +1,443 @@
+"""
+Run configuration: the parameter schema, the paper.yaml loader, validation.
+
+``config/paper.yaml`` is the single source of the scenario's values; this
+module knows each parameter's type, meaning and rule, and is shared by the
+nodes (declaration and on-set validation), the launcher and the reference
+loop. No ROS imports here.
+"""
+import math
+import os
+from typing import Any, Callable, NamedTuple, Optional
+
+import yaml
+
+OBSERVERS = ('ii_observer', 'sm_observer')
+NODES = ('sim_clock', 'plant', 'ii_observer', 'sm_observer', 'controller', 'recorder')
+WILDCARD = '/**'
+
+
+class ConfigError(ValueError):
+    """
+    A configuration value or file is unusable; the message says which and why.
+    """
+
+
+class Param(NamedTuple):
+    """
+    One node parameter: its kind, description and rule.
+
+    ``check(value)`` returns None when the value is acceptable, else the rule
+    it breaks. ``lo``/``hi`` become the descriptor's range.
+    """
+
+    kind: str            # float, int, str, float[], str[]
+    description: str
+    check: Optional[Callable[[Any], Optional[str]]] = None
+    lo: Optional[float] = None
+    hi: Optional[float] = None
+
+
+def _finite(v):
+    return None if math.isfinite(v) else 'must be a finite number'
+
+
+def _positive(v):
+    return None if math.isfinite(v) and v > 0.0 else 'must be a finite number > 0'
+
+
+def _nonneg(v):
+    return None if math.isfinite(v) and v >= 0.0 else 'must be a finite number >= 0'
+
+
+def _int_min(n):
+    def check(v):
+        return None if v >= n else 'must be an integer >= %d' % n
+    return check
+
+
+def _choice(*names):
+    def check(v):
+        return None if v in names else 'must be one of: %s' % ', '.join(names)
+    return check
+
+
+def _vector(length, elem):
+    def check(v):
+        if len(v) != length:
+            return 'must be a list of %d numbers' % length
+        for x in v:
+            err = elem(x)
+            if err:
+                return 'every element ' + err
+        return None
+    return check
+
+
+def _dt(v):
+    err = _positive(v)
+    if err:
+        return err
+    if abs(v * 1e9 - round(v * 1e9)) > 1e-6 * v * 1e9:
+        return 'must be a whole number of nanoseconds'
+    return None
+
+
+def _observer_list(v):
+    if not v:
+        return 'must name at least one observer'
+    for name in v:
+        if name not in OBSERVERS:
+            return 'unknown observer %r (known: %s)' % (name, ', '.join(OBSERVERS))
+    if len(set(v)) != len(v):
+        return 'must not repeat an observer'
+    return None
+
+
+def parse_schedule(text):
+    """
+    Parse a swap schedule ``'t1:name, t2:name'`` into ``[(t1, name), ...]``.
+
+    Raises
+    ------
+    ValueError
+        If an entry is malformed, a time is negative or not increasing, or a
+        name is not an observer.
+    """
+    out = []
+    for item in filter(None, (s.strip() for s in text.split(','))):
+        t, sep, name = item.partition(':')
+        try:
+            t = float(t)
+        except ValueError:
+            t = float('nan')
+        if not sep or not math.isfinite(t) or t < 0.0:
+            raise ValueError('entry %r must be TIME:OBSERVER with TIME >= 0' % item)
+        name = name.strip()
+        if name not in OBSERVERS:
+            raise ValueError('unknown observer %r (known: %s)' % (name, ', '.join(OBSERVERS)))
+        if out and t <= out[-1][0]:
+            raise ValueError('times must increase (%g after %g)' % (t, out[-1][0]))
+        out.append((t, name))
+    return out
+
+
+def _schedule(v):
+    try:
+        parse_schedule(v)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
+_INF = float('inf')
+SHARED = {
+    'dt': Param('float', 'control period [s]', _dt, 0.0, _INF),
+    'duration': Param('float', 'simulated duration of the run [s]', _positive, 0.0, _INF),
+    'substeps': Param('int', 'classic RK4 steps per control period', _int_min(1), 1, 1000000),
+    'vartheta': Param('float', 'slope of the tanh friction model (known)', _positive, 0.0, _INF),
+    'observers': Param('str[]', 'observer nodes that run (hot standby)', _observer_list),
+}
+
+
+def _node(shared, **own):
+    d = {k: SHARED[k] for k in shared}
+    d.update(own)
+    return d
+
+
+SCHEMA = {
+    'sim_clock': _node(
+        ('dt', 'duration', 'observers'),
+        real_time_factor=Param('float', 'pace: simulated/wall seconds; 0 = as fast as possible',
+                               _nonneg, 0.0, _INF),
+        recorder_window=Param('int', 'ticks the recorder may lag; 0 = do not wait for it',
+                              _int_min(0), 0, 1000000)),
+    'plant': _node(
+        ('dt', 'substeps', 'vartheta'),
+        theta1=Param('float', 'viscous friction coefficient', _nonneg, 0.0, _INF),
+        theta2=Param('float', 'Coulomb friction coefficient', _nonneg, 0.0, _INF),
+        x1_0=Param('float', 'initial position x1(0)', _finite),
+        x2_0=Param('float', 'initial velocity x2(0)', _finite),
+        noise_model=Param('str', 'measurement noise model: paper or gaussian',
+                          _choice('paper', 'gaussian')),
+        noise=Param('float', 'noise amplitude a (0: noise-free)', _nonneg, 0.0, _INF),
+        seed=Param('int', 'seed of the noise generator', _int_min(0), 0, 2 ** 31 - 1)),
+    'ii_observer': _node(
+        ('dt', 'substeps', 'vartheta'),
+        k1=Param('float', 'I&I observer gain k1', _positive, 0.0, _INF),
+        x2I_0=Param('float', 'initial x2I', _finite),
+        theta1I_0=Param('float', 'initial theta1I', _finite),
+        theta2I_0=Param('float', 'initial theta2I', _finite)),
+    'sm_observer': _node(
+        ('dt', 'substeps', 'vartheta'),
+        c1=Param('float', 'SM gain c1', _positive, 0.0, _INF),
+        c2=Param('float', 'SM gain c2', _positive, 0.0, _INF),
+        theta_bar=Param('float[]', 'nominal parameters [theta1, theta2]', _vector(2, _finite)),
+        gamma_0=Param('float[]', 'diagonal of Gamma(0)', _vector(2, _positive)),
+        xh1_0=Param('float', 'initial position estimate', _finite),
+        xh2_0=Param('float', 'initial velocity estimate', _finite),
+        theta_hat_0=Param('float[]', 'initial parameter estimates', _vector(2, _finite)),
+        velocity_sign_source=Param('str', 'velocity in the regressor: true_state or estimate',
+                                   _choice('true_state', 'estimate'))),
+    'controller': _node(
+        ('dt', 'vartheta', 'observers'),
+        alpha1=Param('float', 'position gain alpha1', _positive, 0.0, _INF),
+        alpha2=Param('float', 'velocity gain alpha2', _positive, 0.0, _INF),
+        active_observer=Param('str', 'observer whose estimate the controller uses',
+                              _choice(*OBSERVERS)),
+        swap_schedule=Param('str', "scheduled swaps 'TIME:OBSERVER, ...'", _schedule),
+        reference=Param('str', 'reference profile: paper, constant or sines',
+                        _choice('paper', 'constant', 'sines')),
+        reference_value=Param('float', 'constant value, or offset of the sines', _finite),
+        sines_amplitudes=Param('float[]', 'amplitudes of the sines', None),
+        sines_frequencies=Param('float[]', 'angular frequencies of the sines [rad/s]', None)),
+    'recorder': _node(
+        ('dt', 'duration', 'observers'),
+        bag=Param('str', 'output bag directory (must not exist)', None)),
+}
+
+
+def coerce(node, name, value):
+    """
+    Convert ``value`` to the kind of ``node.name``; raise ConfigError if it cannot.
+    """
+    spec = SCHEMA[node][name]
+    what = '%s.%s' % (node, name)
+    try:
+        if spec.kind == 'float':
+            if isinstance(value, bool) or isinstance(value, (list, tuple, dict)):
+                raise TypeError
+            return float(value)
+        if spec.kind == 'int':
+            if isinstance(value, bool):
+                raise TypeError
+            f = float(value)
+            if not f.is_integer():
+                raise TypeError
+            return int(f)
+        if spec.kind == 'str':
+            if not isinstance(value, str):
+                raise TypeError
+            return value
+        if spec.kind == 'float[]':
+            if isinstance(value, str):
+                value = yaml.safe_load(value) if value.strip().startswith('[') else \
+                    value.split(',')
+            if not isinstance(value, (list, tuple)) or any(isinstance(v, bool) for v in value):
+                raise TypeError
+            return [float(v) for v in value]
+        if spec.kind == 'str[]':
+            if isinstance(value, str):
+                value = [s.strip() for s in value.strip('[]').split(',') if s.strip()]
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str)
+                                                               for v in value):
+                raise TypeError
+            return list(value)
+    except (TypeError, ValueError):
+        pass
+    raise ConfigError('%s: %r is not a %s' % (what, value, {
+        'float': 'number', 'int': 'whole number', 'str': 'string',
+        'float[]': 'list of numbers', 'str[]': 'list of names'}[spec.kind]))
+
+
+def check_value(node, name, value):
+    """
+    Return None if ``value`` (already coerced) obeys the rule of ``node.name``.
+    """
+    check = SCHEMA[node][name].check
+    return check(value) if check else None
+
+
+def check_node(node, values):
+    """
+    Rules that involve several parameters of one node; None or the reason.
+    """
+    if node == 'controller':
+        obs = values['observers']
+        if values['active_observer'] not in obs:
+            return 'controller.active_observer: %r is not among controller.observers (%s)' % (
+                values['active_observer'], ', '.join(obs))
+        for t, name in parse_schedule(values['swap_schedule']):
+            if name not in obs:
+                return 'controller.swap_schedule: %r is not among controller.observers' % name
+        if values['reference'] == 'sines':
+            a, w = values['sines_amplitudes'], values['sines_frequencies']
+            if len(a) != len(w) or not all(math.isfinite(x) for x in a + w):
+                return ('controller.sines_amplitudes/sines_frequencies: must be finite lists '
+                        'of equal length')
+    if node in ('sim_clock', 'recorder'):
+        if round(values['duration'] / values['dt']) < 1:
+            return '%s.duration: must be at least one control period dt' % node
+    return None
+
+
+def default_config_path():
+    """
+    Path of the packaged paper.yaml (source tree, then the installed share dir).
+    """
+    here = os.path.dirname(os.path.abspath(__file__))
+    candidates = [os.path.join(here, '..', 'config', 'paper.yaml')]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(os.path.join(get_package_share_directory('rosmotor'),
+                                       'config', 'paper.yaml'))
+    except Exception:  # noqa: B902 - no ament index: fall through to the prefix
+        pass
+    import sys
+    candidates.append(os.path.join(sys.prefix, 'share', 'rosmotor', 'config', 'paper.yaml'))
+    for c in candidates:
+        if os.path.isfile(c):
+            return os.path.normpath(c)
+    raise ConfigError('the packaged config/paper.yaml was not found (looked in: %s)'
+                      % ', '.join(candidates))
+
+
+def _read_yaml(path):
+    if not os.path.exists(path):
+        raise ConfigError('config file %s: no such file' % path)
+    try:
+        with open(path, encoding='utf-8') as f:
+            doc = yaml.safe_load(f)
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError('config file %s: cannot be read (%s)' % (path, e))
+    except yaml.YAMLError as e:
+        raise ConfigError('config file %s: malformed YAML (%s)' % (path, str(e).replace(
+            '\n', ' ')))
+    if not isinstance(doc, dict):
+        raise ConfigError('config file %s: expected a ROS 2 parameters file '
+                          '(<node>: ros__parameters: ...)' % path)
+    return doc
+
+
+def _sections(doc, path):
+    out = {}
+    for key, body in doc.items():
+        node = str(key).lstrip('/') if key != WILDCARD else WILDCARD
+        if node != WILDCARD and node not in SCHEMA:
+            raise ConfigError('config file %s: unknown node %r (known: %s)'
+                              % (path, key, ', '.join(NODES)))
+        if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
+            raise ConfigError('config file %s: %s needs a ros__parameters mapping' % (path, key))
+        out[node] = body['ros__parameters']
+    return out
+
+
+def load(path=None, overrides=(), base=None):
+    """
+    Load, merge and validate a run configuration.
+
+    Parameters
+    ----------
+    path : str, optional
+        A ROS 2 parameters file; keys missing from it keep the values of
+        ``base`` (by default the packaged paper.yaml).
+    overrides : iterable of (str, object)
+        ``('node.name', value)`` pairs applied last (``--param``).
+    base : dict, optional
+        Configuration to start from instead of the packaged paper.yaml.
+
+    Returns
+    -------
+    dict
+        ``{node: {name: value}}`` for every node of :data:`SCHEMA`.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, node or parameter and the rule it breaks.
+    """
+    if base is None:
+        base = {n: {} for n in SCHEMA}
+        files = [default_config_path()]
+    else:
+        base = {n: dict(v) for n, v in base.items()}
+        files = []
+    if path is not None:
+        files.append(path)
+    cfg = base
+    for f in files:
+        sections = _sections(_read_yaml(f), f)
+        shared = sections.pop(WILDCARD, {})
+        for key in shared:
+            if key != 'use_sim_time' and not any(key in s for s in SCHEMA.values()):
+                raise ConfigError('config file %s: unknown parameter /**.%s' % (f, key))
+        for node, spec in SCHEMA.items():
+            for key, value in shared.items():
+                if key in spec:
+                    cfg[node][key] = coerce(node, key, value)
+            for key, value in sections.get(node, {}).items():
+                if key == 'use_sim_time':
+                    continue
+                if key not in spec:
+                    raise ConfigError('config file %s: unknown parameter %s.%s' % (f, node, key))
+                cfg[node][key] = coerce(node, key, value)
+    for item, value in overrides:
+        node, _, name = item.partition('.')
+        node = node.lstrip('/')
+        if node not in SCHEMA or name not in SCHEMA[node]:
+            raise ConfigError('--param %s: unknown parameter (NODE.NAME with NODE one of %s)'
+                              % (item, ', '.join(NODES)))
+        cfg[node][name] = coerce(node, name, value)
+        if name in SHARED:
+            # A shared value (dt, duration, ...) means one thing for the whole graph.
+            for other, spec in SCHEMA.items():
+                if name in spec:
+                    cfg[other][name] = cfg[node][name]
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg):
+    """
+    Check every value and every cross-parameter rule; raise ConfigError on the first.
+    """
+    for node, spec in SCHEMA.items():
+        for name in spec:
+            if name not in cfg[node]:
+                raise ConfigError('%s.%s: missing from the configuration' % (node, name))
+            err = check_value(node, name, cfg[node][name])
+            if err:
+                raise ConfigError('%s.%s = %r: %s' % (node, name, cfg[node][name], err))
+        err = check_node(node, cfg[node])
+        if err:
+            raise ConfigError(err)
+    for name in SHARED:
+        values = {repr(cfg[n][name]) for n in SCHEMA if name in SCHEMA[n]}
+        if len(values) > 1:
+            raise ConfigError('%s differs between nodes (%s): it must be one value for the '
+                              'whole graph' % (name, ', '.join(sorted(values))))
+
+
+def parse_override(text):
+    """
+    Split ``NODE.NAME=VALUE`` into ``('NODE.NAME', value)`` (value parsed as YAML).
+    """
+    key, sep, raw = text.partition('=')
+    if not sep or '.' not in key:
+        raise ConfigError('--param %s: expected NODE.NAME=VALUE' % text)
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else raw
+    except yaml.YAMLError:
+        value = raw
+    return key.strip(), value
+
+
+def to_params_yaml(cfg):
+    """
+    Render a configuration as a ROS 2 parameters file, one section per node.
+    """
+    doc = {}
+    for node in NODES:
+        params = {'use_sim_time': True}
+        params.update(cfg[node])
+        doc[node] = {'ros__parameters': params}
+    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+
+
+def ticks(cfg):
+    """
+    Number of ticks N = round(duration / dt).
+    """
+    c = cfg['sim_clock']
+    return int(round(c['duration'] / c['dt']))

@@ -1,0 +1,237 @@
+"""
+The sampled-data closed loop of SPEC section 3, one component per node.
+
+Each class holds one node's state and advances it exactly as the SPEC says; the
+ROS nodes and the in-process reference loop both drive these classes, so the
+graph and the reference compute the same numbers with the same code.
+"""
+import math
+
+from rosmotor.core import reference as reference_mod
+from rosmotor.core.integrate import rk4
+from rosmotor.core.models import (
+    ControlParams, control, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
+from rosmotor.core.noise import Noise
+
+_NS = 1000000000
+
+
+class DivergenceError(RuntimeError):
+    """
+    A state became non-finite: names the node, the tick and the variable.
+    """
+
+    def __init__(self, node, tick, variable, value):
+        super().__init__(node, tick, variable, value)
+        self.node, self.tick, self.variable, self.value = node, tick, variable, value
+
+    def describe(self, dt):
+        """
+        Human-readable message with the simulated time of the tick.
+        """
+        return '%s diverged at tick %d (t = %.6g s): %s = %r' % (
+            self.node, self.tick, self.tick * dt, self.variable, self.value)
+
+    def __str__(self):
+        return '%s diverged at tick %d: %s = %r' % (
+            self.node, self.tick, self.variable, self.value)
+
+
+def _check(node, tick, names, values):
+    for n, v in zip(names, values):
+        if not math.isfinite(v):
+            raise DivergenceError(node, tick, n, v)
+
+
+class Clock:
+    """
+    Tick arithmetic: t_k = k*dt, stamps in integer nanoseconds.
+    """
+
+    def __init__(self, dt, duration):
+        self.dt = dt
+        self.dt_ns = int(round(dt * _NS))
+        self.n = int(round(duration / dt))
+
+    def stamp(self, k):
+        """
+        Header stamp [ns] of tick k.
+        """
+        return k * self.dt_ns
+
+    def tick(self, stamp_ns):
+        """
+        Tick index of a stamp (stamps are whole multiples of dt).
+        """
+        return stamp_ns // self.dt_ns
+
+    def time(self, k):
+        """
+        t_k = k*dt, the time the models see.
+        """
+        return k * self.dt
+
+
+class Plant:
+    """
+    The plant: RK4 over each control period with u held, then y_k = x1 + n_k.
+    """
+
+    NAMES = ('x1', 'x2')
+
+    def __init__(self, c):
+        self.p = PlantParams(c['theta1'], c['theta2'], c['vartheta'])
+        self.dt, self.substeps = c['dt'], c['substeps']
+        self.x = (c['x1_0'], c['x2_0'])
+        self.noise = Noise(c['noise_model'], c['noise'], c['seed'])
+        self.k = 0
+
+    def advance(self, u_prev):
+        """
+        Integrate from t_{k} to t_{k+1} with the held torque; returns the new tick.
+        """
+        self.x = rk4(plant_f, self.k * self.dt, self.x, (u_prev,), self.p, self.dt,
+                     self.substeps)
+        self.k += 1
+        _check('plant', self.k, self.NAMES, self.x)
+        return self.k
+
+    def measure(self):
+        """
+        y_k (consumes the tick's noise draw); call once per tick.
+        """
+        y = self.noise.sample(self.x[0])
+        _check('plant', self.k, ('y',), (y,))
+        return y
+
+
+class IIObserver:
+    """
+    I&I adaptive observer; estimate = (xh1 = y, xh2, th1, th2).
+    """
+
+    NAMES = ('x2I', 'theta1I', 'theta2I')
+    name = 'ii_observer'
+    needs_state = False
+
+    def __init__(self, c):
+        self.p = IIParams(c['k1'], c['vartheta'])
+        self.dt, self.substeps = c['dt'], c['substeps']
+        self.x = (c['x2I_0'], c['theta1I_0'], c['theta2I_0'])
+        self.k = 0
+
+    def advance(self, y_prev, u_prev, x2_prev=None):
+        """
+        Integrate over one control period with y, u held at their tick-k values.
+        """
+        self.x = rk4(ii_f, self.k * self.dt, self.x, (y_prev, u_prev), self.p, self.dt,
+                     self.substeps)
+        self.k += 1
+        _check(self.name, self.k, self.NAMES, self.x)
+        return self.k
+
+    def estimate(self, y):
+        """
+        ``(xh1, xh2, th1, th2)`` at the current tick from the measurement y_k.
+        """
+        xh2, th1, th2 = ii_output(self.x, y, self.p)
+        _check(self.name, self.k, ('xh2', 'th1', 'th2'), (xh2, th1, th2))
+        return y, xh2, th1, th2
+
+
+class SMObserver:
+    """
+    Sliding-mode observer; estimate = (xh1, xh2, th1, th2), theta_hat = dth + thbar.
+    """
+
+    NAMES = ('xh1', 'xh2', 'dtheta1', 'dtheta2', 'Gamma11', 'Gamma12', 'Gamma22')
+    name = 'sm_observer'
+
+    def __init__(self, c):
+        tb = c['theta_bar']
+        self.needs_state = c['velocity_sign_source'] == 'true_state'
+        self.p = SMParams(c['c1'], c['c2'], tb[0], tb[1], c['vartheta'], self.needs_state)
+        self.dt, self.substeps = c['dt'], c['substeps']
+        th0, g0 = c['theta_hat_0'], c['gamma_0']
+        self.x = (c['xh1_0'], c['xh2_0'], th0[0] - tb[0], th0[1] - tb[1], g0[0], 0.0, g0[1])
+        self.k = 0
+
+    def advance(self, y_prev, u_prev, x2_prev=0.0):
+        """
+        Integrate over one control period with y, u (and the true x2) held.
+        """
+        self.x = rk4(sm_f, self.k * self.dt, self.x, (y_prev, u_prev, x2_prev), self.p,
+                     self.dt, self.substeps)
+        self.k += 1
+        _check(self.name, self.k, self.NAMES, self.x)
+        return self.k
+
+    def estimate(self, y=None):
+        """
+        ``(xh1, xh2, th1, th2)`` at the current tick.
+        """
+        x = self.x
+        return x[0], x[1], x[2] + self.p.theta_bar1, x[3] + self.p.theta_bar2
+
+
+OBSERVER_CLASSES = {'ii_observer': IIObserver, 'sm_observer': SMObserver}
+
+
+def make_observer(name, c):
+    """
+    Build the observer component called ``name`` from its node configuration.
+    """
+    return OBSERVER_CLASSES[name](c)
+
+
+class Controller:
+    """
+    Certainty-equivalent controller with a reference profile and observer swaps.
+
+    A swap (scheduled or requested) takes effect at the next tick computed.
+    """
+
+    def __init__(self, c):
+        from rosmotor.config import parse_schedule
+        self.p = ControlParams(c['alpha1'], c['alpha2'], c['vartheta'])
+        self.dt = c['dt']
+        self.observers = tuple(c['observers'])
+        self.active = c['active_observer']
+        self.pending = None
+        self.schedule = parse_schedule(c['swap_schedule'])
+        self.profile = reference_mod.make(c['reference'], c['reference_value'],
+                                          c['sines_amplitudes'], c['sines_frequencies'])
+
+    def request(self, observer):
+        """
+        Ask for ``observer`` from the next tick on.
+        """
+        self.pending = observer
+
+    def select(self, k):
+        """
+        The observer used at tick k (applies due swaps); returns (name, changed).
+        """
+        t = k * self.dt
+        new = self.active
+        while self.schedule and self.schedule[0][0] <= t + 1e-12:
+            new = self.schedule.pop(0)[1]
+        if self.pending is not None:
+            new, self.pending = self.pending, None
+        changed = new != self.active
+        self.active = new
+        return new, changed
+
+    def reference(self, k):
+        """
+        ``(r, dr, ddr)`` at t_k.
+        """
+        return self.profile(k * self.dt)
+
+    def torque(self, k, y, est, ref):
+        """
+        u_k from y_k, the active observer's estimate ``(xh1, xh2, th1, th2)`` and the reference.
+        """
+        u = control(y, est[1], est[2], est[3], ref[0], ref[1], ref[2], self.p)
+        _check('controller', k, ('u',), (u,))
+        return u

@@ -1,0 +1,126 @@
+"""
+The paper's models (eqs. sys1, iiobs, smobs, u), each written once.
+
+Every function takes an ``ops`` namespace inside its parameters
+(:data:`rosmotor.core.ops.SCALAR` for floats, :data:`~rosmotor.core.ops.ARRAY`
+for batches), so the same equations serve single runs and vectorised sweeps.
+"""
+from typing import Any, NamedTuple
+
+from rosmotor.core.ops import SCALAR
+
+
+class PlantParams(NamedTuple):
+    """
+    Plant parameters: friction coefficients and the known tanh slope.
+    """
+
+    theta1: Any
+    theta2: Any
+    vartheta: Any
+    ops: Any = SCALAR
+
+
+def plant_f(t, x, u, p):
+    """
+    Mechanical system with viscous and Coulomb friction (eq. sys1).
+
+    ``x = (x1, x2)``, ``u = (torque,)``.
+    """
+    x2 = x[1]
+    return (x2, -p.theta1 * x2 - p.theta2 * p.ops.tanh(p.vartheta * x2) + u[0])
+
+
+class IIParams(NamedTuple):
+    """
+    I&I observer parameters: the gain k1 and the known vartheta.
+    """
+
+    k1: Any
+    vartheta: Any
+    ops: Any = SCALAR
+
+
+def ii_output(x, y, p):
+    """
+    I&I output map: ``(xh2, th1, th2)`` from the state and the measurement y.
+
+    ``x = (x2I, theta1I, theta2I)``.
+    """
+    x2I, theta1I, theta2I = x
+    xh2 = x2I + p.k1 * y
+    th1 = theta1I - p.vartheta / (2.0 * p.k1) * xh2 * xh2
+    th2 = theta2I - p.ops.logcosh(p.vartheta * xh2) / p.k1
+    return xh2, th1, th2
+
+
+def ii_f(t, x, u, p):
+    """
+    I&I adaptive observer (eq. iiobs), ``u = (y, torque)``.
+    """
+    xh2, th1, th2 = ii_output(x, u[0], p)
+    tz = p.ops.tanh(p.vartheta * xh2)
+    dx2I = -(th1 + p.k1) * xh2 - th2 * tz + u[1]
+    g = p.vartheta / p.k1 * (dx2I + p.k1 * xh2)
+    return (dx2I, g * xh2, g * tz)
+
+
+class SMParams(NamedTuple):
+    """
+    Sliding-mode observer parameters.
+
+    ``true_sign`` selects the velocity in the regressor's tanh: the held true
+    velocity (the paper's comment C1) or the observer's own estimate.
+    """
+
+    c1: Any
+    c2: Any
+    theta_bar1: Any
+    theta_bar2: Any
+    vartheta: Any
+    true_sign: bool = True
+    ops: Any = SCALAR
+
+
+def sm_f(t, x, u, p):
+    """
+    Sliding-mode observer (eq. smobs), ``u = (y, torque, x2)``.
+
+    ``x = (xh1, xh2, d1, d2, G11, G12, G22)`` with Gamma symmetric, stored as
+    its upper triangle.
+    """
+    xh1, xh2, d1, d2, g11, g12, g22 = x
+    ops = p.ops
+    e = u[0] - xh1
+    s = ops.sign(e)
+    phi1 = -xh2
+    phi2 = -ops.tanh(p.vartheta * (u[2] if p.true_sign else xh2))
+    dxh1 = xh2 + p.c2 * ops.sqrt(ops.abs(e)) * s
+    dxh2 = u[1] + phi1 * p.theta_bar1 + phi2 * p.theta_bar2 + p.c1 * s
+    # Gamma*phi; Gamma' = -(Gamma phi)(Gamma phi)^T because Gamma is symmetric.
+    gp1 = g11 * phi1 + g12 * phi2
+    gp2 = g12 * phi1 + g22 * phi2
+    w = -(phi1 * d1 + phi2 * d2) + p.c1 * s
+    return (dxh1, dxh2, gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
+
+
+class ControlParams(NamedTuple):
+    """
+    Controller gains and the known vartheta.
+    """
+
+    alpha1: Any
+    alpha2: Any
+    vartheta: Any
+    ops: Any = SCALAR
+
+
+def control(x1, x2, theta1, theta2, r, dr, ddr, p):
+    """
+    Certainty-equivalent control law (eq. u).
+
+    With estimates ``(y, xh2, th1, th2)`` it is the controller's u; with the
+    ground truth ``(x1, x2, theta1, theta2)`` it is the ideal law u* (eq. uid).
+    """
+    return (theta1 * x2 + theta2 * p.ops.tanh(p.vartheta * x2) + ddr
+            - p.alpha1 * (x1 - r) - p.alpha2 * (x2 - dr))

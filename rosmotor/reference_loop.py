@@ -1,0 +1,115 @@
+"""
+The in-process reference loop (no ROS): SPEC section 3 exactly, recorded to a bag.
+
+It writes the bag a graph run records, message for message; the graph's
+integration tests compare against it.
+"""
+import time
+
+from rosmotor import msgs
+from rosmotor.bag import BagWriter
+from rosmotor.config import ticks
+from rosmotor.core.loop import Clock, Controller, make_observer, Plant
+
+
+def simulate(cfg, on_tick, stop=None):
+    """
+    Run the closed loop of ``cfg``; call ``on_tick(k, values)`` after every tick.
+
+    ``values`` is a dict with ``y, x1, x2, u, r, dr, active, changed`` and
+    ``estimates`` ``{observer: (xh1, xh2, th1, th2)}``. Raises
+    :class:`~rosmotor.core.loop.DivergenceError` on a non-finite state.
+    ``stop()`` returning True ends the run early (after a whole tick).
+    """
+    observers = cfg['controller']['observers']
+    n = ticks(cfg)
+    plant = Plant(cfg['plant'])
+    obs = [(name, make_observer(name, cfg[name])) for name in observers]
+    ctl = Controller(cfg['controller'])
+    u = y_prev = x2_prev = None
+    for k in range(n):
+        if k:
+            plant.advance(u)
+        y = plant.measure()
+        x1, x2 = plant.x
+        est = {}
+        for name, o in obs:
+            if k:
+                o.advance(y_prev, u, x2_prev)
+            est[name] = o.estimate(y)
+        active, changed = ctl.select(k)
+        ref = ctl.reference(k)
+        u = ctl.torque(k, y, est[active], ref)
+        on_tick(k, {'y': y, 'x1': x1, 'x2': x2, 'u': u, 'r': ref[0], 'dr': ref[1],
+                    'active': active, 'changed': changed or k == 0, 'estimates': est})
+        y_prev, x2_prev = y, x2
+        if stop is not None and stop():
+            return k + 1
+    return n
+
+
+def tick_messages(clock, k, v, observers):
+    """
+    The messages of tick k in canonical topic order: ``[(topic, bytes), ...]``.
+    """
+    s = clock.stamp(k)
+    out = [('/clock', msgs.encode_clock(s)),
+           ('/plant/measurement', msgs.measurement(s, v['y'])),
+           ('/plant/state', msgs.state(s, v['x1'], v['x2']))]
+    for name in observers:
+        xh1, xh2, th1, th2 = v['estimates'][name]
+        est_topic, par_topic = msgs.observer_topics(name)
+        out.append((est_topic, msgs.estimate(s, xh1, xh2)))
+        out.append((par_topic, msgs.parameters(s, th1, th2)))
+    out.append(('/controller/torque', msgs.torque(s, v['u'], v['active'])))
+    out.append(('/controller/reference', msgs.reference(s, v['r'], v['dr'])))
+    if v['changed']:
+        out.append(('/controller/active_observer', msgs.encode_string(v['active'])))
+    return out
+
+
+def run_to_bag(cfg, bag, progress=None, source='reference'):
+    """
+    Run the reference loop and record it to ``bag``; returns the number of ticks.
+    """
+    observers = cfg['controller']['observers']
+    clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
+    run = {'source': source, 'observer': cfg['controller']['active_observer'],
+           'ticks': clock.n, 'config': cfg}
+    with BagWriter(bag, observers, run) as w:
+        write = w.write
+
+        def on_tick(k, v):
+            s = clock.stamp(k)
+            for topic, data in tick_messages(clock, k, v, observers):
+                write(topic, s, data)
+            if progress is not None:
+                progress(k + 1, clock.n)
+
+        return simulate(cfg, on_tick)
+
+
+class Progress:
+    """
+    A one-line progress display on a stream, refreshed at most every half second.
+    """
+
+    def __init__(self, stream, dt, label='sim'):
+        self.stream, self.dt, self.label = stream, dt, label
+        self.start = time.monotonic()
+        self.last = self.start
+
+    def __call__(self, done, total):
+        now = time.monotonic()
+        if now - self.last < 0.5 and done < total:
+            return
+        self.last = now
+        wall = max(now - self.start, 1e-9)
+        rate = done / wall
+        eta = (total - done) / rate if rate > 0 else float('inf')
+        self.stream.write('\r%s t = %8.3f / %.3f s  %7.0f ticks/s  RTF %6.2f  ETA %5.0f s '
+                          % (self.label, done * self.dt, total * self.dt, rate,
+                             rate * self.dt, eta))
+        if done >= total:
+            self.stream.write('\n')
+        self.stream.flush()

@@ -1,0 +1,28 @@
+"""Setup for the rosmotor ament_python package."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'rosmotor'
+NODES = ('sim_clock', 'plant', 'ii_observer', 'sm_observer', 'controller', 'recorder')
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='rosmotor maintainers',
+    maintainer_email='rosmotor@example.org',
+    description='I&I vs sliding-mode adaptive observers in a ROS 2 closed loop',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': ['rosmotor = rosmotor.cli:main']
+        + ['{0} = rosmotor.nodes.{0}:main'.format(n) for n in NODES],
+    },
+)
