@@ -5,11 +5,21 @@ Every subcommand reports bad input as one line naming what is wrong and exits
 non-zero; tracebacks are for bugs only.
 """
 import argparse
+import importlib
 import os
 import sys
 import time
 
 from rosmotor import config as config_mod
+
+# Modules that add subcommands: each has ``register(subparsers)`` and imports its
+# heavy dependencies (rclpy, matplotlib) only inside the command handlers.
+COMMAND_MODULES = (
+    'rosmotor.launch',
+    'rosmotor.bagtools',
+    'rosmotor.analysis.commands',
+    'rosmotor.bench.commands',
+)
 
 
 class UsageError(RuntimeError):
@@ -93,6 +103,14 @@ def build_parser():
     add_run_flags(ref)
     ref.add_argument('--quiet', action='store_true', help='no progress line')
     ref.set_defaults(func=cmd_reference)
+    for name in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if not (name == e.name or name.startswith(e.name + '.')):
+                raise
+            continue
+        mod.register(sub)
     return p
 
 

@@ -1,0 +1,80 @@
+"""
+DDS settings for every process rosmotor starts: localhost-only discovery and a
+ROS_DOMAIN_ID no other rosmotor run on this machine holds.
+
+A domain is held by an flock on ``$TMPDIR/rosmotor-domains/<id>.lock`` for the
+life of the holder, so two launches (or two test runs) never share one.
+"""
+import fcntl
+import os
+import random
+import tempfile
+
+# Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
+DOMAIN_RANGE = range(1, 102)
+LOCALHOST = 'LOCALHOST'
+
+
+def _lock_dir():
+    d = os.path.join(tempfile.gettempdir(), 'rosmotor-domains')
+    os.makedirs(d, exist_ok=True)
+    return d
+
+
+class DomainLease:
+    """
+    A held ROS_DOMAIN_ID; release() (or process exit) frees it.
+    """
+
+    def __init__(self, domain_id, fd):
+        self.domain_id, self._fd = domain_id, fd
+
+    def release(self):
+        """
+        Give the domain back.
+        """
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def lease(exclude=()):
+    """
+    Hold a domain id that no other rosmotor process holds.
+
+    Raises
+    ------
+    RuntimeError
+        If every id in :data:`DOMAIN_RANGE` is held.
+    """
+    ids = [i for i in DOMAIN_RANGE if i not in exclude]
+    random.shuffle(ids)
+    for i in ids:
+        fd = os.open(os.path.join(_lock_dir(), '%d.lock' % i), os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        return DomainLease(i, fd)
+    raise RuntimeError('no free ROS_DOMAIN_ID in %d..%d' % (DOMAIN_RANGE[0], DOMAIN_RANGE[-1]))
+
+
+def child_env(domain_id=None, base=None):
+    """
+    Environment for a child process: localhost-only discovery unless the user
+    chose otherwise, and ``domain_id`` if given.
+    """
+    env = dict(os.environ if base is None else base)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', LOCALHOST)
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+def ensure_localhost():
+    """
+    Make this process localhost-only unless the user set a range on purpose.
+    """
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', LOCALHOST)
