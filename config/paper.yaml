@@ -57,3 +57,5 @@ controller:
 recorder:
   ros__parameters:
     bag: ''                   # output directory (must not exist)
+    run_file: ''              # run description stored in the bag (set by the launcher)
+    progress_file: ''         # last recorded tick, for the launcher's progress line

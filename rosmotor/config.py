@@ -194,7 +194,10 @@ SCHEMA = {
         sines_frequencies=Param('float[]', 'angular frequencies of the sines [rad/s]', None)),
     'recorder': _node(
         ('dt', 'duration', 'observers'),
-        bag=Param('str', 'output bag directory (must not exist)', None)),
+        bag=Param('str', 'output bag directory (must not exist)', None),
+        run_file=Param('str', 'YAML run description to store in the bag (the launcher '
+                       'writes it)', None),
+        progress_file=Param('str', 'file the recorder keeps the last recorded tick in', None)),
 }
 
 

@@ -78,3 +78,45 @@ def ensure_localhost():
     Make this process localhost-only unless the user set a range on purpose.
     """
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', LOCALHOST)
+
+
+def _runs_dir():
+    d = os.path.join(tempfile.gettempdir(), 'rosmotor-runs')
+    os.makedirs(d, exist_ok=True)
+    return d
+
+
+def register_run(domain_id, bag):
+    """
+    Announce a running launch (so ``rosmotor param set`` finds its domain).
+
+    Returns the path to remove when the run ends.
+    """
+    path = os.path.join(_runs_dir(), '%d.run' % os.getpid())
+    with open(path, 'w') as f:
+        f.write('%d %s\n' % (domain_id, bag))
+    return path
+
+
+def active_runs():
+    """
+    ``[(pid, domain_id, bag), ...]`` of launches still running on this machine.
+    """
+    out = []
+    for name in sorted(os.listdir(_runs_dir())):
+        if not name.endswith('.run'):
+            continue
+        pid = int(name[:-4])
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        except PermissionError:
+            pass
+        try:
+            with open(os.path.join(_runs_dir(), name)) as f:
+                domain, _, bag = f.read().strip().partition(' ')
+            out.append((pid, int(domain), bag))
+        except (OSError, ValueError):
+            continue
+    return out

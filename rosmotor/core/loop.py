@@ -208,16 +208,29 @@ class Controller:
         """
         self.pending = observer
 
+    def _due(self, k):
+        t = k * self.dt
+        n = 0
+        while n < len(self.schedule) and self.schedule[n][0] <= t + 1e-12:
+            n += 1
+        return n
+
+    def peek(self, k):
+        """
+        The observer tick k would use, without committing to it.
+        """
+        if self.pending is not None:
+            return self.pending
+        n = self._due(k)
+        return self.schedule[n - 1][1] if n else self.active
+
     def select(self, k):
         """
         The observer used at tick k (applies due swaps); returns (name, changed).
         """
-        t = k * self.dt
-        new = self.active
-        while self.schedule and self.schedule[0][0] <= t + 1e-12:
-            new = self.schedule.pop(0)[1]
-        if self.pending is not None:
-            new, self.pending = self.pending, None
+        new = self.peek(k)
+        del self.schedule[:self._due(k)]
+        self.pending = None
         changed = new != self.active
         self.active = new
         return new, changed

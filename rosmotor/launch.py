@@ -1,0 +1,332 @@
+"""
+``rosmotor launch``: the node graph, one process per node, recorded to a bag.
+
+Starts each node with ``ros2 run rosmotor <node>`` where a ROS 2 install knows
+the package, else the installed executables; localhost-only discovery and a
+ROS_DOMAIN_ID of its own unless the user set them. On Ctrl-C or SIGTERM it
+stops the clock first, lets the recorder close the bag, then stops the rest.
+Exits non-zero naming any node that died or failed to start.
+"""
+import copy
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import yaml
+
+from rosmotor import config as config_mod
+from rosmotor import domains
+from rosmotor.bag import BagError
+
+STOP_ORDER_HEAD = ('sim_clock', 'recorder')
+
+
+class LaunchError(RuntimeError):
+    """
+    The graph could not be run; the message names the node.
+    """
+
+
+def _ros2_knows_rosmotor():
+    ros2 = shutil.which('ros2')
+    if not ros2:
+        return False
+    try:
+        r = subprocess.run([ros2, 'pkg', 'prefix', 'rosmotor'], capture_output=True,
+                           timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
+
+
+def executable(node):
+    """
+    The command that starts ``node``: ``ros2 run`` or the installed executable.
+    """
+    if _ros2_knows_rosmotor():
+        return ['ros2', 'run', 'rosmotor', node]
+    bindir = os.path.dirname(sys.executable)
+    for candidate in (os.path.join(sys.prefix, 'lib', 'rosmotor', node),
+                      os.path.join(bindir, node)):
+        if os.path.isfile(candidate) and os.access(candidate, os.X_OK):
+            return [candidate]
+    raise LaunchError('node %s: no executable found (is rosmotor installed? looked in %s)'
+                      % (node, ', '.join([os.path.join(sys.prefix, 'lib', 'rosmotor'), bindir])))
+
+
+def check_bag_path(bag):
+    """
+    Refuse an output bag path that exists or whose parent is missing.
+    """
+    if os.path.exists(bag):
+        raise BagError('bag %s: already exists (choose a new directory)' % bag)
+    parent = os.path.dirname(os.path.abspath(bag))
+    if not os.path.isdir(parent):
+        raise BagError('bag %s: parent directory %s does not exist' % (bag, parent))
+
+
+class Graph:
+    """
+    One run of the node graph.
+
+    Parameters
+    ----------
+    cfg : dict
+        Validated configuration (:func:`rosmotor.config.load`).
+    bag : str
+        Output bag directory.
+    composed : bool
+        All nodes in one process instead of one process per node.
+    commands : dict, optional
+        ``{node: argv}`` to start a node differently (tests of failure paths).
+    """
+
+    def __init__(self, cfg, bag, composed=False, commands=None, stream=sys.stderr,
+                 run_extra=None):
+        self.cfg, self.bag, self.composed = cfg, os.path.abspath(bag), composed
+        self.commands = commands or {}
+        self.stream = stream
+        self.run_extra = run_extra or {}
+        self.procs = {}
+        self.logs = {}
+        self.stop_requested = 0
+        self.failed = []
+        self.n = config_mod.ticks(cfg)
+        self.workdir = None
+        self.lease = None
+
+    # -- set-up -------------------------------------------------------------
+    def _prepare(self):
+        check_bag_path(self.bag)
+        self.workdir = tempfile.mkdtemp(prefix='rosmotor-run-')
+        stored = copy.deepcopy(self.cfg)
+        stored['recorder'].update(bag='', run_file='', progress_file='')
+        run = {'source': 'graph', 'observer': self.cfg['controller']['active_observer'],
+               'ticks': self.n, 'composed': self.composed, 'config': stored}
+        run.update(self.run_extra)
+        run_file = os.path.join(self.workdir, 'run.yaml')
+        with open(run_file, 'w', encoding='utf-8') as f:
+            yaml.safe_dump(run, f, sort_keys=False)
+        cfg = copy.deepcopy(self.cfg)
+        self.progress_file = os.path.join(self.workdir, 'progress')
+        cfg['recorder'].update(bag=self.bag, run_file=run_file,
+                               progress_file=self.progress_file)
+        self.params = os.path.join(self.workdir, 'params.yaml')
+        with open(self.params, 'w', encoding='utf-8') as f:
+            f.write(config_mod.to_params_yaml(cfg))
+        if 'ROS_DOMAIN_ID' in os.environ:
+            self.domain = int(os.environ['ROS_DOMAIN_ID'])
+        else:
+            self.lease = domains.lease()
+            self.domain = self.lease.domain_id
+        self.env = domains.child_env(self.domain)
+        self.run_marker = domains.register_run(self.domain, self.bag)
+
+    def _nodes(self):
+        if self.composed:
+            return ['composed']
+        return ['recorder', 'controller'] + list(self.cfg['controller']['observers']) + \
+            ['plant', 'sim_clock']
+
+    def _command(self, node):
+        if node in self.commands:
+            return list(self.commands[node])
+        if node == 'composed':
+            return [sys.executable, '-m', 'rosmotor.nodes.composed']
+        return executable(node)
+
+    def _start(self, node):
+        cmd = self._command(node) + ['--ros-args', '--params-file', self.params]
+        log = open(os.path.join(self.workdir, node + '.log'), 'wb')
+        self.logs[node] = log.name
+        try:
+            # Own session: a terminal Ctrl-C reaches the launcher only, which then
+            # stops the nodes in order.
+            self.procs[node] = subprocess.Popen(cmd, env=self.env, stdout=log,
+                                                stderr=subprocess.STDOUT,
+                                                stdin=subprocess.DEVNULL,
+                                                start_new_session=True)
+        except OSError as e:
+            raise LaunchError('node %s failed to start: %s (%s)' % (node, e, ' '.join(cmd)))
+        finally:
+            log.close()
+
+    # -- monitoring ---------------------------------------------------------
+    def _progress(self):
+        try:
+            with open(self.progress_file) as f:
+                return int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            return 0
+
+    def _show(self, done, t0, final=False):
+        wall = max(time.monotonic() - t0, 1e-9)
+        rate = done / wall
+        dt = self.cfg['sim_clock']['dt']
+        eta = (self.n - done) / rate if rate > 0 else float('inf')
+        self.stream.write('\rlaunch t = %8.3f / %.3f s  %6.0f ticks/s  RTF %5.2f  ETA %5.0f s '
+                          % (done * dt, self.n * dt, rate, rate * dt, eta))
+        if final:
+            self.stream.write('\n')
+        self.stream.flush()
+
+    def tail(self, node, lines=8):
+        """
+        The last lines a node printed.
+        """
+        try:
+            with open(self.logs[node], 'rb') as f:
+                text = f.read().decode('utf-8', 'replace').strip().splitlines()
+        except (OSError, KeyError):
+            return ''
+        return '\n'.join('    ' + s for s in text[-lines:])
+
+    def _signal(self, signum, frame):
+        self.stop_requested += 1
+        if self.stop_requested > 1:
+            self.stream.write('\nlaunch: second interrupt: killing every node now\n')
+            for p in self.procs.values():
+                if p.poll() is None:
+                    p.kill()
+
+    def _stop(self, node, sig=signal.SIGINT, timeout=10.0):
+        p = self.procs.get(node)
+        if p is None or p.poll() is not None:
+            return
+        try:
+            p.send_signal(sig)
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.stream.write('launch: %s did not stop within %.0f s; killing it\n'
+                              % (node, timeout))
+            p.kill()
+            p.wait(timeout=10)
+
+    def stop_all(self):
+        """
+        Stop the clock, let the recorder close the bag, then stop the rest.
+        """
+        for node in STOP_ORDER_HEAD + ('composed',):
+            self._stop(node, timeout=60.0 if node in ('recorder', 'composed') else 10.0)
+        for node in list(self.procs):
+            self._stop(node)
+
+    def run(self, show_progress=True):
+        """
+        Run the graph to the end (or to a stop request); returns the exit code.
+        """
+        self._prepare()
+        old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        t0 = time.monotonic()
+        last_show = 0.0
+        code = 0
+        try:
+            for node in self._nodes():
+                self._start(node)
+            final = 'composed' if self.composed else 'recorder'
+            while True:
+                if self.stop_requested:
+                    self.stream.write('\nlaunch: stopping (clock first, then recorder)\n')
+                    code = 130
+                    break
+                p = self.procs[final]
+                if p.poll() is not None:
+                    if p.returncode != 0:
+                        self.failed.append(final)
+                    break
+                dead = [n for n, q in self.procs.items()
+                        if q.poll() is not None and not (n == 'sim_clock' and q.returncode == 0)]
+                if dead:
+                    self.failed += dead
+                    break
+                now = time.monotonic()
+                if show_progress and now - last_show > 0.5:
+                    self._show(self._progress(), t0)
+                    last_show = now
+                time.sleep(0.05)
+        finally:
+            self.stop_all()
+            for s, h in old.items():
+                signal.signal(s, h)
+            if self.lease is not None:
+                self.lease.release()
+            try:
+                os.remove(self.run_marker)
+            except OSError:
+                pass
+        done = self._progress()
+        if show_progress:
+            self._show(done, t0, final=True)
+        self.ticks_recorded = done
+        self.wall = time.monotonic() - t0
+        if self.failed:
+            for node in self.failed:
+                rc = self.procs[node].returncode
+                self.stream.write('launch: node %s exited with code %s\n%s\n'
+                                  % (node, rc, self.tail(node)))
+            return 1
+        return code
+
+
+def cmd_launch(args):
+    """
+    ``rosmotor launch``.
+    """
+    from rosmotor.cli import default_bag, run_config
+    base = None
+    if args.from_bag:
+        from rosmotor.bag import run_info
+        base = run_info(args.from_bag)['config']
+    cfg = run_config(args, base=base)
+    bag = args.bag or default_bag('graph', cfg)
+    g = Graph(cfg, bag, composed=args.composed)
+    code = g.run(show_progress=not args.quiet)
+    rate = g.ticks_recorded / max(g.wall, 1e-9)
+    if code == 0:
+        print('launch: %d ticks in %.1f s wall (%.0f ticks/s%s) -> %s'
+              % (g.ticks_recorded, g.wall, rate, ', composed' if args.composed else '', bag))
+    elif code == 130:
+        print('launch: stopped at tick %d; bag %s holds every tick up to the stop'
+              % (g.ticks_recorded, bag), file=sys.stderr)
+    else:
+        print('launch: run failed (%s); bag %s holds %d ticks'
+              % (', '.join(g.failed), bag, g.ticks_recorded), file=sys.stderr)
+    return code
+
+
+def cmd_param(args):
+    """
+    ``rosmotor param set NODE NAME VALUE``.
+    """
+    from rosmotor.paramclient import set_parameter
+    return set_parameter(args.node, args.name, args.value, timeout=args.timeout)
+
+
+def register(sub):
+    """
+    Add ``launch`` and ``param`` to the command line.
+    """
+    from rosmotor.cli import add_run_flags
+    p = sub.add_parser('launch', help='run the ROS 2 node graph, recorded to a bag')
+    add_run_flags(p)
+    p.add_argument('--composed', action='store_true',
+                   help='all nodes in one process on one executor')
+    p.add_argument('--from-bag', metavar='BAG',
+                   help='re-run the experiment a bag recorded (flags still override)')
+    p.add_argument('--quiet', action='store_true', help='no progress line')
+    p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser('param', help='parameters of a running node')
+    psub = p.add_subparsers(dest='action', metavar='ACTION')
+    psub.required = True
+    s = psub.add_parser('set', help='set a parameter of a running node')
+    s.add_argument('node', help='node name, e.g. /controller')
+    s.add_argument('name', help='parameter name, e.g. active_observer')
+    s.add_argument('value', help='new value (YAML syntax: 1.5, text, [a, b])')
+    s.add_argument('--timeout', type=float, default=10.0,
+                   help='seconds to wait for the node (default 10)')
+    s.set_defaults(func=cmd_param)

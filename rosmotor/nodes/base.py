@@ -1,0 +1,244 @@
+"""
+What every rosmotor node shares: parameters from the schema, lockstep QoS,
+raw CDR publishing, and the Jazzy-style ``main()``.
+"""
+import argparse
+import math
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from rosmotor import config as config_mod
+from rosmotor.bag import BagError
+from rosmotor.core.loop import Clock as TickClock
+from rosmotor.core.loop import DivergenceError
+from rosmotor.domains import ensure_localhost
+
+# Lockstep topics: reliable, and transient-local so that a node that joins late
+# (start-up order is up to the OS) still receives every tick it missed.
+LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+MSG_TYPES = {'sensor_msgs/msg/JointState': JointState, 'rosgraph_msgs/msg/Clock': Clock,
+             'std_msgs/msg/String': String}
+PROGRESS_TOPIC = '/recorder/progress'
+
+# Parameters a user may change while the graph runs; everything else is fixed
+# for the run so that a bag always says how it was made.
+RUNTIME = {('controller', 'active_observer'), ('sim_clock', 'real_time_factor')}
+
+_PTYPE = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
+          'str': ParameterType.PARAMETER_STRING,
+          'float[]': ParameterType.PARAMETER_DOUBLE_ARRAY,
+          'str[]': ParameterType.PARAMETER_STRING_ARRAY}
+
+_DEFAULTS = None
+
+
+def _defaults():
+    global _DEFAULTS
+    if _DEFAULTS is None:
+        _DEFAULTS = config_mod.load()
+    return _DEFAULTS
+
+
+def descriptor(node, name):
+    """
+    The ParameterDescriptor of ``node.name``, from the schema.
+    """
+    spec = config_mod.SCHEMA[node][name]
+    d = ParameterDescriptor(name=name, type=_PTYPE[spec.kind], description=spec.description,
+                            read_only=(node, name) not in RUNTIME)
+    if spec.check is not None:
+        rule = spec.check.__name__.strip('_')
+        d.additional_constraints = rule if rule != 'check' else ''
+    if spec.lo is not None and spec.kind == 'float':
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
+                                                     to_value=float(spec.hi), step=0.0)]
+    elif spec.lo is not None and spec.kind == 'int':
+        d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=0)]
+    return d
+
+
+class RosmotorNode(Node):
+    """
+    A node whose parameters come from the rosmotor schema.
+
+    ``self.cfg`` holds the validated values (``{name: value}``). A set of a
+    runtime parameter is validated by the schema's rule in the on-set callback
+    (a refusal carries the reason) and applied in the post-set callback.
+    """
+
+    def __init__(self, name, **kwargs):
+        super().__init__(name, **kwargs)
+        ensure_localhost()
+        self.kind = name if name in config_mod.SCHEMA else kwargs.get('kind', name)
+        defaults = _defaults()[self.kind]
+        self.cfg = {}
+        for pname in config_mod.SCHEMA[self.kind]:
+            p = self.declare_parameter(pname, defaults[pname], descriptor(self.kind, pname))
+            self.cfg[pname] = config_mod.coerce(self.kind, pname, p.value)
+        for pname, value in self.cfg.items():
+            err = config_mod.check_value(self.kind, pname, value)
+            if err:
+                raise config_mod.ConfigError('%s.%s = %r: %s' % (self.kind, pname, value, err))
+        err = config_mod.check_node(self.kind, self.cfg)
+        if err:
+            raise config_mod.ConfigError(err)
+        self.clock_ticks = TickClock(self.cfg.get('dt', defaults.get('dt', 1e-3)),
+                                     self.cfg.get('duration', 1.0))
+        self.add_on_set_parameters_callback(self._validate)
+        self.add_post_set_parameters_callback(self._apply)
+        self.done = False
+        self.exit_code = 0
+
+    def _validate(self, params):
+        values = dict(self.cfg)
+        for p in params:
+            if p.name not in config_mod.SCHEMA[self.kind]:
+                continue
+            try:
+                v = config_mod.coerce(self.kind, p.name, p.value)
+            except config_mod.ConfigError as e:
+                return SetParametersResult(successful=False, reason=str(e))
+            err = config_mod.check_value(self.kind, p.name, v)
+            if err:
+                return SetParametersResult(successful=False,
+                                           reason='%s.%s = %r: %s' % (self.kind, p.name, v, err))
+            values[p.name] = v
+        err = config_mod.check_node(self.kind, values)
+        if err:
+            return SetParametersResult(successful=False, reason=err)
+        return SetParametersResult(successful=True)
+
+    def _apply(self, params):
+        for p in params:
+            if p.name in config_mod.SCHEMA[self.kind]:
+                self.cfg[p.name] = config_mod.coerce(self.kind, p.name, p.value)
+                self.on_parameter(p.name, self.cfg[p.name])
+
+    def poll(self):
+        """
+        Called by the spin loop between callbacks (override for timed work).
+        """
+
+    def on_parameter(self, name, value):
+        """
+        A runtime parameter changed (override where one is allowed).
+        """
+
+    def raw_pub(self, topic, msgtype, qos=LOCKSTEP_QOS):
+        """
+        A publisher of raw CDR bytes on ``topic``.
+        """
+        return self.create_publisher(MSG_TYPES[msgtype], topic, qos)
+
+    def raw_sub(self, topic, msgtype, callback, qos=LOCKSTEP_QOS):
+        """
+        A subscription handing ``callback`` the raw CDR bytes of each message.
+        """
+        return self.create_subscription(MSG_TYPES[msgtype], topic, callback, qos, raw=True)
+
+    def diverged(self, err):
+        """
+        Report a non-finite state (tick and variable) and stop this node.
+        """
+        self.get_logger().error('%s; stopping' % err.describe(self.clock_ticks.dt))
+        self.exit_code = 3
+        self.done = True
+
+    def close(self):
+        """
+        Release resources at exit (override).
+        """
+
+
+def _help(name, doc, argv):
+    p = argparse.ArgumentParser(prog=name, description=doc, epilog=(
+        'Parameters come from a ROS 2 parameters file: '
+        '%s --ros-args --params-file config/paper.yaml' % name))
+    p.parse_args(argv)
+
+
+def run_node(factory, name, doc, args=None):
+    """
+    Jazzy-style main: init, spin until done or shutdown, destroy, try_shutdown.
+
+    Returns the process exit code.
+    """
+    argv = sys.argv if args is None else args
+    from rclpy.utilities import remove_ros_args
+    _help(name, doc, remove_ros_args(argv)[1:])
+    ensure_localhost()
+    rclpy.init(args=argv)
+    node = None
+    code = 0
+    try:
+        node = factory()
+        spin([node])
+        code = node.exit_code
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except config_mod.ConfigError as e:
+        print('%s: configuration error: %s' % (name, e), file=sys.stderr)
+        code = 2
+    except DivergenceError as e:
+        print('%s: %s' % (name, e), file=sys.stderr)
+        code = 3
+    except (BagError, OSError) as e:
+        print('%s: %s' % (name, e), file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+def spin(nodes, until=None, executor=None):
+    """
+    Spin ``nodes`` on one EventsExecutor until ``until()`` (default: all done).
+
+    Driven by ``spin_once`` with a timeout so the loop always sees the done
+    flags (never stopped by raising from a callback). A node's ``poll()`` may
+    return the seconds until it wants to be polled again.
+    """
+    from rclpy.experimental import EventsExecutor
+    ex = executor or EventsExecutor()
+    if until is None:
+        def until():
+            return all(n.done for n in nodes)
+    for n in nodes:
+        ex.add_node(n)
+    timeout = 0.05
+    try:
+        while rclpy.ok() and not until():
+            ex.spin_once(timeout_sec=timeout)
+            timeout = 0.05
+            for n in nodes:
+                if not n.done:
+                    wake = n.poll()
+                    if wake is not None:
+                        timeout = max(0.0, min(timeout, wake))
+    finally:
+        for n in nodes:
+            ex.remove_node(n)
+
+
+def finite(*values):
+    """
+    True when every value is a finite float.
+    """
+    return all(math.isfinite(v) for v in values)

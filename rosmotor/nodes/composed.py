@@ -1,0 +1,77 @@
+"""
+All rosmotor nodes in one process on one EventsExecutor (ROS 2 composition).
+
+Each node reads the same parameters file as in the multi-process graph, so the
+bag is the same; only the transport stays in one process.
+"""
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.utilities import remove_ros_args
+
+from rosmotor import config as config_mod
+from rosmotor.bag import BagError
+from rosmotor.domains import ensure_localhost
+from rosmotor.nodes.base import spin
+
+
+def build(observers, cli_args, with_recorder=True):
+    """
+    Create the graph's nodes (recorder first, clock last).
+    """
+    from rosmotor.nodes.controller import ControllerNode
+    from rosmotor.nodes.observer import ObserverNode
+    from rosmotor.nodes.plant import PlantNode
+    from rosmotor.nodes.recorder import RecorderNode
+    from rosmotor.nodes.sim_clock import SimClockNode
+    nodes = [RecorderNode(cli_args=cli_args)] if with_recorder else []
+    nodes.append(ControllerNode(cli_args=cli_args))
+    nodes += [ObserverNode(name, cli_args=cli_args) for name in observers]
+    nodes += [PlantNode(cli_args=cli_args), SimClockNode(cli_args=cli_args)]
+    return nodes
+
+
+def main(args=None):
+    """
+    Run the composed graph until the recorder holds the last tick.
+    """
+    argv = sys.argv if args is None else args
+    rest = remove_ros_args(argv)[1:]
+    if rest:
+        print('composed: usage: composed --ros-args --params-file FILE', file=sys.stderr)
+        return 2
+    cli_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
+    ensure_localhost()
+    rclpy.init(args=argv)
+    nodes = []
+    code = 0
+    try:
+        files = [a for i, a in enumerate(cli_args) if i and cli_args[i - 1] == '--params-file']
+        cfg = config_mod.load(files[-1] if files else None)
+        observers = cfg['controller']['observers']
+        nodes = build(list(observers), cli_args)
+        recorder = nodes[0]
+
+        def until():
+            return recorder.done or any(n.exit_code for n in nodes)
+        spin(nodes, until=until)
+        bad = [n.get_name() for n in nodes if n.exit_code]
+        if bad:
+            print('composed: node %s failed; run stopped' % ', '.join(bad), file=sys.stderr)
+            code = max(n.exit_code for n in nodes)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (config_mod.ConfigError, BagError, OSError) as e:
+        print('composed: %s' % e, file=sys.stderr)
+        code = 2
+    finally:
+        for n in nodes:
+            n.close()
+            n.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

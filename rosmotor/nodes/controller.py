@@ -1,0 +1,93 @@
+"""
+controller: the certainty-equivalent tracking controller.
+
+On /plant/measurement y_k and the active observer's tick-k estimate and
+parameters it publishes /controller/torque u_k (header.frame_id names the
+observer used) and /controller/reference. ``active_observer`` may be changed
+while the graph runs (``rosmotor param set /controller active_observer
+sm_observer``): the change takes effect at the next tick and is published on
+/controller/active_observer, so it is recorded.
+"""
+import sys
+
+from rosmotor import msgs
+from rosmotor.core.loop import Controller, DivergenceError
+from rosmotor.nodes.base import LATCHED_QOS, RosmotorNode, run_node
+
+
+class ControllerNode(RosmotorNode):
+    """
+    Thin shell around :class:`rosmotor.core.loop.Controller`.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__('controller', **kwargs)
+        self.core = Controller(self.cfg)
+        self.next = 0
+        self.y = {}
+        self.est = {name: {} for name in self.core.observers}
+        self.par = {name: {} for name in self.core.observers}
+        self.pub_u = self.raw_pub('/controller/torque', msgs.JOINT_STATE)
+        self.pub_r = self.raw_pub('/controller/reference', msgs.JOINT_STATE)
+        self.pub_active = self.raw_pub('/controller/active_observer', msgs.STRING, LATCHED_QOS)
+        self.raw_sub('/plant/measurement', msgs.JOINT_STATE, self._on_y)
+        for name in self.core.observers:
+            est_topic, par_topic = msgs.observer_topics(name)
+            self.raw_sub(est_topic, msgs.JOINT_STATE, self._store(self.est[name], 'velocity'))
+            self.raw_sub(par_topic, msgs.JOINT_STATE, self._store(self.par[name], 'position'))
+
+    def _on_y(self, data):
+        m = msgs.decode_joint_state(data)
+        self.y[self.clock_ticks.tick(m.stamp_ns)] = m.position[0]
+        self._step()
+
+    def _store(self, buf, field):
+        def callback(data):
+            m = msgs.decode_joint_state(data)
+            buf[self.clock_ticks.tick(m.stamp_ns)] = getattr(m, field)
+            self._step()
+        return callback
+
+    def on_parameter(self, name, value):
+        if name == 'active_observer' and value != self.core.active:
+            self.get_logger().info('active observer -> %s from the next tick' % value)
+            self.core.request(value)
+
+    def _step(self):
+        while not self.done:
+            k = self.next
+            want = self.core.peek(k)
+            if k not in self.y or k not in self.est[want] or k not in self.par[want]:
+                return
+            active, changed = self.core.select(k)
+            y = self.y.pop(k)
+            xh2 = self.est[active].pop(k)[0]
+            th1, th2 = self.par[active].pop(k)
+            ref = self.core.reference(k)
+            try:
+                u = self.core.torque(k, y, (y, xh2, th1, th2), ref)
+            except DivergenceError as e:
+                self.diverged(e)
+                return
+            stamp = self.clock_ticks.stamp(k)
+            if changed or k == 0:
+                self.pub_active.publish(msgs.encode_string(active))
+            self.pub_u.publish(msgs.torque(stamp, u, active))
+            self.pub_r.publish(msgs.reference(stamp, ref[0], ref[1]))
+            self.next = k + 1
+            if k % 256 == 0:
+                # Standby estimates are never consumed: drop the ticks already past.
+                for buf in list(self.est.values()) + list(self.par.values()):
+                    for old in [j for j in buf if j <= k]:
+                        del buf[old]
+
+
+def main(args=None):
+    """
+    Run the controller node.
+    """
+    return run_node(ControllerNode, 'controller', __doc__, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

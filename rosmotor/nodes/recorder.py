@@ -1,0 +1,117 @@
+"""
+recorder: writes every topic of the run to a rosbag2/MCAP bag.
+
+Subscribes to the SPEC topics as raw CDR (no re-serialisation) and writes each
+tick, complete, in canonical topic order with log time = header stamp. It
+reports its progress on /recorder/progress (the clock lets it lag a bounded
+number of ticks) and ends when it holds every message of the last tick. On
+Ctrl-C or SIGTERM it closes the bag with every complete tick.
+"""
+import os
+import sys
+from collections import deque
+
+import yaml
+
+from rosmotor import msgs
+from rosmotor.bag import BagError, BagWriter
+from rosmotor.nodes.base import LATCHED_QOS, PROGRESS_TOPIC, RosmotorNode, run_node
+
+
+class RecorderNode(RosmotorNode):
+    """
+    Streams the run to a bag, tick by tick.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__('recorder', **kwargs)
+        cfg = self.cfg
+        if not cfg['bag']:
+            raise BagError('recorder: parameter bag (the output directory) is not set')
+        if cfg['run_file']:
+            with open(cfg['run_file'], encoding='utf-8') as f:
+                run = yaml.safe_load(f)
+        else:
+            run = {'source': 'graph', 'config': {'recorder': dict(cfg)}}
+        self.n = self.clock_ticks.n
+        self.topics = msgs.topics(cfg['observers'])
+        self.lockstep = [t.name for t in self.topics if t.lockstep]
+        self.i_torque = self.lockstep.index('/controller/torque')
+        self.writer = BagWriter(cfg['bag'], cfg['observers'], run)
+        self.buf = {}
+        self.strings = deque()
+        self.next = 0
+        self.active = None
+        self.progress_file = cfg['progress_file']
+        self.pub = self.raw_pub(PROGRESS_TOPIC, msgs.CLOCK)
+        for i, name in enumerate(self.lockstep):
+            self.raw_sub(name, self.topics[i].msgtype, self._storer(i))
+        self.raw_sub('/controller/active_observer', msgs.STRING, self._on_string, LATCHED_QOS)
+
+    def _storer(self, i):
+        tick, width = self.clock_ticks.tick, len(self.lockstep)
+
+        def callback(data):
+            k = tick(msgs.stamp_of(data))
+            if k < self.next:
+                return  # a transient-local repeat of a tick already written
+            row = self.buf.get(k)
+            if row is None:
+                row = self.buf[k] = [None] * width
+            row[i] = data
+            if k == self.next:
+                self._flush()
+        return callback
+
+    def _on_string(self, data):
+        self.strings.append(data)
+        self._flush()
+
+    def _flush(self):
+        write, names = self.writer.write, self.lockstep
+        while not self.done:
+            row = self.buf.get(self.next)
+            if row is None or None in row:
+                return
+            active = msgs.decode_joint_state(row[self.i_torque]).frame_id
+            latched = None
+            if active != self.active:
+                if not self.strings:
+                    return
+                latched = self.strings.popleft()
+            del self.buf[self.next]
+            stamp = self.clock_ticks.stamp(self.next)
+            for name, data in zip(names, row):
+                write(name, stamp, data)
+            if latched is not None:
+                write('/controller/active_observer', stamp, latched)
+                self.active = active
+            self.pub.publish(msgs.encode_clock(stamp))
+            self.next += 1
+            if self.next % 100 == 0 or self.next == self.n:
+                self._report()
+            if self.next == self.n:
+                self.writer.close()
+                self.done = True
+
+    def _report(self):
+        if self.progress_file:
+            tmp = self.progress_file + '.tmp'
+            with open(tmp, 'w') as f:
+                f.write('%d %d\n' % (self.next, self.n))
+            os.replace(tmp, self.progress_file)
+
+    def close(self):
+        self.writer.close()
+        self._report()
+
+
+def main(args=None):
+    """
+    Run the recorder node.
+    """
+    return run_node(RecorderNode, 'recorder', __doc__, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

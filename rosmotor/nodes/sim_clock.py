@@ -1,0 +1,102 @@
+"""
+sim_clock: the lockstep clock of the graph.
+
+Publishes /clock t_k and advances to t_{k+1} only when every tick-k output it
+waits for has arrived, matched by header stamp: /controller/torque and each
+running observer's estimate and parameters (and, within ``recorder_window``
+ticks, the recorder's progress). Pacing: as fast as possible, or
+``real_time_factor`` simulated seconds per wall second.
+"""
+import sys
+import time
+
+from rosmotor import msgs
+from rosmotor.nodes.base import PROGRESS_TOPIC, RosmotorNode, run_node
+
+
+class SimClockNode(RosmotorNode):
+    """
+    Lockstep clock: one tick per complete set of outputs.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__('sim_clock', **kwargs)
+        self.n = self.clock_ticks.n
+        self.k = -1
+        self.got = {}
+        self.recorded = -1
+        self.pub = self.raw_pub('/clock', msgs.CLOCK)
+        waits = ['/controller/torque']
+        for name in self.cfg['observers']:
+            waits += list(msgs.observer_topics(name))
+        self.full = (1 << len(waits)) - 1
+        for bit, topic in enumerate(waits):
+            self.raw_sub(topic, msgs.JOINT_STATE, self._marker(1 << bit))
+        self.raw_sub(PROGRESS_TOPIC, msgs.CLOCK, self._on_progress)
+        self.t0 = None
+
+    def _marker(self, bit):
+        tick = self.clock_ticks.tick
+
+        def callback(data):
+            k = tick(msgs.stamp_of(data))
+            self.got[k] = self.got.get(k, 0) | bit
+            if k == self.k:
+                self._advance()
+        return callback
+
+    def _on_progress(self, data):
+        self.recorded = max(self.recorded, self.clock_ticks.tick(msgs.decode_clock(data)))
+        self._advance()
+
+    def _publish(self, k):
+        self.k = k
+        self.pub.publish(msgs.encode_clock(self.clock_ticks.stamp(k)))
+
+    def _wait(self):
+        """
+        Seconds of wall time before the next tick is due (pacing), or 0.
+        """
+        rtf = self.cfg['real_time_factor']
+        if rtf <= 0.0:
+            return 0.0
+        due = self.t0 + self.clock_ticks.time(self.k + 1) / rtf
+        return max(0.0, due - time.monotonic())
+
+    def _advance(self):
+        while self.k >= 0 and not self.done and self.got.get(self.k, 0) == self.full:
+            if self.k == self.n - 1:
+                self.done = True
+                return
+            window = self.cfg['recorder_window']
+            if window and self.recorded < self.k + 1 - window:
+                return
+            if self._wait() > 0.0:
+                return
+            del self.got[self.k]
+            self._publish(self.k + 1)
+
+    def poll(self):
+        if self.k < 0:
+            self.t0 = time.monotonic()
+            self._publish(0)
+        self._advance()
+        wait = self._wait()
+        return wait if wait > 0.0 else None
+
+    def on_parameter(self, name, value):
+        if name == 'real_time_factor':
+            # Re-anchor the pacing so a new factor applies from now on.
+            self.t0 = time.monotonic() - (self.clock_ticks.time(self.k + 1) / value
+                                          if value > 0.0 else 0.0)
+
+
+def main(args=None):
+    """
+    Run the sim_clock node.
+    """
+    return run_node(SimClockNode, 'sim_clock', __doc__, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
