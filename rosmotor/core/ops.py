@@ -14,7 +14,8 @@ _LOG2 = math.log(2.0)
 
 def _sign_scalar(z):
     # sign(0) = 0, as numpy's sign; the SM observer relies on it at e = 0.
-    return (z > 0.0) - (z < 0.0)
+    # (Comparisons, not bool arithmetic: numpy scalars are floats too.)
+    return 1.0 if z > 0.0 else (-1.0 if z < 0.0 else 0.0)
 
 
 def _logcosh_scalar(z):
