@@ -116,7 +116,16 @@ def _get_string(buf, pos):
     pos += 4
     if n == 0 or pos + n > len(buf):
         raise DecodeError('bad string length %d' % n)
+    if buf[pos + n - 1] != 0:
+        raise DecodeError('string is not NUL-terminated')
     return bytes(buf[pos:pos + n - 1]).decode('utf-8'), pos + n
+
+
+def _body(data):
+    # Little-endian plain CDR is the only encapsulation rclpy and rosbags produce here.
+    if bytes(data[:2]) != _CDR_LE[:2]:
+        raise DecodeError('not little-endian CDR (encapsulation %r)' % bytes(data[:4]))
+    return memoryview(data)[4:]
 
 
 def _get_doubles(buf, pos):
@@ -134,7 +143,7 @@ def decode_joint_state(data):
     """
     Parse CDR bytes of a sensor_msgs/msg/JointState.
     """
-    buf = memoryview(data)[4:]
+    buf = _body(data)
     try:
         sec, nsec = struct.unpack_from('<iI', buf, 0)
         frame_id, pos = _get_string(buf, 8)
@@ -173,7 +182,15 @@ def encode_clock(stamp_ns):
     return _CDR_LE + _STAMP.pack(*divmod(stamp_ns, _NS))
 
 
-decode_clock = stamp_of
+def decode_clock(data):
+    """
+    Parse CDR bytes of a rosgraph_msgs/msg/Clock: the time [ns].
+    """
+    buf = _body(data)
+    if len(buf) < _STAMP.size:
+        raise DecodeError('Clock message too short (%d bytes)' % len(data))
+    sec, nsec = _STAMP.unpack_from(buf, 0)
+    return sec * _NS + nsec
 
 
 def encode_string(text):
@@ -190,7 +207,7 @@ def decode_string(data):
     Parse CDR bytes of a std_msgs/msg/String.
     """
     try:
-        return _get_string(memoryview(data)[4:], 0)[0]
+        return _get_string(_body(data), 0)[0]
     except (struct.error, UnicodeDecodeError) as e:
         raise DecodeError(str(e))
 
