@@ -1,0 +1,319 @@
+"""
+The bag of ``rosmotor reference`` against the contract and an independent implementation.
+
+The bags are written by the installed ``rosmotor`` executable and read back
+with rosbags (and the mcap library). The trajectories are recomputed here by a
+straightforward implementation of SPEC sections 1-3 that shares no code with
+rosmotor.core: same inputs, same numbers.
+"""
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import get_typestore, Stores
+import yaml
+
+from rosmotor import msgs
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+OBSERVERS = ('ii_observer', 'sm_observer')
+DT_NS = 1000000
+DURATION = 1.0
+N = 1000
+
+# SPEC section 2, written out again here on purpose.
+PAPER = dict(theta1=0.4, theta2=1.0, vartheta=100.0, x1_0=0.1, x2_0=0.5, alpha1=0.49,
+             alpha2=1.4, k1=1.0, c1=0.5, c2=25.0, theta_bar=(0.2, 0.5), xh1_0=0.0, xh2_0=0.1,
+             theta_hat_0=(-0.5, -9.306852821501208), gamma_0=(500.0, 500.0), dt=1e-3,
+             substeps=10, seed=0)
+
+# name -> (rosmotor reference flags, what the independent implementation needs)
+RUNS = {
+    'ii': (['--observer', 'ii_observer', '--noise', '3e-4'],
+           dict(active='ii_observer', noise=3e-4)),
+    'sm': (['--observer', 'sm_observer', '--noise', '3e-4'],
+           dict(active='sm_observer', noise=3e-4)),
+    'sm_estimate_sign': (['--observer', 'sm_observer', '--noise', '3e-4', '--param',
+                          'sm_observer.velocity_sign_source=estimate'],
+                         dict(active='sm_observer', noise=3e-4, true_sign=False)),
+    'swap': (['--noise', '3e-4', '--param', 'controller.swap_schedule=0.5:sm_observer'],
+             dict(active='ii_observer', noise=3e-4, swaps=((0.5, 'sm_observer'),))),
+    'noise_free_seed': (['--observer', 'ii_observer', '--noise', '0', '--seed', '5'],
+                        dict(active='ii_observer', noise=0.0, seed=5)),
+}
+
+
+# --- An independent implementation of SPEC sections 1-3 ------------------------------------
+
+def _logcosh(z):
+    a = abs(z)
+    return a + math.log1p(math.exp(-2.0 * a)) - math.log(2.0)
+
+
+def _sign(z):
+    return 1.0 if z > 0.0 else (-1.0 if z < 0.0 else 0.0)
+
+
+def _rk4(f, x, dt, substeps):
+    """
+    ``substeps`` classic RK4 steps over dt of the autonomous f (inputs are held).
+    """
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)])
+        k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)])
+        k4 = f([a + h * b for a, b in zip(x, k3)])
+        x = [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+    return x
+
+
+def _paper_reference(t):
+    if t < 50.0:
+        return 1.0, 0.0, 0.0
+    if t < 90.0:
+        return 1.5, 0.0, 0.0
+    if t < 110.0:
+        return 1.5 - (t - 90.0) / 20.0, -0.05, 0.0
+    return 0.5, 0.0, 0.0
+
+
+def independent_run(n, active, noise, seed=PAPER['seed'], true_sign=True, swaps=()):
+    """
+    The closed loop of SPEC section 3, ticks 0..n-1, both observers running.
+
+    Returns
+    -------
+    dict of numpy.ndarray
+        ``y, x1, x2, u, r, dr`` and per observer ``<obs>.xh1``, ``.xh2``, ``.th1``,
+        ``.th2``; ``active`` is the list of observer names used per tick.
+    """
+    P = PAPER
+    th1p, th2p, v, k1 = P['theta1'], P['theta2'], P['vartheta'], P['k1']
+    c1, c2, (tb1, tb2) = P['c1'], P['c2'], P['theta_bar']
+    dt, sub = P['dt'], P['substeps']
+    rng = np.random.default_rng(seed)
+    x = [P['x1_0'], P['x2_0']]
+    ii = [0.0, 0.0, 0.0]                                       # x2I, theta1I, theta2I
+    sm = [P['xh1_0'], P['xh2_0'], P['theta_hat_0'][0] - tb1, P['theta_hat_0'][1] - tb2,
+          P['gamma_0'][0], 0.0, P['gamma_0'][1]]              # xh1, xh2, d1, d2, G11, G12, G22
+
+    def ii_map(s, y):
+        xh2 = s[0] + k1 * y
+        return xh2, s[1] - v / (2.0 * k1) * xh2 * xh2, s[2] - _logcosh(v * xh2) / k1
+
+    out = {k: [] for k in ('y', 'x1', 'x2', 'u', 'r', 'dr', 'active')}
+    for name in OBSERVERS:
+        for q in ('xh1', 'xh2', 'th1', 'th2'):
+            out['%s.%s' % (name, q)] = []
+    u = y_held = x2_held = None
+    for k in range(n):
+        t = k * dt
+        if k > 0:
+            uh, yh, x2h = u, y_held, x2_held
+
+            def plant(s):
+                return [s[1], -th1p * s[1] - th2p * math.tanh(v * s[1]) + uh]
+
+            def ii_rhs(s):
+                xh2, th1, th2 = ii_map(s, yh)
+                dx2i = -(th1 + k1) * xh2 - th2 * math.tanh(v * xh2) + uh
+                return [dx2i, v / k1 * xh2 * (dx2i + k1 * xh2),
+                        v / k1 * math.tanh(v * xh2) * (dx2i + k1 * xh2)]
+
+            def sm_rhs(s):
+                xh1, xh2, d1, d2, g11, g12, g22 = s
+                e = yh - xh1
+                phi1 = -xh2
+                phi2 = -math.tanh(v * (x2h if true_sign else xh2))
+                gp1 = g11 * phi1 + g12 * phi2
+                gp2 = g12 * phi1 + g22 * phi2
+                w = -(phi1 * d1 + phi2 * d2) + c1 * _sign(e)
+                return [xh2 + c2 * math.sqrt(abs(e)) * _sign(e),
+                        uh + phi1 * tb1 + phi2 * tb2 + c1 * _sign(e),
+                        gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2]
+
+            x = _rk4(plant, x, dt, sub)
+            ii = _rk4(ii_rhs, ii, dt, sub)
+            sm = _rk4(sm_rhs, sm, dt, sub)
+        y = x[0] + noise * x[0] * rng.uniform(-1.0, 1.0)
+        est = {'ii_observer': (y,) + ii_map(ii, y),
+               'sm_observer': (sm[0], sm[1], sm[2] + tb1, sm[3] + tb2)}
+        for ts, name in swaps:
+            if t >= ts - 1e-12:
+                active = name
+        _, xh2, th1, th2 = est[active]
+        r, dr, ddr = _paper_reference(t)
+        u = (th1 * xh2 + th2 * math.tanh(v * xh2) + ddr - P['alpha1'] * (y - r)
+             - P['alpha2'] * (xh2 - dr))
+        for key, val in (('y', y), ('x1', x[0]), ('x2', x[1]), ('u', u), ('r', r), ('dr', dr),
+                         ('active', active)):
+            out[key].append(val)
+        for name in OBSERVERS:
+            for q, val in zip(('xh1', 'xh2', 'th1', 'th2'), est[name]):
+                out['%s.%s' % (name, q)].append(val)
+        y_held, x2_held = y, x[1]
+    return {k: (v if k == 'active' else np.array(v)) for k, v in out.items()}
+
+
+# --- Bags ------------------------------------------------------------------------------------
+
+def read_bag(path):
+    """
+    Every message of a bag with rosbags: ``{topic: [(log_time_ns, msgtype, msg), ...]}``.
+    """
+    out = {}
+    with Reader(path) as r:
+        for conn in r.connections:
+            out.setdefault(conn.topic, [])
+        for conn, t, raw in r.messages():
+            out[conn.topic].append((t, conn.msgtype, TS.deserialize_cdr(raw, conn.msgtype)))
+        out['__types__'] = {c.topic: c.msgtype for c in r.connections}
+        out['__count__'] = r.message_count
+    with open(os.path.join(path, 'metadata.yaml'), encoding='utf-8') as f:
+        out['__storage__'] = yaml.safe_load(f)['rosbag2_bagfile_information'][
+            'storage_identifier']
+    return out
+
+
+@pytest.fixture(scope='module')
+def bag(tmp_path_factory):
+    """
+    ``bag(name)``: the bag of run ``name`` of RUNS (written once per module) as read_bag gives.
+    """
+    assert os.path.exists(ROSMOTOR), 'rosmotor is not installed in %s' % sys.prefix
+    root = tmp_path_factory.mktemp('bags')
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            path = str(root / name)
+            proc = subprocess.run(
+                [ROSMOTOR, 'reference', '--quiet', '--duration', str(DURATION), '--bag', path]
+                + RUNS[name][0], capture_output=True, text=True, timeout=120, cwd=str(root))
+            assert proc.returncode == 0, proc.stderr
+            cache[name] = dict(read_bag(path), __path__=path)
+        return cache[name]
+    return get
+
+
+def _stamp(msg):
+    s = msg.clock if hasattr(msg, 'clock') else msg.header.stamp
+    return s.sec * 1000000000 + s.nanosec
+
+
+def _series(b, topic, field, i=0):
+    return np.array([getattr(m, field)[i] for _, _, m in b[topic]])
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('name', ['ii', 'sm'])
+def test_bag_topics_counts_and_stamps(bag, name):
+    """
+    N messages per lockstep topic, log time == header stamp == k*dt_ns; one active_observer.
+    """
+    b = bag(name)
+    table = msgs.topics(OBSERVERS)
+    assert b['__storage__'] == 'mcap'
+    assert b['__types__'] == {t.name: t.msgtype for t in table}
+    want = [k * DT_NS for k in range(N)]
+    for t in table:
+        if not t.lockstep:
+            continue
+        rows = b[t.name]
+        assert len(rows) == N, t.name
+        assert [lt for lt, _, _ in rows] == want, t.name
+        assert [_stamp(m) for _, _, m in rows] == want, t.name
+    active = b['/controller/active_observer']
+    assert [(lt, m.data) for lt, _, m in active] == [(0, RUNS[name][1]['active'])]
+    assert b['__count__'] == N * (len(table) - 1) + 1
+    # the joint names and frame ids of SPEC section 4
+    assert {tuple(m.name) for _, _, m in b['/plant/measurement']} == {('joint',)}
+    assert {tuple(m.name) for _, _, m in b['/sm_observer/parameters']} == {('theta1', 'theta2')}
+    assert {m.header.frame_id for _, _, m in b['/controller/torque']} == {RUNS[name][1]['active']}
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('name', list(RUNS))
+def test_bag_matches_independent_implementation(bag, name):
+    """
+    Every recorded trajectory equals the independent implementation's to 1e-9.
+    """
+    b = bag(name)
+    want = independent_run(N, **RUNS[name][1])
+    got = {'y': _series(b, '/plant/measurement', 'position'),
+           'x1': _series(b, '/plant/state', 'position'),
+           'x2': _series(b, '/plant/state', 'velocity'),
+           'u': _series(b, '/controller/torque', 'effort'),
+           'r': _series(b, '/controller/reference', 'position'),
+           'dr': _series(b, '/controller/reference', 'velocity')}
+    for obs in OBSERVERS:
+        got[obs + '.xh1'] = _series(b, '/%s/estimate' % obs, 'position')
+        got[obs + '.xh2'] = _series(b, '/%s/estimate' % obs, 'velocity')
+        got[obs + '.th1'] = _series(b, '/%s/parameters' % obs, 'position', 0)
+        got[obs + '.th2'] = _series(b, '/%s/parameters' % obs, 'position', 1)
+    for key, series in got.items():
+        np.testing.assert_allclose(series, want[key], rtol=1e-9, atol=1e-9, err_msg=key)
+    assert [m.header.frame_id for _, _, m in b['/controller/torque']] == want['active']
+    # the runs are not trivial: the loop moves and the observers estimate
+    assert np.ptp(want['x1']) > 0.1 and np.ptp(want['sm_observer.th2']) > 1.0
+    if RUNS[name][1]['noise'] == 0.0:
+        np.testing.assert_array_equal(got['y'], got['x1'])
+    else:
+        assert np.any(got['y'] != got['x1'])
+
+
+@pytest.mark.timeout(120)
+def test_scheduled_swap_is_recorded(bag):
+    """
+    A swap scheduled at 0.5 s is on /controller/active_observer at 0.5 s; frame_id follows.
+    """
+    b = bag('swap')
+    active = [(lt, m.data) for lt, _, m in b['/controller/active_observer']]
+    assert active == [(0, 'ii_observer'), (500 * DT_NS, 'sm_observer')]
+    frames = [m.header.frame_id for _, _, m in b['/controller/torque']]
+    assert frames == ['ii_observer'] * 500 + ['sm_observer'] * 500
+    assert b['__count__'] == N * (len(msgs.topics(OBSERVERS)) - 1) + 2
+
+
+@pytest.mark.timeout(120)
+def test_bag_readable_with_mcap_ros2(bag):
+    """
+    The mcap library with its ROS 2 decoder reads the same messages, log time = stamp.
+    """
+    from mcap_ros2.reader import read_ros2_messages
+    b = bag('ii')
+    path = b['__path__']
+    mcap = [f for f in os.listdir(path) if f.endswith('.mcap')]
+    assert len(mcap) == 1
+    counts = {}
+    for m in read_ros2_messages(os.path.join(path, mcap[0])):
+        counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
+        if m.channel.topic != '/controller/active_observer':
+            assert _stamp(m.ros_msg) == m.log_time_ns
+    assert counts == {t: len(b[t]) for t in b['__types__']}
+    with open(os.path.join(path, 'metadata.yaml'), encoding='utf-8') as f:
+        meta = yaml.safe_load(f)['rosbag2_bagfile_information']
+    assert meta['storage_identifier'] == 'mcap'
+    assert meta['message_count'] == sum(counts.values())
+
+
+@pytest.mark.timeout(120)
+def test_divergence_stops_run_naming_node_and_tick(tmp_path, rosmotor_bin):
+    """
+    A diverging observer stops the run: non-zero exit, node and tick named, a readable bag.
+    """
+    path = str(tmp_path / 'bag')
+    proc = subprocess.run([rosmotor_bin, 'reference', '--quiet', '--duration', '1', '--bag',
+                           path, '--param', 'ii_observer.k1=1e5'], capture_output=True,
+                          text=True, timeout=60, cwd=str(tmp_path))
+    assert proc.returncode != 0
+    assert 'ii_observer' in proc.stderr and 'tick 1' in proc.stderr, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    b = read_bag(path)
+    assert [lt for lt, _, _ in b['/clock']] == [0]
