@@ -126,9 +126,11 @@ def run_info(path):
         with open(side, encoding='utf-8') as f:
             text = f.read()
     else:
-        r = _reader(path)
-        text = (r.custom_data or {}).get('rosmotor')
-        r.close()
+        _reader(path).close()     # a readable rosbag2 bag, else BagError
+        with open(os.path.join(path, 'metadata.yaml'), encoding='utf-8') as f:
+            meta = yaml.safe_load(f)
+        info = meta.get('rosbag2_bagfile_information') if isinstance(meta, dict) else None
+        text = ((info or {}).get('custom_data') or {}).get('rosmotor')
     if not text:
         raise BagError('bag %s: not a rosmotor bag (no run description)' % path)
     try:

@@ -8,16 +8,18 @@ rosmotor.core: same inputs, same numbers.
 """
 import math
 import os
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-from rosbags.rosbag2 import Reader
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
-from rosmotor import msgs
+from rosmotor import config, msgs
+from rosmotor.bag import BagError, BagWriter, read_raw, Run, RUN_FILE, run_info
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
@@ -317,3 +319,70 @@ def test_divergence_stops_run_naming_node_and_tick(tmp_path, rosmotor_bin):
     assert 'Traceback' not in proc.stderr
     b = read_bag(path)
     assert [lt for lt, _, _ in b['/clock']] == [0]
+
+
+@pytest.mark.timeout(120)
+def test_bag_module_reads_what_rosbags_reads(bag):
+    """
+    rosmotor.bag.Run gives the series rosbags decodes, the swaps and the run's configuration.
+    """
+    b = bag('swap')
+    run = Run(b['__path__'])
+    for topic, field in (('/plant/state', 'position'), ('/plant/state', 'velocity'),
+                         ('/sm_observer/parameters', 'position'),
+                         ('/controller/torque', 'effort')):
+        s = run.series(topic)
+        want = np.array([list(getattr(m, field)) for _, _, m in b[topic]])
+        np.testing.assert_array_equal(s[field], want)
+        assert list(s['stamp_ns']) == [lt for lt, _, _ in b[topic]]
+        np.testing.assert_allclose(s['t'], np.arange(N) * 1e-3, rtol=0, atol=1e-12)
+    assert run.series('/controller/torque')['frame_id'] == [
+        m.header.frame_id for _, _, m in b['/controller/torque']]
+    assert run.strings('/controller/active_observer') == [
+        (0, 'ii_observer'), (500 * DT_NS, 'sm_observer')]
+    want_cfg = config.load(overrides=[('plant.noise', 3e-4), ('sim_clock.duration', DURATION),
+                                      ('controller.swap_schedule', '0.5:sm_observer')])
+    assert run.config == want_cfg
+    assert run.info['source'] == 'reference' and run.info['ticks'] == N
+
+
+@pytest.mark.timeout(120)
+def test_run_description_survives_in_metadata(bag, tmp_path):
+    """
+    Without the side file, the run description comes from metadata.yaml's custom_data.
+    """
+    copy = str(tmp_path / 'copy')
+    shutil.copytree(bag('ii')['__path__'], copy)
+    with_file = run_info(copy)
+    os.remove(os.path.join(copy, RUN_FILE))
+    assert run_info(copy) == with_file
+    assert with_file['config']['controller']['active_observer'] == 'ii_observer'
+
+
+@pytest.mark.timeout(30)
+def test_bag_errors_name_the_problem(tmp_path):
+    """
+    Missing, non-directory and unclosed bags, and an existing output path, raise BagError.
+    """
+    with pytest.raises(BagError, match='no such file'):
+        read_raw(str(tmp_path / 'nothing'))
+    plain = tmp_path / 'plain.txt'
+    plain.write_text('x')
+    with pytest.raises(BagError, match='not a rosbag2 directory'):
+        read_raw(str(plain))
+    (tmp_path / 'empty').mkdir()
+    with pytest.raises(BagError, match='no metadata.yaml'):
+        read_raw(str(tmp_path / 'empty'))
+    with pytest.raises(BagError, match='no metadata.yaml'):
+        Run(str(tmp_path / 'empty'))
+    foreign = str(tmp_path / 'foreign')
+    with Writer(foreign, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection('/clock', msgs.CLOCK, typestore=TS)
+        w.write(conn, 0, msgs.encode_clock(0))
+    assert read_raw(foreign) == {'/clock': [(0, msgs.encode_clock(0))]}
+    with pytest.raises(BagError, match='not a rosmotor bag'):
+        Run(foreign)
+    with pytest.raises(BagError, match='already exists'):
+        BagWriter(str(tmp_path / 'empty'), OBSERVERS, {'config': {}})
+    with pytest.raises(BagError, match='parent directory'):
+        BagWriter(str(tmp_path / 'no' / 'such' / 'bag'), OBSERVERS, {'config': {}})
