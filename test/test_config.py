@@ -101,6 +101,8 @@ BAD_FILES = [
     ('bad_dt.yaml', '/**:\n  ros__parameters:\n    dt: 0.0\n', '.dt',
      'must be a finite number > 0'),
     ('list.yaml', '- plant\n- theta1\n', 'list.yaml', 'expected a ROS 2 parameters file'),
+    ('one_node_dt.yaml', 'plant:\n  ros__parameters:\n    dt: 0.002\n', 'dt',
+     'must be one value for the whole graph'),
     ('no_ros_parameters.yaml', 'plant:\n  theta1: 0.4\n', 'plant', 'ros__parameters'),
 ]
 
@@ -144,6 +146,11 @@ def test_cross_parameter_rules():
                                ('controller.swap_schedule', '1.0:sm_observer')])
     with pytest.raises(ConfigError, match='must not repeat'):
         config.load(overrides=[('controller.observers', ['ii_observer', 'ii_observer'])])
+    with pytest.raises(ConfigError, match='sines_amplitudes/sines_frequencies'):
+        config.load(overrides=[('controller.reference', 'sines'),
+                               ('controller.sines_amplitudes', [0.5])])
+    cfg = config.load(overrides=[('controller.reference', 'sines')])
+    assert cfg['controller']['sines_amplitudes'] == [0.5, 0.3]
 
 
 def _approx_equal(a, b):
