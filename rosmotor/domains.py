@@ -86,21 +86,22 @@ def _runs_dir():
     return d
 
 
-def register_run(domain_id, bag):
+def register_run(domain_id, bag, ticks=0):
     """
-    Announce a running launch (so ``rosmotor param set`` finds its domain).
-
-    Returns the path to remove when the run ends.
+    Announce a running launch and its progress (``rosmotor param set`` finds
+    its domain here). Returns the path to remove when the run ends.
     """
     path = os.path.join(_runs_dir(), '%d.run' % os.getpid())
-    with open(path, 'w') as f:
-        f.write('%d %s\n' % (domain_id, bag))
+    tmp = path + '.tmp'
+    with open(tmp, 'w') as f:
+        f.write('%d %d %s\n' % (domain_id, ticks, bag))
+    os.replace(tmp, path)
     return path
 
 
 def active_runs():
     """
-    ``[(pid, domain_id, bag), ...]`` of launches still running on this machine.
+    ``[(pid, domain_id, bag, ticks_recorded), ...]`` of launches running on this machine.
     """
     out = []
     for name in sorted(os.listdir(_runs_dir())):
@@ -115,8 +116,8 @@ def active_runs():
             pass
         try:
             with open(os.path.join(_runs_dir(), name)) as f:
-                domain, _, bag = f.read().strip().partition(' ')
-            out.append((pid, int(domain), bag))
+                domain, ticks, bag = f.read().strip().split(' ', 2)
+            out.append((pid, int(domain), bag, int(ticks)))
         except (OSError, ValueError):
             continue
     return out

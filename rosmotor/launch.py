@@ -244,8 +244,11 @@ class Graph:
                     self.failed += dead
                     break
                 now = time.monotonic()
-                if show_progress and now - last_show > 0.5:
-                    self._show(self._progress(), t0)
+                if now - last_show > 0.25:
+                    done = self._progress()
+                    domains.register_run(self.domain, self.bag, done)
+                    if show_progress:
+                        self._show(done, t0)
                     last_show = now
                 time.sleep(0.05)
         finally:

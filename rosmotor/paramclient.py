@@ -25,7 +25,7 @@ def _domain():
         raise ParamError('no running rosmotor launch found on this machine '
                          '(set ROS_DOMAIN_ID to reach another graph)')
     raise ParamError('several rosmotor launches are running (%s): set ROS_DOMAIN_ID to '
-                     'choose one' % ', '.join('domain %d: %s' % (d, b) for _, d, b in runs))
+                     'choose one' % ', '.join('domain %d: %s' % (d, b) for _, d, b, _ in runs))
 
 
 def set_parameter(node, name, value, timeout=10.0):

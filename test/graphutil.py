@@ -38,3 +38,51 @@ def assert_same_bag(a, b, topics=None):
         assert len(ra[topic]) == len(rb[topic]), topic
         for i, (x, y) in enumerate(zip(ra[topic], rb[topic])):
             assert x == y, '%s: message %d differs (%r vs %r)' % (topic, i, x, y)
+
+
+def wait_for_ticks(launcher, ticks, timeout=120.0):
+    """
+    Wait until the launch ``launcher`` (a Popen) reports ``ticks`` recorded ticks.
+
+    Polls the launch's run marker; returns the ticks reported.
+    """
+    import time
+    from rosmotor.domains import active_runs
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        assert launcher.poll() is None, 'launch ended early: %s' % (launcher.communicate(),)
+        for pid, _, _, done in active_runs():
+            if pid == launcher.pid and done >= ticks:
+                return done
+        time.sleep(0.05)
+    raise AssertionError('launch did not reach tick %d within %.0f s' % (ticks, timeout))
+
+
+def children(pid):
+    """
+    PIDs of the direct children of ``pid``.
+    """
+    out = []
+    for task in os.listdir('/proc/%d/task' % pid):
+        with open('/proc/%d/task/%s/children' % (pid, task)) as f:
+            out += [int(x) for x in f.read().split()]
+    return out
+
+
+def cmdline(pid):
+    """
+    The command line of a process, as one string.
+    """
+    with open('/proc/%d/cmdline' % pid, 'rb') as f:
+        return f.read().replace(b'\0', b' ').decode()
+
+
+def alive(pid):
+    """
+    True if ``pid`` exists and is not a zombie.
+    """
+    try:
+        with open('/proc/%d/stat' % pid) as f:
+            return f.read().split(')')[-1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False

@@ -1,0 +1,180 @@
+"""
+``rosmotor bag info`` and ``rosmotor replay``.
+
+``bag info`` describes any rosmotor bag, including one whose recorder was
+killed (no metadata.yaml, no MCAP summary): it then scans the MCAP stream and
+reports what is readable. ``replay`` publishes a bag's topics on the sim
+clock; with ``--observer`` it drives a fresh observer node in lockstep with
+the recorded measurement and torque and records what it estimates.
+"""
+import glob
+import os
+import sys
+
+import yaml
+
+from rosmotor import msgs
+from rosmotor.bag import BagError, read_raw, run_info
+
+
+def scan_mcap(path):
+    """
+    Count the readable messages of an MCAP file, tolerating a truncated tail.
+
+    Returns ``(counts {topic: n}, last_log_time {topic: ns}, problem or None)``.
+    """
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    counts, last, channels = {}, {}, {}
+    problem = None
+    with open(path, 'rb') as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    topic = channels.get(rec.channel_id, '?')
+                    counts[topic] = counts.get(topic, 0) + 1
+                    last[topic] = rec.log_time
+        except Exception as e:  # noqa: B902 - any decode error ends the readable part
+            problem = '%s: %s' % (type(e).__name__, e)
+    return counts, last, problem
+
+
+def _mcap_file(path):
+    files = sorted(glob.glob(os.path.join(path, '*.mcap')))
+    if not files:
+        raise BagError('bag %s: no .mcap file (not a rosbag2/MCAP bag)' % path)
+    return files[0]
+
+
+def integrity(raw, dt_ns, lockstep):
+    """
+    Check lockstep topics: same count N, stamps = log times = k*dt for k < N.
+
+    Returns ``(n_ticks, [problems])``.
+    """
+    problems = []
+    counts = {t: len(raw.get(t, [])) for t in lockstep}
+    n = min(counts.values()) if counts else 0
+    for t in lockstep:
+        if counts[t] != n:
+            problems.append('%s holds %d messages, other topics %d' % (t, counts[t], n))
+        for k, (log_time, data) in enumerate(raw.get(t, [])):
+            if log_time != k * dt_ns or msgs.stamp_of(data) != log_time:
+                problems.append('%s: message %d is stamped %d ns, expected %d ns'
+                                % (t, k, msgs.stamp_of(data), k * dt_ns))
+                break
+    return n, problems
+
+
+def bag_info(path, stream=sys.stdout):
+    """
+    Print what a bag holds; returns the exit code (0 complete, 1 damaged).
+    """
+    if not os.path.exists(path):
+        raise BagError('bag %s: no such file or directory' % path)
+    if not os.path.isdir(path):
+        raise BagError('bag %s: not a rosbag2 directory' % path)
+    run = run_info(path)
+    cfg = run['config']
+    dt = cfg['sim_clock']['dt']
+    dt_ns = int(round(dt * 1e9))
+    observers = cfg['controller']['observers']
+    if 'replay_of' in run:
+        observers = [run['observer']]
+    topics = msgs.topics(observers)
+    lockstep = [t.name for t in topics if t.lockstep]
+    w = stream.write
+    w('bag:      %s\n' % path)
+    w('source:   %s' % run.get('source', '?'))
+    for key in ('observer', 'composed', 'replay_of'):
+        if key in run:
+            w('   %s: %s' % (key, run[key]))
+    w('\n')
+    code = 0
+    if os.path.isfile(os.path.join(path, 'metadata.yaml')):
+        raw = read_raw(path)
+        n, problems = integrity(raw, dt_ns, lockstep)
+        w('state:    complete (metadata.yaml and indexed MCAP)\n')
+        w('sim time: %.6g .. %.6g s, %d ticks of dt = %g s (%d planned)\n'
+          % (0.0, (n - 1) * dt if n else 0.0, n, dt, run.get('ticks', -1)))
+        w('topics:\n')
+        for t in topics:
+            w('  %-30s %-28s %8d\n' % (t.name, t.msgtype, len(raw.get(t.name, []))))
+        for extra in sorted(set(raw) - {t.name for t in topics}):
+            w('  %-30s %-28s %8d\n' % (extra, '?', len(raw[extra])))
+        if problems:
+            code = 1
+            w('integrity: DAMAGED\n' + ''.join('  - %s\n' % p for p in problems))
+        else:
+            w('integrity: every lockstep topic holds ticks 0..%d, no gaps\n' % (n - 1))
+    else:
+        code = 1
+        counts, last, problem = scan_mcap(_mcap_file(path))
+        n = min((counts.get(t, 0) for t in lockstep), default=0)
+        w('state:    NOT CLOSED (no metadata.yaml: the recorder was killed); readable part '
+          'scanned from the MCAP stream\n')
+        w('readable: %d complete ticks (sim time 0 .. %.6g s)%s\n'
+          % (n, (n - 1) * dt if n else 0.0, '; stream ends with %s' % problem
+             if problem else ''))
+        w('topics:\n')
+        for t in topics:
+            w('  %-30s %-28s %8d\n' % (t.name, t.msgtype, counts.get(t.name, 0)))
+    w('configuration:\n')
+    w(''.join('  ' + line + '\n' for line in yaml.safe_dump(
+        cfg, sort_keys=False, default_flow_style=None).splitlines()))
+    return code
+
+
+def cmd_bag(args):
+    """
+    ``rosmotor bag info BAG``.
+    """
+    return bag_info(args.bag)
+
+
+def cmd_replay(args):
+    """
+    ``rosmotor replay BAG``: publish, or re-estimate with ``--observer``.
+    """
+    from rosmotor import replay
+    if args.observer:
+        if not args.out_bag:
+            from rosmotor.cli import UsageError
+            raise UsageError('replay --observer needs --bag OUT for what the observer '
+                             'estimates')
+        return replay.reestimate(args.input, args.observer, args.param, args.out_bag,
+                                 show_progress=not args.quiet)
+    return replay.publish(args.input, topics=args.topic or None, rate=args.rate,
+                          show_progress=not args.quiet, wait=args.wait)
+
+
+def register(sub):
+    """
+    Add ``bag`` and ``replay`` to the command line.
+    """
+    p = sub.add_parser('bag', help='inspect bags')
+    bsub = p.add_subparsers(dest='action', metavar='ACTION')
+    bsub.required = True
+    i = bsub.add_parser('info', help='topics, counts, sim-time span, the run configuration')
+    i.add_argument('bag', help='bag directory')
+    i.set_defaults(func=cmd_bag)
+
+    r = sub.add_parser('replay', help='replay a bag on the sim clock, or re-run an observer '
+                       'on its data')
+    r.add_argument('input', metavar='BAG', help='recorded bag')
+    r.add_argument('--topic', action='append', metavar='TOPIC',
+                   help='replay only this topic (repeatable; /clock always)')
+    r.add_argument('--rate', type=float, default=0.0, metavar='RTF',
+                   help='simulated seconds per wall second (default: as fast as possible)')
+    r.add_argument('--wait', type=float, default=2.0, metavar='SEC',
+                   help='wait up to SEC for subscribers before publishing (default 2)')
+    r.add_argument('--observer', choices=('ii_observer', 'sm_observer'),
+                   help='drive a fresh observer node with the recorded inputs')
+    r.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                   help='observer parameter for the re-estimation (repeatable)')
+    r.add_argument('--bag', dest='out_bag', metavar='OUT',
+                   help='bag for what the fresh observer estimates')
+    r.add_argument('--quiet', action='store_true', help='no progress line')
+    r.set_defaults(func=cmd_replay)

@@ -1,0 +1,261 @@
+"""
+Replay of recorded bags over DDS.
+
+:func:`publish` plays a bag's topics tick by tick on /clock. :func:`reestimate`
+starts a fresh observer node and drives it in lockstep with the recorded
+/plant/measurement, /controller/torque (and /plant/state where the SM sign
+source needs it), recording what it publishes: with the recorded parameters it
+reproduces the recorded estimates exactly; with others it answers "what would
+this observer have estimated on this very data?".
+"""
+import copy
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+from rosmotor import config as config_mod
+from rosmotor import domains, msgs
+from rosmotor.bag import BagError, BagWriter, read_raw, run_info
+from rosmotor.core.loop import Clock
+
+
+def _load(path):
+    run = run_info(path)
+    raw = read_raw(path)
+    cfg = run['config']
+    observers = [run['observer']] if 'replay_of' in run else cfg['controller']['observers']
+    lockstep = [t.name for t in msgs.topics(observers) if t.lockstep]
+    n = min(len(raw.get(t, [])) for t in lockstep)
+    if n == 0:
+        raise BagError('bag %s: holds no complete tick' % path)
+    return run, raw, cfg, n
+
+
+class _Session:
+    """
+    rclpy in a private context, localhost-only, on a domain of its own.
+    """
+
+    def __enter__(self):
+        import rclpy
+        from rclpy.context import Context
+        domains.ensure_localhost()
+        self.lease = None
+        if 'ROS_DOMAIN_ID' not in os.environ:
+            self.lease = domains.lease()
+            os.environ['ROS_DOMAIN_ID'] = str(self.lease.domain_id)
+        self.context = Context()
+        rclpy.init(context=self.context)
+        return self
+
+    def __exit__(self, *exc):
+        import rclpy
+        rclpy.try_shutdown(context=self.context)
+        if self.lease is not None:
+            del os.environ['ROS_DOMAIN_ID']
+            self.lease.release()
+
+
+def _spin(context, node, timeout=None):
+    from rclpy.experimental import EventsExecutor
+    ex = EventsExecutor(context=context)
+    ex.add_node(node)
+    t_end = None if timeout is None else time.monotonic() + timeout
+    try:
+        while context.ok() and not node.done:
+            ex.spin_once(timeout_sec=0.05)
+            wake = node.poll()
+            if wake:
+                time.sleep(min(wake, 0.05))
+            if t_end is not None and time.monotonic() > t_end:
+                raise BagError('replay: no progress within %.0f s' % timeout)
+    finally:
+        ex.remove_node(node)
+
+
+def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
+    """
+    Publish a bag's topics on the sim clock (``rate`` RTF, 0 = as fast as possible).
+
+    Starts once every replayed topic has a subscriber, or after ``wait`` seconds.
+    """
+    from rclpy.duration import Duration
+    from rclpy.node import Node
+    from rosmotor.nodes.base import LATCHED_QOS, LOCKSTEP_QOS, MSG_TYPES
+    run, raw, cfg, n = _load(path)
+    known = {t.name: t for t in msgs.topics(cfg['controller']['observers'])}
+    wanted = [t for t in raw if t in known and (topics is None or t in topics or t == '/clock')]
+    missing = [t for t in (topics or []) if t not in raw]
+    if missing:
+        raise BagError('bag %s: has no topic %s' % (path, ', '.join(missing)))
+    clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
+    by_tick = {}
+    for t in wanted:
+        for log_time, data in raw[t]:
+            by_tick.setdefault(clock.tick(log_time), []).append((t, data))
+
+    class Player(Node):
+        def __init__(self, context):
+            super().__init__('rosmotor_replay', context=context)
+            self.pubs = {t: self.create_publisher(
+                MSG_TYPES[known[t].msgtype], t,
+                LATCHED_QOS if known[t].latched else LOCKSTEP_QOS) for t in wanted}
+            self.k, self.done, self.t0 = 0, False, time.monotonic()
+            self.wait_until = self.t0 + wait
+
+        def _matched(self):
+            if time.monotonic() > self.wait_until:
+                return True
+            return all(p.get_subscription_count() > 0 for t, p in self.pubs.items()
+                       if t != '/clock')
+
+        def poll(self):
+            if self.k >= n:
+                self.done = True
+                return None
+            if self.k == 0 and not self._matched():
+                return 0.05
+            if self.k and self.k % 200 == 0:
+                # Reliable delivery without overrunning a slower subscriber's history.
+                for pub in self.pubs.values():
+                    pub.wait_for_all_acked(Duration(seconds=5))
+            if rate > 0.0:
+                due = self.t0 + clock.time(self.k) / rate
+                if time.monotonic() < due:
+                    return due - time.monotonic()
+            for topic, data in by_tick.get(self.k, ()):
+                self.pubs[topic].publish(data)
+            self.k += 1
+            return None
+
+    with _Session() as s:
+        node = Player(s.context)
+        try:
+            _spin(s.context, node)
+        finally:
+            node.destroy_node()
+    if show_progress:
+        print('replay: %d ticks of %s published (%s)' % (n, path, ', '.join(wanted)))
+    return 0
+
+
+def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
+    """
+    Drive a fresh ``observer`` node with the recorded inputs; record its outputs.
+
+    Returns the exit code (0 when every tick was re-estimated).
+    """
+    from rclpy.node import Node
+    from rosmotor.launch import check_bag_path, executable
+    from rosmotor.nodes.base import LOCKSTEP_QOS, MSG_TYPES
+    run, raw, cfg, n = _load(path)
+    check_bag_path(out)
+    overrides = [config_mod.parse_override(p) for p in params]
+    for key, _ in overrides:
+        if not key.startswith(observer + '.'):
+            raise config_mod.ConfigError('--param %s: replay sets parameters of %s only'
+                                         % (key, observer))
+    new_cfg = config_mod.load(None, overrides, base=copy.deepcopy(cfg))
+    clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
+    est_topic, par_topic = msgs.observer_topics(observer)
+    meas = raw['/plant/measurement']
+    state = raw['/plant/state']
+    torque = raw['/controller/torque']
+    strings = {t: d for t, d in raw.get('/controller/active_observer', [])}
+    workdir = tempfile.mkdtemp(prefix='rosmotor-replay-')
+    params_file = os.path.join(workdir, 'params.yaml')
+    with open(params_file, 'w', encoding='utf-8') as f:
+        f.write(config_mod.to_params_yaml(new_cfg))
+    stored = copy.deepcopy(new_cfg)
+    info = {'source': 'replay', 'observer': observer, 'ticks': n,
+            'replay_of': os.path.abspath(path), 'params': list(params), 'config': stored}
+
+    class Driver(Node):
+        def __init__(self, context, writer):
+            super().__init__('rosmotor_reestimate', context=context)
+            self.w = writer
+            self.pub = {t: self.create_publisher(MSG_TYPES[msgs.JOINT_STATE], t, LOCKSTEP_QOS)
+                        for t in ('/plant/measurement', '/plant/state', '/controller/torque')}
+            self.pub_clock = self.create_publisher(MSG_TYPES[msgs.CLOCK], '/clock',
+                                                   LOCKSTEP_QOS)
+            self.got = {}
+            for topic in (est_topic, par_topic):
+                self.create_subscription(MSG_TYPES[msgs.JOINT_STATE], topic,
+                                         self._store(topic), LOCKSTEP_QOS, raw=True)
+            self.k, self.done, self.last = -1, False, time.monotonic()
+
+        def _store(self, topic):
+            def callback(data):
+                k = clock.tick(msgs.stamp_of(data))
+                self.got.setdefault(k, {})[topic] = data
+                self._advance()
+            return callback
+
+        def _send(self, k):
+            self.k = k
+            self.pub_clock.publish(msgs.encode_clock(clock.stamp(k)))
+            if k:
+                self.pub['/controller/torque'].publish(torque[k - 1][1])
+            self.pub['/plant/state'].publish(state[k][1])
+            self.pub['/plant/measurement'].publish(meas[k][1])
+
+        def _advance(self):
+            while self.k >= 0 and len(self.got.get(self.k, {})) == 2:
+                k = self.k
+                got = self.got.pop(k)
+                s = clock.stamp(k)
+                w = self.w.write
+                w('/clock', s, raw['/clock'][k][1])
+                w('/plant/measurement', s, meas[k][1])
+                w('/plant/state', s, state[k][1])
+                w(est_topic, s, got[est_topic])
+                w(par_topic, s, got[par_topic])
+                w('/controller/torque', s, torque[k][1])
+                w('/controller/reference', s, raw['/controller/reference'][k][1])
+                if s in strings:
+                    w('/controller/active_observer', s, strings[s])
+                self.last = time.monotonic()
+                if k + 1 == n:
+                    self.done = True
+                    return
+                self._send(k + 1)
+
+        def poll(self):
+            if self.k < 0:
+                self._send(0)
+            if time.monotonic() - self.last > timeout:
+                raise BagError('replay: %s gave no estimate for tick %d within %.0f s'
+                               % (observer, self.k, timeout))
+            return None
+
+    with _Session() as s:
+        env = domains.child_env(int(os.environ['ROS_DOMAIN_ID']))
+        log = open(os.path.join(workdir, observer + '.log'), 'wb')
+        proc = subprocess.Popen(executable(observer) + ['--ros-args', '--params-file',
+                                                         params_file],
+                                env=env, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        log.close()
+        t0 = time.monotonic()
+        writer = BagWriter(out, [observer], info)
+        node = Driver(s.context, writer)
+        try:
+            _spin(s.context, node)
+        finally:
+            done = node.k + 1 if node.done else max(node.k, 0)
+            node.destroy_node()
+            writer.close()
+            if proc.poll() is None:
+                proc.send_signal(2)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    wall = time.monotonic() - t0
+    if show_progress:
+        print('replay: %s re-estimated %d ticks of %s in %.1f s -> %s'
+              % (observer, done, path, wall, out))
+    return 0 if done == n else 1
