@@ -166,8 +166,9 @@ def register(sub):
     r.add_argument('input', metavar='BAG', help='recorded bag')
     r.add_argument('--topic', action='append', metavar='TOPIC',
                    help='replay only this topic (repeatable; /clock always)')
-    r.add_argument('--rate', type=float, default=0.0, metavar='RTF',
-                   help='simulated seconds per wall second (default: as fast as possible)')
+    r.add_argument('--rate', type=float, default=1.0, metavar='RTF',
+                   help='simulated seconds per wall second (default 1; 0: as fast as '
+                   'possible, where a slow subscriber may miss messages, as with ros2 bag play)')
     r.add_argument('--wait', type=float, default=2.0, metavar='SEC',
                    help='wait up to SEC for subscribers before publishing (default 2)')
     r.add_argument('--observer', choices=('ii_observer', 'sm_observer'),

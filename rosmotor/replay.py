@@ -63,12 +63,11 @@ def _spin(context, node, timeout=None):
     ex = EventsExecutor(context=context)
     ex.add_node(node)
     t_end = None if timeout is None else time.monotonic() + timeout
+    wake = 0.0
     try:
         while context.ok() and not node.done:
-            ex.spin_once(timeout_sec=0.05)
+            ex.spin_once(timeout_sec=0.05 if wake is None else min(wake, 0.05))
             wake = node.poll()
-            if wake:
-                time.sleep(min(wake, 0.05))
             if t_end is not None and time.monotonic() > t_end:
                 raise BagError('replay: no progress within %.0f s' % timeout)
     finally:
@@ -113,22 +112,26 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
 
         def poll(self):
             if self.k >= n:
+                # Stay until subscribers hold the tail: reliable delivery ends with us.
+                for pub in self.pubs.values():
+                    pub.wait_for_all_acked(Duration(seconds=10))
                 self.done = True
                 return None
-            if self.k == 0 and not self._matched():
-                return 0.05
-            if self.k and self.k % 200 == 0:
-                # Reliable delivery without overrunning a slower subscriber's history.
-                for pub in self.pubs.values():
-                    pub.wait_for_all_acked(Duration(seconds=5))
-            if rate > 0.0:
-                due = self.t0 + clock.time(self.k) / rate
-                if time.monotonic() < due:
-                    return due - time.monotonic()
-            for topic, data in by_tick.get(self.k, ()):
-                self.pubs[topic].publish(data)
-            self.k += 1
-            return None
+            if self.k == 0:
+                if not self._matched():
+                    return 0.05
+                self.t0 = time.monotonic()
+            for _ in range(100):
+                if self.k >= n:
+                    return 0.0
+                if rate > 0.0:
+                    due = self.t0 + clock.time(self.k) / rate
+                    if time.monotonic() < due:
+                        return due - time.monotonic()
+                for topic, data in by_tick.get(self.k, ()):
+                    self.pubs[topic].publish(data)
+                self.k += 1
+            return 0.0
 
     with _Session() as s:
         node = Player(s.context)

@@ -123,7 +123,7 @@ def test_replay_publishes_every_recorded_message(ref_bag, ros_env, domain):
                                  lambda m: got.append(m.position[0]), LOCKSTEP_QOS)
         ex = EventsExecutor(context=ctx)
         ex.add_node(node)
-        p = start(['replay', ref_bag, '--topic', '/plant/measurement'], ros_env)
+        p = start(['replay', ref_bag, '--topic', '/plant/measurement', '--rate', '2'], ros_env)
         deadline = time.monotonic() + 60.0
         try:
             while len(got) < 2000 and time.monotonic() < deadline:
@@ -139,6 +139,7 @@ def test_replay_publishes_every_recorded_message(ref_bag, ros_env, domain):
     finally:
         rclpy.try_shutdown(context=ctx)
     expected = Run(ref_bag).series('/plant/measurement')['position'][:, 0].tolist()
+    assert len(got) == len(expected)
     assert got == expected
 
 
