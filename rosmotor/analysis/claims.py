@@ -1,0 +1,155 @@
+"""
+The claims of the paper's section 3.4, as checks on the metrics of the four paper runs.
+
+Each claim is stated with a threshold taken from its wording, not from our
+numbers:
+
+* "barely changes" / "regardless of noise": the noisy value is within
+  :data:`BARELY` of the noise-free one (a change of at most 25 %);
+* "grows several-fold": the noisy value is at least :data:`SEVERAL` times the
+  noise-free one;
+* "tracks almost perfectly": the rms observer error is at most
+  :data:`ALMOST_PERFECT` of the rms velocity itself;
+* "converges" / "does not converge": the final parameter error is within /
+  beyond :data:`CONVERGED` of the true value;
+* "not very sensitive" (the torque): the noise-induced torque error is below
+  :data:`SMALL` of the torque's rms.
+
+:func:`evaluate` returns, per claim, what the paper says, what we measure and
+whether it holds; the report prints it and ``test/test_claims.py`` asserts it.
+"""
+import math
+
+BARELY = 1.25
+SEVERAL = 3.0
+ALMOST_PERFECT = 0.05
+CONVERGED = 0.05
+SMALL = 0.10
+
+II, SM = 'ii_observer', 'sm_observer'
+
+
+def _ratio(a, b):
+    if a is None or b is None or b == 0.0:
+        return math.nan
+    return a / b
+
+
+def key_runs(metrics):
+    """
+    Index run metrics by ``(observer, noisy)``; the four paper runs must be there.
+
+    Parameters
+    ----------
+    metrics : list of dict
+        Metrics of :func:`rosmotor.analysis.metrics.run_metrics`.
+
+    Returns
+    -------
+    dict
+        ``{(observer, noisy): metrics}``; the last run wins on duplicates.
+    """
+    out = {}
+    for m in metrics:
+        out[(m['observer'], m['noise'] > 0.0)] = m
+    return out
+
+
+def complete(metrics):
+    """
+    Whether ``metrics`` hold the four paper runs (each observer, with and without noise).
+    """
+    k = key_runs(metrics)
+    return all((o, n) in k for o in (II, SM) for n in (False, True))
+
+
+def evaluate(metrics):
+    """
+    Check every claim of section 3.4 on the four paper runs.
+
+    Parameters
+    ----------
+    metrics : list of dict
+        Metrics of :func:`rosmotor.analysis.metrics.run_metrics` of the four runs.
+
+    Returns
+    -------
+    list of dict
+        ``id``, ``claim`` (the paper's words), ``criterion``, ``observed``
+        (text with the numbers), ``value`` (the number compared),
+        ``holds`` (bool).
+    """
+    k = key_runs(metrics)
+    ii0, ii1, sm0, sm1 = k[(II, False)], k[(II, True)], k[(SM, False)], k[(SM, True)]
+    out = []
+
+    def add(cid, claim, criterion, value, holds, observed):
+        out.append({'id': cid, 'claim': claim, 'criterion': criterion, 'value': value,
+                    'holds': bool(holds), 'observed': observed})
+
+    def change(cid, claim, m0, m1, key, what):
+        r = _ratio(m1[key], m0[key])
+        add(cid, claim, 'noisy / noise-free %s in [1/%g, %g]' % (what, BARELY, BARELY), r,
+            1.0 / BARELY <= r <= BARELY,
+            '%s %.3g -> %.3g with noise (x%.2f)' % (what, m0[key], m1[key], r))
+
+    def grows(cid, claim, m0, m1, key, what):
+        r = _ratio(m1[key], m0[key])
+        add(cid, claim, 'noisy / noise-free %s >= %g' % (what, SEVERAL), r, r >= SEVERAL,
+            '%s %.3g -> %.3g with noise (x%.2f)' % (what, m0[key], m1[key], r))
+
+    def perfect(cid, claim, m):
+        r = _ratio(m['rms_velocity_error'], m['rms_velocity'])
+        add(cid, claim, 'rms(x2 - xh2) <= %g rms(x2)' % ALMOST_PERFECT, r, r <= ALMOST_PERFECT,
+            'rms(x2 - xh2) = %.3g = %.2g %% of rms(x2) = %.3g'
+            % (m['rms_velocity_error'], 100.0 * r, m['rms_velocity']))
+
+    def converged(cid, claim, m, i, want):
+        theta = m['theta_true'][i]
+        e = m['theta_error_final'][i]
+        rel = abs(e) / abs(theta)
+        ok = rel <= CONVERGED
+        add(cid, claim, '|th%d - theta%d| %s %g theta%d at the end'
+            % (i + 1, i + 1, '<=' if want else '>', CONVERGED, i + 1), rel,
+            ok if want else not ok,
+            'th%d - theta%d = %+.3g at t = %g s (%.1f %% of theta%d)'
+            % (i + 1, i + 1, e, m['duration'], 100.0 * rel, i + 1))
+
+    change('ii_tracking_noise', 'I&I: regardless of noise, x1 tracks r', ii0, ii1,
+           'rms_tracking_error', 'rms(r - x1)')
+    change('ii_observer_noise', 'I&I: regardless of noise, xh2 tracks x2', ii0, ii1,
+           'rms_velocity_error', 'rms(x2 - xh2)')
+    perfect('ii_observer_perfect', 'I&I: xh2 tracks x2 almost perfectly (noise-free)', ii0)
+    perfect('ii_observer_perfect_noisy', 'I&I: xh2 tracks x2 almost perfectly (noisy)', ii1)
+    r = _ratio(ii1['rms_torque_error'], ii1['rms_ideal_torque'])
+    add('ii_torque_noise', 'I&I: u is not very sensitive to noise, except at the beginning '
+        'of the transient', 'rms(u - u*) <= %g rms(u*) with noise, t >= %g s'
+        % (SMALL, ii1['window_start']), r, r <= SMALL,
+        'rms(u - u*) = %.3g = %.2g %% of rms(u*) = %.3g (noise-free: %.3g); total variation '
+        'of u %.3g -> %.3g per second'
+        % (ii1['rms_torque_error'], 100.0 * r, ii1['rms_ideal_torque'],
+           ii0['rms_torque_error'], ii0['chattering'], ii1['chattering']))
+    for m, case in ((ii0, 'noise-free'), (ii1, 'noisy')):
+        converged('ii_theta1_%s' % case, 'I&I: th1 does not converge to theta1 (%s)' % case,
+                  m, 0, False)
+        converged('ii_theta2_%s' % case, 'I&I: th2 converges to theta2 (%s; implied: only '
+                  'th1 is singled out)' % case, m, 1, True)
+    perfect('sm_observer_perfect', 'SM: without noise, xh2 tracks x2 almost perfectly', sm0)
+    grows('sm_tracking_noise', 'SM: noise makes x1 diverge from r (tracking degrades)', sm0,
+          sm1, 'rms_tracking_error', 'rms(r - x1)')
+    grows('sm_observer_noise', 'SM: with noise, xh2 fails to converge (observer error '
+          'grows)', sm0, sm1, 'rms_velocity_error', 'rms(x2 - xh2)')
+    r = _ratio(sm0['chattering'], ii0['chattering'])
+    add('sm_u_oscillates', 'SM: even without noise, u oscillates', 'total variation of u per '
+        'second >= %g x that of I&I (noise-free)' % SEVERAL, r, r >= SEVERAL,
+        'total variation of u: SM %.3g, I&I %.3g per second (x%.2f)'
+        % (sm0['chattering'], ii0['chattering'], r))
+    converged('sm_theta1_noise-free', 'SM: th1 does not converge (noise-free)', sm0, 0, False)
+    converged('sm_theta1_noisy', 'SM: th1 does not converge (noisy)', sm1, 0, False)
+    converged('sm_theta2_noisy', 'SM: th2 does not converge (noisy)', sm1, 1, False)
+    r = _ratio(sm1['rms_tracking_error'], ii1['rms_tracking_error'])
+    add('ii_beats_sm_noisy', 'Overall: with noise, I&I tracks far better than SM',
+        'SM / I&I rms(r - x1) with noise >= %g' % SEVERAL, r, r >= SEVERAL,
+        'rms(r - x1) with noise: SM %.3g, I&I %.3g (x%.1f)'
+        % (sm1['rms_tracking_error'], ii1['rms_tracking_error'], r))
+    return out

@@ -1,0 +1,445 @@
+"""
+The comparison report of recorded runs, and the paper report.
+
+:func:`compare` is ``rosmotor compare``: metrics.json, the figures and
+report.md for any rosmotor bags. :func:`paper_report` adds what reproduces
+the paper: the section 3.4 claims checked on the four paper runs and, beyond
+the paper, Monte-Carlo bands over noise seeds and a persistently exciting
+reference, both from the batch loop.
+"""
+import json
+import math
+import os
+import re
+
+import numpy as np
+
+from rosmotor import config as config_mod
+from rosmotor.analysis import claims as claims_mod
+from rosmotor.analysis.metrics import load_runs, run_metrics, WINDOW_START
+
+PAPER_NOISE = 3e-4
+OBS_NAMES = {'ii_observer': 'I&I', 'sm_observer': 'SM'}
+
+
+def _safe(text):
+    return re.sub(r'[^A-Za-z0-9_.-]+', '_', text).strip('_') or 'run'
+
+
+def _fmt(v, spec='%.3g'):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return '-'
+    return spec % v
+
+
+def _obs(name):
+    return '->'.join(OBS_NAMES.get(n, n) for n in name.split('->'))
+
+
+def metrics_table(metrics):
+    """
+    The metrics of the runs as a markdown table (one row per run).
+    """
+    lines = ['| run | observer | noise a | rms r-x1 | rms x2-xh2 | rms u-u* | TV(u) [1/s] '
+             '| th1-theta1 (end) | th2-theta2 (end) | step 0 s: overshoot, 2 % settling '
+             '| step 50 s: overshoot, 2 % settling |',
+             '|---|---|---:|---:|---:|---:|---:|---:|---:|---|---|']
+    for m in metrics:
+        steps = {s['t_step']: s for s in m['steps']}
+        cells = []
+        for ts in (0.0, 50.0):
+            s = steps.get(ts)
+            if s is None:
+                cells.append('-')
+            else:
+                settle = ('%.2f s' % s['settling_time'] if s['settling_time'] is not None
+                          else 'not settled by %g s' % s['segment_end'])
+                cells.append('%s %%, %s' % (_fmt(s['overshoot_pct'], '%.2f'), settle))
+        th = m['theta_error_final']
+        lines.append('| %s | %s | %g | %s | %s | %s | %s | %s | %s | %s | %s |' % (
+            m['label'], _obs(m['observer']), m['noise'], _fmt(m['rms_tracking_error']),
+            _fmt(m['rms_velocity_error']), _fmt(m['rms_torque_error']),
+            _fmt(m['chattering']), _fmt(th[0], '%+.3g'), _fmt(th[1], '%+.3g'),
+            cells[0], cells[1]))
+    return '\n'.join(lines)
+
+
+def _pairs(runs):
+    """
+    ``{noise: [ii_run, sm_run]}`` for noise levels where both observers ran alone.
+    """
+    by = {}
+    for r in runs:
+        name = r.observer
+        if name in OBS_NAMES:
+            by.setdefault(r.noise, {}).setdefault(name, r)
+    return {n: [d['ii_observer'], d['sm_observer']] for n, d in sorted(by.items())
+            if 'ii_observer' in d and 'sm_observer' in d}
+
+
+def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison',
+            sections=None, runs=None):
+    """
+    Compare recorded runs: metrics.json, figures (PNG) and report.md in ``out_dir``.
+
+    Parameters
+    ----------
+    bags : list of str
+        rosmotor bag directories.
+    out_dir : str
+        Output directory (created).
+    window_start : float
+        Start [s] of the metrics window.
+    title : str
+        Heading of the report.
+    sections : callable, optional
+        ``sections(metrics, runs, fig_dir) -> [markdown, ...]``: further
+        sections placed after the metrics table.
+    runs : list of RunData, optional
+        Already loaded runs (then ``bags`` is ignored).
+
+    Returns
+    -------
+    dict
+        ``metrics`` (list), ``metrics_path``, ``report``, ``figures`` (paths).
+
+    Raises
+    ------
+    rosmotor.bag.BagError
+        Naming the first bag that is not a readable rosmotor run.
+    """
+    if runs is None:
+        runs = load_runs(bags)
+    fig_dir = os.path.join(out_dir, 'figures')
+    os.makedirs(fig_dir, exist_ok=True)
+    from rosmotor.analysis import figures
+    metrics = [run_metrics(r, window_start) for r in runs]
+    per_run = []
+    for i, r in enumerate(runs):
+        stem = '%02d-%s' % (i + 1, _safe(r.label))
+        per_run.append(figures.run_figures(r, fig_dir, stem))
+    overlays = []
+    for noise, pair in _pairs(runs).items():
+        stem = 'overlay-noise%g' % noise
+        overlays.append((noise, pair, figures.overlay_figures(pair, fig_dir, stem, noise)))
+    for m, paths in zip(metrics, per_run):
+        m['figures'] = [os.path.relpath(p, out_dir) for p in paths]
+    mpath = os.path.join(out_dir, 'metrics.json')
+    with open(mpath, 'w', encoding='utf-8') as f:
+        json.dump(metrics, f, indent=1)
+
+    w = sorted({m['window_start'] for m in metrics})
+    md = ['# %s' % title, '',
+          '%d run(s). Errors, rms and total variation are over t >= %s s (the whole run if '
+          'it is shorter); u* is the ideal law with the true x2 and theta (offline). Steps: '
+          'overshoot in %% of the step, settling into 2 %% of it until the next change of r.'
+          % (len(runs), ', '.join('%g' % x for x in w)), '', '## Metrics', '',
+          metrics_table(metrics), '']
+    if sections is not None:
+        md += sections(metrics, runs, fig_dir)
+    if overlays:
+        md += ['## I&I vs SM', '',
+               'The same figures with both observers on the same axes, one set per noise '
+               'level.', '']
+        for noise, pair, paths in overlays:
+            md += ['### noise a = %g (%s)' % (noise, ', '.join(r.label for r in pair)), '']
+            md += ['![%s](%s)' % (os.path.basename(p), os.path.relpath(p, out_dir))
+                   for p in paths]
+            md.append('')
+    md += ['## Runs', '',
+           "The paper's figures for every run: F1 r, x1 and r - x1; F2 x2, xh2 and x2 - xh2; "
+           'F3 u and u - u*; F4 the parameter errors (active observer).', '']
+    for r, m, paths in zip(runs, metrics, per_run):
+        md += ['### %s' % r.label, '',
+               '`%s`: %s, noise a = %g (%s, seed %s), reference %s, %g s, source %s.'
+               % (r.path, _obs(m['observer']), m['noise'], m['noise_model'], m['seed'],
+                  m['reference'], m['duration'], m['source']), '']
+        md += ['![%s](%s)' % (os.path.basename(p), os.path.relpath(p, out_dir))
+               for p in paths]
+        md.append('')
+    rpath = os.path.join(out_dir, 'report.md')
+    with open(rpath, 'w', encoding='utf-8') as f:
+        f.write('\n'.join(md))
+    figs = [p for ps in per_run for p in ps] + [p for _, _, ps in overlays for p in ps]
+    return {'metrics': metrics, 'metrics_path': mpath, 'report': rpath, 'figures': figs}
+
+
+def paper_configs(config=None, overrides=(), noise=PAPER_NOISE):
+    """
+    The four paper runs: ``[(name, cfg), ...]`` for I&I and SM, noise-free and noisy.
+
+    Parameters
+    ----------
+    config : str, optional
+        Parameters file (default: the packaged paper.yaml).
+    overrides : sequence of (str, object)
+        Further ``(NODE.NAME, value)`` settings (e.g. a shorter duration).
+    noise : float
+        Amplitude of the noisy case.
+
+    Returns
+    -------
+    list of tuple
+        Names like ``ii_observer-noise0.0003`` and their configurations.
+    """
+    out = []
+    for obs in ('ii_observer', 'sm_observer'):
+        for a in (0.0, noise):
+            cfg = config_mod.load(config, list(overrides) + [
+                ('controller.active_observer', obs), ('plant.noise', a)])
+            out.append(('%s-noise%g' % (obs, a), cfg))
+    return out
+
+
+def reference_bags(out_dir, config=None, overrides=(), progress=None):
+    """
+    Record the four paper runs with the in-process reference loop; returns the bag paths.
+    """
+    from rosmotor.reference_loop import run_to_bag
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+    for name, cfg in paper_configs(config, overrides):
+        path = os.path.join(out_dir, name)
+        if progress is not None:
+            progress('reference run %s' % name)
+        run_to_bag(cfg, path)
+        paths.append(path)
+    return paths
+
+
+def claims_section(metrics):
+    """
+    Markdown: the section 3.4 claims, criterion, our numbers, verdict.
+    """
+    if not claims_mod.complete(metrics):
+        return ['## The paper\'s claims', '',
+                'Not checked: the claims need the four paper runs (I&I and SM, with and '
+                'without noise) among the bags.', '']
+    rows = claims_mod.evaluate(metrics)
+    md = ['## The paper\'s claims (section 3.4)', '',
+          'Each claim with a threshold taken from its wording ("barely" = within x%g, '
+          '"several-fold" >= x%g, "almost perfectly" <= %g %% of rms(x2), converged = final '
+          'error within %g %% of the true value).' % (
+              claims_mod.BARELY, claims_mod.SEVERAL, 100 * claims_mod.ALMOST_PERFECT,
+              100 * claims_mod.CONVERGED), '',
+          '| claim | criterion | we see | verdict |', '|---|---|---|---|']
+    for c in rows:
+        verdict = 'holds' if c['holds'] else '**differs**'
+        md.append('| %s | %s | %s | %s |' % (c['claim'], c['criterion'], c['observed'], verdict))
+    held = sum(c['holds'] for c in rows)
+    md += ['', '%d of %d claims hold on these runs.' % (held, len(rows)), '']
+    return md
+
+
+def beyond_configs(config=None, seeds=8, duration=None, noise=PAPER_NOISE):
+    """
+    The runs beyond the paper: both observers x (paper, sines reference) x noise seeds.
+
+    Returns
+    -------
+    list of tuple
+        ``(reference, observer, noise, seed, cfg)``; the noise-free case has one seed.
+    """
+    over = []
+    if duration is not None:
+        over.append(('sim_clock.duration', duration))
+    out = []
+    for ref in ('paper', 'sines'):
+        for obs in ('ii_observer', 'sm_observer'):
+            for a, ss in ((0.0, [0]), (noise, list(range(seeds)))):
+                for s in ss:
+                    cfg = config_mod.load(config, over + [
+                        ('controller.reference', ref), ('controller.active_observer', obs),
+                        ('plant.noise', a), ('plant.seed', s)])
+                    out.append((ref, obs, a, s, cfg))
+    return out
+
+
+def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
+    """
+    Monte-Carlo over noise seeds and the persistently exciting reference, by the batch loop.
+
+    Parameters
+    ----------
+    out_dir : str
+        Where the figures go (``figures/`` below it) and ``beyond.json``.
+    config : str, optional
+        Parameters file.
+    seeds : int
+        Noise seeds per noisy case.
+    duration : float, optional
+        Simulated seconds (default: the configuration's).
+    jobs : int
+        Worker processes.
+    progress : callable, optional
+        Batch progress callback.
+
+    Returns
+    -------
+    list of str
+        Markdown lines of the section.
+    """
+    from rosmotor.analysis import figures
+    from rosmotor.core.batch import simulate_parallel
+    items = beyond_configs(config, seeds, duration)
+    cfgs = [c for *_, c in items]
+    n = config_mod.ticks(cfgs[0])
+    every = max(1, n // 1500)
+    results = simulate_parallel(cfgs, jobs=jobs, progress=progress,
+                                record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
+                                record_every=every)
+    t = results[0].t
+    series = {k: np.concatenate([r.series[k] for r in results], axis=1)
+              for k in results[0].series}
+    met = {k: np.concatenate([r.metrics[k] for r in results]) for k in results[0].metrics}
+    diverged = np.concatenate([r.diverged for r in results])
+    wall = sum(r.wall for r in results)
+    fig_dir = os.path.join(out_dir, 'figures')
+    os.makedirs(fig_dir, exist_ok=True)
+    theta = (cfgs[0]['plant']['theta1'], cfgs[0]['plant']['theta2'])
+
+    def sel(ref, obs, noisy):
+        return np.array([i for i, (rr, oo, a, _, _) in enumerate(items)
+                         if rr == ref and oo == obs and (a > 0) == noisy])
+
+    rows, figs = [], []
+    for ref in ('paper', 'sines'):
+        for obs in ('ii_observer', 'sm_observer'):
+            for noisy in (False, True):
+                idx = sel(ref, obs, noisy)
+
+                def stat(key, i=None):
+                    v = met[key][idx]
+                    v = v[np.isfinite(v)]
+                    if not len(v):
+                        return None
+                    return [float(np.median(v)), float(v.min()), float(v.max())]
+                rows.append({'reference': ref, 'observer': obs, 'noisy': noisy,
+                             'runs': int(len(idx)), 'diverged': int(diverged[idx].sum()),
+                             'rms_tracking_error': stat('rms_tracking_error'),
+                             'rms_velocity_error': stat('rms_velocity_error'),
+                             'theta1_error_final': stat('theta1_error_final'),
+                             'theta2_error_final': stat('theta2_error_final')})
+        label = {'paper': "paper's reference", 'sines': 'sines reference (persistently '
+                 'exciting)'}[ref]
+        specs = [('tracking', 'r - x1', lambda i: series['r'][:, i] - series['x1'][:, i]),
+                 ('observer', 'x2 - xh2', lambda i: series['x2'][:, i] - series['xh2'][:, i]),
+                 ('theta1', 'th1 - theta1', lambda i: series['th1'][:, i] - theta[0]),
+                 ('theta2', 'th2 - theta2', lambda i: series['th2'][:, i] - theta[1])]
+        for key, ylabel, get in specs:
+            groups = []
+            for obs in ('ii_observer', 'sm_observer'):
+                idx = sel(ref, obs, True)
+                groups.append(('%s, noise %g' % (OBS_NAMES[obs], PAPER_NOISE),
+                               figures.COLOURS[obs], get(idx)))
+            path = os.path.join(fig_dir, 'mc-%s-%s.png' % (ref, key))
+            figures.band_figure(t, groups, path, '%s: %s over %d noise seeds' % (
+                label, ylabel, seeds), ylabel)
+            figs.append(path)
+    with open(os.path.join(out_dir, 'beyond.json'), 'w', encoding='utf-8') as f:
+        json.dump({'seeds': seeds, 'duration': cfgs[0]['sim_clock']['duration'],
+                   'noise': PAPER_NOISE, 'rows': rows, 'wall': wall}, f, indent=1)
+
+    def cell(v, spec='%.3g'):
+        if v is None:
+            return '-'
+        return '%s (%s .. %s)' % (spec % v[0], spec % v[1], spec % v[2])
+
+    md = ['## Beyond the paper', '',
+          'Batch runs of the reference loop (%d runs, %g s each, %.0f s of batch time): both '
+          'observers on the paper\'s reference and on a persistently exciting one (r = %g + '
+          '%s), noise-free and with the paper\'s noise over %d seeds. Cells: median (min .. '
+          'max) over seeds; errors over t >= %g s, parameter errors at the end.'
+          % (len(cfgs), cfgs[0]['sim_clock']['duration'], wall,
+             cfgs[0]['controller']['reference_value'],
+             ' + '.join('%g sin(%g t)' % (a, w) for a, w in zip(
+                 cfgs[0]['controller']['sines_amplitudes'],
+                 cfgs[0]['controller']['sines_frequencies'])),
+             seeds, results[0].window_start), '',
+          '| reference | observer | noise | runs | diverged | rms r-x1 | rms x2-xh2 '
+          '| th1-theta1 | th2-theta2 |', '|---|---|---|---:|---:|---|---|---|---|']
+    for r in rows:
+        md.append('| %s | %s | %s | %d | %d | %s | %s | %s | %s |' % (
+            r['reference'], OBS_NAMES[r['observer']], '%g' % PAPER_NOISE if r['noisy']
+            else '0', r['runs'], r['diverged'], cell(r['rms_tracking_error']),
+            cell(r['rms_velocity_error']), cell(r['theta1_error_final'], '%+.3g'),
+            cell(r['theta2_error_final'], '%+.3g')))
+    md.append('')
+    md += _convergence_text(rows, theta)
+    md += ['![%s](%s)' % (os.path.basename(p), os.path.relpath(p, out_dir)) for p in figs]
+    md.append('')
+    return md
+
+
+def _convergence_text(rows, theta):
+    out = []
+    for r in rows:
+        if r['reference'] != 'sines' or r['theta1_error_final'] is None:
+            continue
+        e1, e2 = r['theta1_error_final'][0], r['theta2_error_final'][0]
+        ok1 = abs(e1) <= claims_mod.CONVERGED * theta[0]
+        ok2 = abs(e2) <= claims_mod.CONVERGED * theta[1]
+        out.append('- sines reference, %s, %s: th1 %s (%+.3g), th2 %s (%+.3g).' % (
+            OBS_NAMES[r['observer']], 'noise %g' % PAPER_NOISE if r['noisy'] else 'noise-free',
+            'converges' if ok1 else 'does not converge', e1,
+            'converges' if ok2 else 'does not converge', e2))
+    if out:
+        out = ['With a persistently exciting reference (converged = within %g %% of the true '
+               'value at the end, median over seeds):' % (100 * claims_mod.CONVERGED), ''] \
+            + out + ['']
+    return out
+
+
+def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extras=True,
+                 seeds=8, extras_duration=None, jobs=1, progress=None):
+    """
+    The paper report: comparison, the section 3.4 claims and the runs beyond the paper.
+
+    ``rosmotor paper`` calls it with the bags of the four graph runs; with
+    ``reference=True`` (or no bags) the four runs are recorded first by the
+    in-process reference loop into ``out_dir/bags``.
+
+    Parameters
+    ----------
+    bags : list of str or None
+        Bags of the four paper runs (I&I and SM, noise-free and noisy); others
+        may be added, they appear in the comparison.
+    out_dir : str
+        Output directory.
+    reference : bool
+        Record the four runs with the reference loop (ignores ``bags``).
+    config : str, optional
+        Parameters file for the reference runs and the batch runs.
+    overrides : sequence of (str, object)
+        Settings for the reference runs (e.g. ``('sim_clock.duration', 20.0)``).
+    extras : bool
+        Add the Monte-Carlo and persistent-excitation section (batch runs).
+    seeds : int
+        Noise seeds of the Monte-Carlo runs.
+    extras_duration : float, optional
+        Simulated seconds of the batch runs (default: the configuration's).
+    jobs : int
+        Worker processes of the batch runs.
+    progress : callable, optional
+        ``progress(text)`` for one-line status messages.
+
+    Returns
+    -------
+    str
+        Path of ``report.md``.
+    """
+    say = progress or (lambda text: None)
+    if reference or not bags:
+        bags = reference_bags(os.path.join(out_dir, 'bags'), config, overrides, progress=say)
+
+    def sections(metrics, runs, fig_dir):
+        md = claims_section(metrics)
+        if extras:
+            say('batch runs beyond the paper (%d seeds)' % seeds)
+            md += beyond(out_dir, config, seeds, extras_duration, jobs)
+        return md
+
+    say('comparing %d bag(s)' % len(bags))
+    out = compare(bags, out_dir, title='Ortega, Fang, Romero: I&I vs sliding-mode adaptive '
+                  'observers, reproduced', sections=sections)
+    return out['report']

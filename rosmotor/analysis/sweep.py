@@ -1,0 +1,373 @@
+"""
+Parameter sweeps of the reference loop (SPEC section 5), run as vectorised batches.
+
+A sweep is a grid of values of one parameter times a number of noise seeds;
+every run is a column of :func:`rosmotor.core.batch.simulate_batch`. Runs
+that differ in a parameter that shapes the loop itself (dt, substeps,
+duration) are run as separate batches.
+"""
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+from rosmotor import config as config_mod
+from rosmotor.core import batch as batch_mod
+
+#: The paper's claimed window of k1 (Appendix A): stable and performing well for k1 in (0, 88].
+PAPER_K1_WINDOW = 88.0
+
+
+class SweepError(ValueError):
+    """
+    A sweep request that cannot be run; the message says why.
+    """
+
+
+def parse_values(text):
+    """
+    Parse ``V1,V2,...`` or ``LO:HI:N`` (N values, evenly spaced) into floats.
+
+    Several comma-separated items may mix both forms: ``1,10:80:8,88,100``.
+    """
+    out = []
+    for item in filter(None, (s.strip() for s in str(text).split(','))):
+        try:
+            if ':' in item:
+                lo, hi, n = item.split(':')
+                n = int(n)
+                if n < 1:
+                    raise ValueError
+                out += [float(v) for v in np.linspace(float(lo), float(hi), n)]
+            else:
+                out.append(float(item))
+        except ValueError:
+            raise SweepError('--values: %r is not a number or LO:HI:N' % item)
+    if not out:
+        raise SweepError('--values: no values given')
+    if not all(math.isfinite(v) for v in out):
+        raise SweepError('--values: values must be finite')
+    return out
+
+
+def check_param(param):
+    """
+    Split and check ``NODE.NAME``; it must be a numeric parameter.
+    """
+    node, _, name = param.partition('.')
+    node = node.lstrip('/')
+    if node not in config_mod.SCHEMA or name not in config_mod.SCHEMA[node]:
+        raise SweepError('--param %s: unknown parameter (NODE.NAME, NODE one of %s)'
+                         % (param, ', '.join(config_mod.NODES)))
+    if config_mod.SCHEMA[node][name].kind not in ('float', 'int'):
+        raise SweepError('--param %s: only numeric parameters can be swept' % param)
+    return node, name
+
+
+def needed_observers(cfg, node):
+    """
+    The observers the loop needs: the active one, the scheduled ones and a swept one.
+
+    An observer the controller never uses does not act on the loop, so a sweep
+    leaves it out (it would only cost time).
+    """
+    ctl = cfg['controller']
+    want = {ctl['active_observer']}
+    want.update(name for _, name in config_mod.parse_schedule(ctl['swap_schedule']))
+    if node in config_mod.OBSERVERS:
+        want.add(node)
+    return [o for o in ctl['observers'] if o in want]
+
+
+def sweep_configs(param, values, noise=None, seeds=1, duration=None, config=None,
+                  overrides=(), observer=None):
+    """
+    The configurations of a sweep: one per (value, seed).
+
+    Parameters
+    ----------
+    param : str
+        NODE.NAME of a numeric parameter.
+    values : sequence of float
+        Its values.
+    noise : float, optional
+        Noise amplitude (default: the configuration's).
+    seeds : int
+        Noise seeds per value: the configuration's seed, seed + 1, ...
+        (one seed only when the noise is zero: the runs would be identical).
+    duration : float, optional
+        Simulated seconds.
+    config : str, optional
+        Parameters file (default: the packaged paper.yaml).
+    overrides : sequence of (str, object)
+        Further ``(NODE.NAME, value)`` settings.
+    observer : str, optional
+        Active observer; by default the swept node if it is an observer, else
+        the configuration's.
+
+    Returns
+    -------
+    list of tuple
+        ``(value, seed, cfg)``.
+    """
+    node, name = check_param(param)
+    over = list(overrides)
+    if noise is not None:
+        over.append(('plant.noise', noise))
+    if duration is not None:
+        over.append(('sim_clock.duration', duration))
+    if observer is None and node in config_mod.OBSERVERS:
+        observer = node
+    if observer is not None:
+        over.append(('controller.active_observer', observer))
+    base = config_mod.load(config, over)
+    obs = needed_observers(base, node)
+    base = config_mod.load(None, [('controller.observers', obs)], base=base)
+    if int(seeds) < 1:
+        raise SweepError('--seeds: must be at least 1')
+    n_seeds = int(seeds) if base['plant']['noise'] != 0.0 else 1
+    seed0 = int(base['plant']['seed'])
+    out = []
+    for v in values:
+        for s in range(n_seeds):
+            cfg = config_mod.load(None, [(param, v), ('plant.seed', seed0 + s)], base=base)
+            out.append((float(v), seed0 + s, cfg))
+    return out
+
+
+def _group_key(cfg):
+    return tuple(repr(cfg[n][k]) for n, k in batch_mod.STRUCTURAL)
+
+
+def run_configs(cfgs, jobs=1, progress=None, **kw):
+    """
+    Run configurations as batches (one per group of equal loop structure).
+
+    Parameters
+    ----------
+    cfgs : list of dict
+        Configurations.
+    jobs : int
+        Worker processes; each takes a share of every batch.
+    progress : callable, optional
+        ``progress(done, total)`` in ticks of the largest batch.
+    **kw
+        Passed to :func:`rosmotor.core.batch.simulate_batch`.
+
+    Returns
+    -------
+    list of dict
+        Per run, in the order of ``cfgs``: the metrics of the batch loop plus
+        ``diverged``, ``diverge_time``, ``diverge_variable``.
+    stats : dict
+        ``runs``, ``simulated_seconds`` (summed over runs), ``wall``,
+        ``throughput`` (run-seconds per wall second), ``batches``, ``jobs``.
+    """
+    groups = {}
+    for i, c in enumerate(cfgs):
+        groups.setdefault(_group_key(c), []).append(i)
+    rows = [None] * len(cfgs)
+    t0 = time.perf_counter()
+    sim = 0.0
+    for idx in groups.values():
+        results = batch_mod.simulate_parallel([cfgs[i] for i in idx], jobs=jobs,
+                                              progress=progress, **kw)
+        for res in results:
+            sim += res.runs * res.ticks * res.dt
+        flat = [(res, j) for res in results for j in range(res.runs)]
+        for i, (res, j) in zip(idx, flat):
+            row = {k: _f(v[j]) for k, v in res.metrics.items()}
+            row.update(diverged=bool(res.diverged[j]), diverge_time=_f(res.diverge_time[j]),
+                       diverge_variable=res.diverge_variable[j],
+                       window_start=res.window_start)
+            rows[i] = row
+    wall = time.perf_counter() - t0
+    stats = {'runs': len(cfgs), 'simulated_seconds': sim, 'wall': wall,
+             'throughput': sim / max(wall, 1e-9), 'batches': len(groups), 'jobs': jobs}
+    return rows, stats
+
+
+def _f(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def summarise(values, runs):
+    """
+    One row per swept value: divergence and error statistics over its seeds.
+
+    Parameters
+    ----------
+    values : list of float
+        The swept value of each run.
+    runs : list of dict
+        Per-run results of :func:`run_configs`.
+
+    Returns
+    -------
+    list of dict
+        ``value``, ``runs``, ``diverged``, ``diverged_fraction``,
+        ``first_divergence`` [s], ``rms_velocity_error_{median,min,max}``,
+        ``rms_tracking_error_{median,max}``, ``max_velocity_error_max`` and
+        ``theta1_error_final_median``, ``theta2_error_final_median`` (over the
+        runs that did not diverge).
+    """
+    table = []
+    for v in sorted(set(values)):
+        rs = [r for vv, r in zip(values, runs) if vv == v]
+        ok = [r for r in rs if not r['diverged']]
+        div = [r['diverge_time'] for r in rs if r['diverged']]
+
+        def stat(key, fn):
+            xs = [r[key] for r in ok if r[key] is not None]
+            return float(fn(xs)) if xs else None
+
+        table.append({
+            'value': v, 'runs': len(rs), 'diverged': len(div),
+            'diverged_fraction': len(div) / len(rs),
+            'first_divergence': min(div) if div else None,
+            'rms_velocity_error_median': stat('rms_velocity_error', np.median),
+            'rms_velocity_error_min': stat('rms_velocity_error', np.min),
+            'rms_velocity_error_max': stat('rms_velocity_error', np.max),
+            'rms_tracking_error_median': stat('rms_tracking_error', np.median),
+            'rms_tracking_error_max': stat('rms_tracking_error', np.max),
+            'max_velocity_error_max': stat('max_velocity_error', np.max),
+            'theta1_error_final_median': stat('theta1_error_final', np.median),
+            'theta2_error_final_median': stat('theta2_error_final', np.median),
+        })
+    return table
+
+
+def window(table, claimed=None):
+    """
+    Where divergence starts on the grid, and whether a claimed upper bound matches.
+
+    Parameters
+    ----------
+    table : list of dict
+        :func:`summarise` rows, sorted by value.
+    claimed : float, optional
+        Claimed largest good value (the paper's 88 for k1).
+
+    Returns
+    -------
+    dict
+        ``stable_up_to`` (largest value below which no run diverged),
+        ``first_diverged`` (smallest value with a diverged run, or None) and,
+        with ``claimed``, ``reproduces``: every value <= claimed is free of
+        divergence and the first grid value above it has diverged runs.
+    """
+    first_bad = next((r['value'] for r in table if r['diverged']), None)
+    stable = [r['value'] for r in table if first_bad is None or r['value'] < first_bad]
+    out = {'stable_up_to': max(stable) if stable else None, 'first_diverged': first_bad}
+    if claimed is not None:
+        above = [r for r in table if r['value'] > claimed]
+        below_ok = all(not r['diverged'] for r in table if r['value'] <= claimed)
+        out['claimed'] = claimed
+        out['reproduces'] = bool(below_ok and above and above[0]['diverged'] > 0)
+    return out
+
+
+def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, overrides=(),
+              observer=None, jobs=1, progress=None):
+    """
+    Build, run and summarise a sweep.
+
+    Returns
+    -------
+    dict
+        ``param``, ``values``, ``setup`` (dt, substeps, duration, noise, noise
+        model, seeds, observers), ``runs`` (one row per run with its value and
+        seed), ``table`` (:func:`summarise`), ``window`` (:func:`window`, with
+        the paper's claim when the parameter is ii_observer.k1) and ``stats``.
+    """
+    items = sweep_configs(param, values, noise, seeds, duration, config, overrides, observer)
+    cfgs = [c for _, _, c in items]
+    rows, stats = run_configs(cfgs, jobs=jobs, progress=progress)
+    for (v, s, _), r in zip(items, rows):
+        r['value'], r['seed'] = v, s
+    vals = [v for v, _, _ in items]
+    table = summarise(vals, rows)
+    c = cfgs[0]
+    setup = {'dt': c['sim_clock']['dt'], 'substeps': c['plant']['substeps'],
+             'duration': c['sim_clock']['duration'], 'noise': c['plant']['noise'],
+             'noise_model': c['plant']['noise_model'],
+             'seeds': sorted({s for _, s, _ in items}),
+             'active_observer': c['controller']['active_observer'],
+             'observers': c['controller']['observers'],
+             'reference': c['controller']['reference'],
+             'divergence_limit': batch_mod.LIMIT}
+    claimed = PAPER_K1_WINDOW if param.lstrip('/') == 'ii_observer.k1' else None
+    return {'param': param, 'values': sorted(set(vals)), 'setup': setup, 'runs': rows,
+            'table': table, 'window': window(table, claimed), 'stats': stats}
+
+
+def _fmt(v, spec='%.3g'):
+    return '-' if v is None else spec % v
+
+
+def markdown(result):
+    """
+    The sweep as a markdown page: setup, verdict, table.
+    """
+    s, w, st = result['setup'], result['window'], result['stats']
+    lines = ['# Sweep of %s' % result['param'], '',
+             'dt = %g s, %d RK4 substeps, %g s simulated, noise a = %g (%s), seeds %s, '
+             'active observer %s (running: %s), reference %s. A run diverges when a state '
+             'or output is non-finite or exceeds %g in magnitude. Errors are over t >= %g s.'
+             % (s['dt'], s['substeps'], s['duration'], s['noise'], s['noise_model'],
+                ', '.join(map(str, s['seeds'])), s['active_observer'],
+                ', '.join(s['observers']), s['reference'], s['divergence_limit'],
+                result['runs'][0]['window_start']), '']
+    lines.append('%d runs in %d batch(es), %d process(es): %.1f s wall, %.1f run-seconds '
+                 'simulated per wall second.' % (st['runs'], st['batches'], st['jobs'],
+                                                 st['wall'], st['throughput']))
+    lines.append('')
+    if w['first_diverged'] is None:
+        lines.append('**No run diverged** on this grid (largest value %g).'
+                     % result['values'][-1])
+    else:
+        lines.append('**Divergence starts at %s = %g**; every value up to %s is free of it.'
+                     % (result['param'], w['first_diverged'], _fmt(w['stable_up_to'], '%g')))
+    if 'claimed' in w:
+        lines.append('')
+        lines.append('Paper (Appendix A): k1 in (0, %g] is stable, larger k1 may diverge. '
+                     'On this grid at dt = %g s that window **%s**.'
+                     % (w['claimed'], s['dt'],
+                        'reproduces' if w['reproduces'] else 'does not reproduce'))
+    lines += ['', '| %s | runs | diverged | first divergence [s] | rms x2-xh2 median (min-max) '
+              '| rms r-x1 median (max) | max abs x2-xh2 | th1-theta1 | th2-theta2 |'
+              % result['param'].split('.')[-1],
+              '|---:|---:|---:|---:|---|---|---:|---:|---:|']
+    for r in result['table']:
+        lines.append('| %g | %d | %d | %s | %s (%s-%s) | %s (%s) | %s | %s | %s |' % (
+            r['value'], r['runs'], r['diverged'], _fmt(r['first_divergence'], '%.3f'),
+            _fmt(r['rms_velocity_error_median']), _fmt(r['rms_velocity_error_min']),
+            _fmt(r['rms_velocity_error_max']), _fmt(r['rms_tracking_error_median']),
+            _fmt(r['rms_tracking_error_max']), _fmt(r['max_velocity_error_max']),
+            _fmt(r['theta1_error_final_median']), _fmt(r['theta2_error_final_median'])))
+    lines += ['', '![observer error and divergence](sweep.png)', '']
+    return '\n'.join(lines)
+
+
+def write(result, out_dir):
+    """
+    Write ``sweep.json``, ``sweep.md`` and ``sweep.png`` into ``out_dir``; returns their paths.
+    """
+    from rosmotor.analysis import figures
+    os.makedirs(out_dir, exist_ok=True)
+    pj = os.path.join(out_dir, 'sweep.json')
+    with open(pj, 'w', encoding='utf-8') as f:
+        json.dump(result, f, indent=1)
+    pm = os.path.join(out_dir, 'sweep.md')
+    with open(pm, 'w', encoding='utf-8') as f:
+        f.write(markdown(result))
+    s = result['setup']
+    pp = figures.sweep_figure(result['table'], result['param'],
+                              os.path.join(out_dir, 'sweep.png'),
+                              'sweep of %s: dt = %g s, %d substeps, %g s, noise %g, %d seed(s)'
+                              % (result['param'], s['dt'], s['substeps'], s['duration'],
+                                 s['noise'], len(s['seeds'])))
+    return [pj, pm, pp]
