@@ -47,10 +47,10 @@ def ii_output(x, y, p):
 
     ``x = (x2I, theta1I, theta2I)``.
     """
-    x2I, theta1I, theta2I = x
-    xh2 = x2I + p.k1 * y
-    th1 = theta1I - p.vartheta / (2.0 * p.k1) * xh2 * xh2
-    th2 = theta2I - p.ops.logcosh(p.vartheta * xh2) / p.k1
+    k1, vt = p.k1, p.vartheta
+    xh2 = x[0] + k1 * y
+    th1 = x[1] - vt / (2.0 * k1) * xh2 * xh2
+    th2 = x[2] - p.ops.logcosh(vt * xh2) / k1
     return xh2, th1, th2
 
 
@@ -58,10 +58,11 @@ def ii_f(t, x, u, p):
     """
     I&I adaptive observer (eq. iiobs), ``u = (y, torque)``.
     """
+    k1, vt = p.k1, p.vartheta
     xh2, th1, th2 = ii_output(x, u[0], p)
-    tz = p.ops.tanh(p.vartheta * xh2)
-    dx2I = -(th1 + p.k1) * xh2 - th2 * tz + u[1]
-    g = p.vartheta / p.k1 * (dx2I + p.k1 * xh2)
+    tz = p.ops.tanh(vt * xh2)
+    dx2I = -(th1 + k1) * xh2 - th2 * tz + u[1]
+    g = vt / k1 * (dx2I + k1 * xh2)
     return (dx2I, g * xh2, g * tz)
 
 
@@ -93,14 +94,15 @@ def sm_f(t, x, u, p):
     ops = p.ops
     e = u[0] - xh1
     s = ops.sign(e)
+    c1s = p.c1 * s
     phi1 = -xh2
     phi2 = -ops.tanh(p.vartheta * (u[2] if p.true_sign else xh2))
     dxh1 = xh2 + p.c2 * ops.sqrt(ops.abs(e)) * s
-    dxh2 = u[1] + phi1 * p.theta_bar1 + phi2 * p.theta_bar2 + p.c1 * s
+    dxh2 = u[1] + phi1 * p.theta_bar1 + phi2 * p.theta_bar2 + c1s
     # Gamma*phi; Gamma' = -(Gamma phi)(Gamma phi)^T because Gamma is symmetric.
     gp1 = g11 * phi1 + g12 * phi2
     gp2 = g12 * phi1 + g22 * phi2
-    w = -(phi1 * d1 + phi2 * d2) + p.c1 * s
+    w = -(phi1 * d1 + phi2 * d2) + c1s
     return (dxh1, dxh2, gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
 
 
