@@ -222,16 +222,23 @@ def spin(nodes, until=None, executor=None):
             return all(n.done for n in nodes)
     for n in nodes:
         ex.add_node(n)
+    # Only nodes with timed work are polled; the rest act in their callbacks.
+    pollers = [n for n in nodes if type(n).poll is not RosmotorNode.poll]
     timeout = 0.05
     try:
-        while rclpy.ok() and not until():
-            ex.spin_once(timeout_sec=timeout)
-            timeout = 0.05
-            for n in nodes:
-                if not n.done:
-                    wake = n.poll()
-                    if wake is not None:
-                        timeout = max(0.0, min(timeout, wake))
+        while not until():
+            for _ in range(64):
+                ex.spin_once(timeout_sec=timeout)
+                timeout = 0.05
+                for n in pollers:
+                    if not n.done:
+                        wake = n.poll()
+                        if wake is not None:
+                            timeout = max(0.0, min(timeout, wake))
+                if until():
+                    break
+            if not rclpy.ok():
+                break
     finally:
         for n in nodes:
             ex.remove_node(n)
