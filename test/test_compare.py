@@ -1,0 +1,281 @@
+"""rosmotor compare: metrics against an independent computation, figures, report, bad bags."""
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from rosmotor import config
+from rosmotor.bag import BagError, BagWriter, Run
+from rosmotor.reference_loop import run_to_bag
+
+PNG = b'\x89PNG\r\n\x1a\n'
+# name: (duration, observer, noise, extra settings)
+RUNS = {
+    'ii-clean': (12.0, 'ii_observer', 0.0, []),
+    'ii-noisy': (12.0, 'ii_observer', 3e-4, [('plant.seed', 5)]),
+    'sm-clean': (4.0, 'sm_observer', 0.0, []),
+    'sm-noisy': (12.0, 'sm_observer', 3e-4, []),
+    'swap': (11.0, 'ii_observer', 3e-4, [('controller.swap_schedule', '10.5:sm_observer')]),
+}
+
+
+@pytest.fixture(scope='module')
+def bags(tmp_path_factory):
+    """
+    Small reference bags: both observers, noise and no noise, one with a swap.
+    """
+    root = tmp_path_factory.mktemp('bags')
+    out = {}
+    for name, (duration, obs, noise, extra) in RUNS.items():
+        cfg = config.load(None, [('sim_clock.duration', duration),
+                                 ('controller.active_observer', obs),
+                                 ('plant.noise', noise)] + extra)
+        out[name] = str(root / name)
+        run_to_bag(cfg, out[name])
+    return out
+
+
+@pytest.fixture(scope='module')
+def compared(bags, tmp_path_factory):
+    """
+    ``rosmotor compare`` on every bag, through the installed executable.
+    """
+    import sys
+    exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+    out = tmp_path_factory.mktemp('cmp') / 'out'
+    p = subprocess.run([exe, 'compare'] + list(bags.values()) + ['--out', str(out)],
+                       capture_output=True, text=True, timeout=280)
+    assert p.returncode == 0, p.stderr
+    with open(out / 'metrics.json', encoding='utf-8') as f:
+        metrics = {os.path.basename(m['bag']): m for m in json.load(f)}
+    return out, metrics, p.stdout
+
+
+def _independent(path, t0=10.0):
+    """
+    The metrics straight from the decoded topics, with the formulas written out here.
+    """
+    run = Run(path)
+    cfg = run.config
+    st = run.series('/plant/state')
+    t = st['t']
+    x1, x2 = st['position'][:, 0], st['velocity'][:, 0]
+    ref = run.series('/controller/reference')
+    r, dr = ref['position'][:, 0], ref['velocity'][:, 0]
+    tq = run.series('/controller/torque')
+    u = tq['effort'][:, 0]
+    active = np.array(tq['frame_id'])
+    assert np.array_equal(st['stamp_ns'], ref['stamp_ns'])
+    assert np.array_equal(st['stamp_ns'], tq['stamp_ns'])
+    est = {o: (run.series('/%s/estimate' % o), run.series('/%s/parameters' % o))
+           for o in ('ii_observer', 'sm_observer')}
+    xh2 = np.select([active == o for o in est], [est[o][0]['velocity'][:, 0] for o in est])
+    th1 = np.where(active == 'ii_observer', est['ii_observer'][1]['position'][:, 0],
+                   est['sm_observer'][1]['position'][:, 0])
+    th2 = np.where(active == 'ii_observer', est['ii_observer'][1]['position'][:, 1],
+                   est['sm_observer'][1]['position'][:, 1])
+    p, c = cfg['plant'], cfg['controller']
+    # The paper's reference has r'' = 0 everywhere.
+    ustar = (p['theta1'] * x2 + p['theta2'] * np.tanh(p['vartheta'] * x2)
+             - c['alpha1'] * (x1 - r) - c['alpha2'] * (x2 - dr))
+    if t[-1] < t0:
+        t0 = 0.0
+    w = t >= t0 - 1e-9
+    rms = lambda v: float(np.sqrt(np.mean(v[w] ** 2)))  # noqa: E731
+    seg = (t < 50.0)
+    e = x1[seg] - 1.0
+    band = 0.02 * (1.0 - x1[0])
+    out_idx = np.nonzero(np.abs(e) > band)[0]
+    settle = None if out_idx[-1] == seg.sum() - 1 else t[out_idx[-1] + 1]
+    return {
+        'rms_tracking_error': rms(r - x1),
+        'rms_velocity_error': rms(x2 - xh2),
+        'rms_torque_error': rms(u - ustar),
+        'chattering': float(np.sum(np.abs(np.diff(u[w])))
+                            / (t[w][-1] - t[w][0])),
+        'theta_error_final': [th1[-1] - p['theta1'], th2[-1] - p['theta2']],
+        'overshoot': max(0.0, float(e.max())) / (1.0 - x1[0]) * 100.0,
+        'settling': settle,
+        'window_start': t0,
+    }
+
+
+@pytest.mark.timeout(300)
+def test_compare_writes_metrics_figures_and_report(bags, compared):
+    """metrics.json has one entry per bag with the fields; >= 8 PNGs; report links them."""
+    out, metrics, stdout = compared
+    assert set(metrics) == set(RUNS)
+    for name, (duration, obs, noise, _) in RUNS.items():
+        m = metrics[name]
+        for key in ('bag', 'observer', 'noise', 'rms_tracking_error', 'rms_velocity_error',
+                    'rms_torque_error', 'theta_error_final', 'chattering', 'steps',
+                    'window_start', 'observer_segments', 'per_observer', 'figures'):
+            assert key in m, (name, key)
+        assert m['noise'] == noise
+        assert m['duration'] == pytest.approx(duration)
+        assert len(m['theta_error_final']) == 2
+        assert m['window_start'] == (10.0 if duration > 10.0 else 0.0)
+        if name != 'swap':
+            assert m['observer'] == obs
+    assert metrics['swap']['observer'] == 'ii_observer->sm_observer'
+    assert metrics['swap']['observer_segments'] == [[0.0, 'ii_observer'],
+                                                    [10.5, 'sm_observer']]
+    figs = sorted(os.listdir(out / 'figures'))
+    # 5 runs x F1-F4, plus I&I vs SM overlays at noise 0 and 3e-4.
+    assert len(figs) == 5 * 4 + 2 * 4
+    for f in figs:
+        with open(out / 'figures' / f, 'rb') as fh:
+            assert fh.read(8) == PNG, f
+    report = (out / 'report.md').read_text()
+    assert '## Metrics' in report and '## I&I vs SM' in report
+    for f in figs:
+        assert '(figures/%s)' % f in report
+    for name in RUNS:
+        assert '| %s |' % name in report
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('name', sorted(RUNS))
+def test_metrics_agree_with_an_independent_computation(bags, compared, name):
+    """Every metric is within 1 % of a computation from the raw topics."""
+    _, metrics, _ = compared
+    m = metrics[name]
+    ind = _independent(bags[name])
+    assert m['window_start'] == ind['window_start']
+    for key in ('rms_tracking_error', 'rms_velocity_error', 'rms_torque_error', 'chattering'):
+        assert m[key] == pytest.approx(ind[key], rel=0.01), key
+    for a, b in zip(m['theta_error_final'], ind['theta_error_final']):
+        assert a == pytest.approx(b, rel=0.01, abs=1e-12)
+    step = m['steps'][0]
+    assert step['t_step'] == 0.0 and step['to'] == 1.0
+    assert step['overshoot_pct'] == pytest.approx(ind['overshoot'], rel=0.01, abs=1e-9)
+    if ind['settling'] is None:
+        assert step['settling_time'] is None
+    else:
+        assert step['settling_time'] == pytest.approx(ind['settling'], rel=0.01)
+
+
+@pytest.mark.timeout(120)
+def test_i_and_i_settles_and_sm_is_worse(compared):
+    """Sanity of the numbers themselves on these short runs."""
+    _, m, _ = compared
+    assert m['ii-clean']['steps'][0]['settling_time'] == pytest.approx(9.1, abs=0.2)
+    assert m['ii-clean']['rms_velocity_error'] < 1e-5
+    assert m['sm-noisy']['rms_tracking_error'] > 10 * m['ii-noisy']['rms_tracking_error']
+
+
+def _foreign_bag(path):
+    """
+    A valid rosbag2/MCAP bag that is not a rosmotor run.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_typestore, Stores
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    String = ts.types['std_msgs/msg/String']
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection('/chatter', String.__msgtype__, typestore=ts)
+        w.write(c, 1, ts.serialize_cdr(String('hello'), String.__msgtype__))
+
+
+@pytest.fixture(scope='module')
+def bad_bags(bags, tmp_path_factory):
+    """
+    Bags compare must refuse: foreign, empty, truncated, missing, a plain file, no data.
+    """
+    root = tmp_path_factory.mktemp('bad')
+    out = {}
+    out['foreign'] = str(root / 'foreign')
+    _foreign_bag(out['foreign'])
+    out['empty-dir'] = str(root / 'empty-dir')
+    os.makedirs(out['empty-dir'])
+    out['missing'] = str(root / 'missing')
+    out['plain-file'] = str(root / 'notes.txt')
+    with open(out['plain-file'], 'w') as f:
+        f.write('not a bag\n')
+    # A rosmotor bag whose MCAP file was cut in the middle.
+    trunc = str(root / 'truncated')
+    shutil.copytree(bags['sm-clean'], trunc)
+    mcap = [f for f in os.listdir(trunc) if f.endswith('.mcap')][0]
+    size = os.path.getsize(os.path.join(trunc, mcap))
+    with open(os.path.join(trunc, mcap), 'r+b') as f:
+        f.truncate(size // 2)
+    out['truncated'] = trunc
+    # A recorder killed before closing: no metadata.yaml, only the run description.
+    killed = str(root / 'killed')
+    shutil.copytree(bags['sm-clean'], killed)
+    os.remove(os.path.join(killed, 'metadata.yaml'))
+    out['killed'] = killed
+    # A rosmotor bag with no messages at all.
+    cfg = config.load(None, [('sim_clock.duration', 1.0)])
+    empty = str(root / 'no-messages')
+    BagWriter(empty, cfg['controller']['observers'],
+              {'source': 'reference', 'observer': 'ii_observer', 'config': cfg}).close()
+    out['no-messages'] = empty
+    return out
+
+
+BAD = ('foreign', 'empty-dir', 'missing', 'plain-file', 'truncated', 'killed', 'no-messages')
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('kind', BAD)
+def test_bad_bags_give_one_line_and_non_zero_exit(bags, bad_bags, kind, rosmotor_bin,
+                                                  tmp_path):
+    """Each unusable bag is named in a one-line error; no traceback, no partial output."""
+    path = bad_bags[kind]
+    out = tmp_path / 'out'
+    p = subprocess.run([rosmotor_bin, 'compare', path, bags['sm-clean'], '--out', str(out)],
+                       capture_output=True, text=True, timeout=110)
+    assert p.returncode != 0
+    assert 'Traceback' not in p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert path in lines[0]
+    assert not (out / 'metrics.json').exists()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('kind', BAD)
+def test_bad_bags_raise_bag_error(bad_bags, kind):
+    """In-process, the same bags raise BagError naming the path."""
+    from rosmotor.analysis.metrics import RunData
+    with pytest.raises(BagError) as e:
+        RunData(bad_bags[kind])
+    assert bad_bags[kind] in str(e.value)
+
+
+@pytest.mark.timeout(300)
+def test_paper_report_with_reference_bags(tmp_path):
+    """The paper report records the four runs with the reference loop and checks the claims."""
+    from rosmotor.analysis.report import paper_report
+    out = tmp_path / 'paper'
+    path = paper_report(None, str(out), reference=True,
+                        overrides=[('sim_clock.duration', 3.0)], seeds=2, extras_duration=3.0)
+    assert path == str(out / 'report.md')
+    text = (out / 'report.md').read_text()
+    assert "## The paper's claims (section 3.4)" in text
+    assert '## Beyond the paper' in text and '## I&I vs SM' in text
+    assert sorted(os.listdir(out / 'bags')) == [
+        'ii_observer-noise0', 'ii_observer-noise0.0003', 'sm_observer-noise0',
+        'sm_observer-noise0.0003']
+    figs = os.listdir(out / 'figures')
+    assert len([f for f in figs if f.startswith('mc-')]) == 8
+    assert len(figs) == 4 * 4 + 2 * 4 + 8
+    for f in figs:
+        assert '(figures/%s)' % f in text
+    beyond = json.loads((out / 'beyond.json').read_text())
+    assert [r['runs'] for r in beyond['rows']] == [1, 2] * 4
+    metrics = json.loads((out / 'metrics.json').read_text())
+    assert len(metrics) == 4
+
+
+@pytest.mark.timeout(120)
+def test_paper_report_command_needs_bags_or_reference(rosmotor_bin, tmp_path):
+    """rosmotor paper-report without bags and without --reference explains itself."""
+    p = subprocess.run([rosmotor_bin, 'paper-report', '--out', str(tmp_path / 'o')],
+                       capture_output=True, text=True, timeout=100)
+    assert p.returncode != 0 and 'Traceback' not in p.stderr
+    assert '--reference' in p.stderr

@@ -1,0 +1,208 @@
+"""Batch loop against the scalar reference loop, divergence handling, rosmotor sweep."""
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from rosmotor import config
+from rosmotor.analysis import sweep
+from rosmotor.core.batch import BatchError, simulate_batch
+from rosmotor.core.loop import DivergenceError
+from rosmotor.reference_loop import simulate
+
+
+def _cfg(duration, *over):
+    return config.load(None, [('sim_clock.duration', duration)] + list(over))
+
+
+def _scalar(cfg):
+    rows = []
+
+    def on_tick(k, v):
+        e = v['estimates'][v['active']]
+        rows.append((v['y'], v['x1'], v['x2'], v['u'], v['r'], e[0], e[1], e[2], e[3]))
+
+    simulate(cfg, on_tick)
+    return np.array(rows)
+
+
+SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
+
+
+@pytest.mark.timeout(120)
+def test_batch_equals_scalar_reference_loop():
+    """Runs that differ in gain, seed, observer and reference give the scalar loop's numbers."""
+    cfgs = [
+        _cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 3)),
+        _cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 4), ('ii_observer.k1', 20.0)),
+        _cfg(2.0, ('controller.active_observer', 'sm_observer'), ('plant.noise', 3e-4),
+             ('plant.seed', 3), ('sm_observer.c1', 0.8)),
+        _cfg(2.0, ('controller.reference', 'sines'), ('controller.alpha1', 1.0)),
+        _cfg(2.0, ('controller.active_observer', 'sm_observer'),
+             ('controller.reference', 'constant'), ('controller.reference_value', 0.7),
+             ('plant.theta1', 0.3)),
+    ]
+    res = simulate_batch(cfgs, record=SIGNALS, record_every=1)
+    assert res.runs == 5 and not res.diverged.any()
+    for i, cfg in enumerate(cfgs):
+        ref = _scalar(cfg)
+        assert len(ref) == res.series['x1'].shape[0] == 2000
+        for j, name in enumerate(SIGNALS):
+            np.testing.assert_allclose(res.series[name][:, i], ref[:, j], rtol=1e-9,
+                                       atol=1e-9, err_msg='run %d, %s' % (i, name))
+
+
+@pytest.mark.timeout(120)
+def test_batch_equals_scalar_with_estimate_sign_and_swaps():
+    """The SM sign from its own estimate and a scheduled swap follow the scalar loop too."""
+    cfgs = [
+        _cfg(1.5, ('sm_observer.velocity_sign_source', 'estimate'),
+             ('controller.swap_schedule', '0.5:sm_observer, 1.0:ii_observer'),
+             ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
+    res = simulate_batch(cfgs, record=SIGNALS, record_every=1)
+    for i, cfg in enumerate(cfgs):
+        ref = _scalar(cfg)
+        for j, name in enumerate(SIGNALS):
+            np.testing.assert_allclose(res.series[name][:, i], ref[:, j], rtol=1e-9,
+                                       atol=1e-9, err_msg='run %d, %s' % (i, name))
+
+
+@pytest.mark.timeout(120)
+def test_batch_metrics_match_the_series():
+    """The metrics accumulated on the fly equal those computed from the recorded series."""
+    cfgs = [_cfg(3.0, ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
+    res = simulate_batch(cfgs, record=('x1', 'x2', 'r', 'u', 'u_star', 'xh2', 'th1'),
+                         record_every=1, window_start=1.0)
+    s = res.series
+    w = res.t >= 1.0 - 1e-9
+    for i in range(2):
+        rms = lambda v: np.sqrt(np.mean(v[w, i] ** 2))  # noqa: E731
+        assert res.metrics['rms_tracking_error'][i] == pytest.approx(rms(s['r'] - s['x1']))
+        assert res.metrics['rms_velocity_error'][i] == pytest.approx(rms(s['x2'] - s['xh2']))
+        assert res.metrics['rms_torque_error'][i] == pytest.approx(rms(s['u'] - s['u_star']))
+        tv = np.abs(np.diff(s['u'][w, i])).sum() / (2.0 - 0.001)
+        assert res.metrics['chattering'][i] == pytest.approx(tv)
+        assert res.metrics['theta1_error_final'][i] == pytest.approx(s['th1'][-1, i] - 0.4)
+
+
+@pytest.mark.timeout(120)
+def test_divergence_is_detected_per_run_without_poisoning_the_others():
+    """A run that blows up is dropped with its time and variable; the others are unchanged."""
+    good = [_cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', 1)),
+            _cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', 2), ('ii_observer.k1', 10.0))]
+    bad = _cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', 1), ('ii_observer.k1', 3000.0))
+    mixed = simulate_batch([good[0], bad, good[1]], record=('x1', 'u'), record_every=1)
+    alone = simulate_batch(good, record=('x1', 'u'), record_every=1)
+    assert list(mixed.diverged) == [False, True, False]
+    assert 0.0 <= mixed.diverge_time[1] < 0.1
+    assert mixed.diverge_variable[1]
+    assert np.isnan(mixed.metrics['rms_velocity_error'][1])
+    # After the divergence the run is masked, not carried along as inf/NaN.
+    k = int(round(mixed.diverge_time[1] / 0.001))
+    assert np.isnan(mixed.series['x1'][k + 1:, 1]).all()
+    for name in ('x1', 'u'):
+        np.testing.assert_array_equal(mixed.series[name][:, [0, 2]], alone.series[name])
+    for key, v in alone.metrics.items():
+        np.testing.assert_array_equal(mixed.metrics[key][[0, 2]], v, err_msg=key)
+    # The scalar loop stops on the same run, at or after the batch's (stricter) threshold.
+    with pytest.raises(DivergenceError) as e:
+        simulate(bad, lambda k, v: None)
+    assert e.value.tick >= k
+
+
+@pytest.mark.timeout(60)
+def test_non_finite_state_counts_as_divergence():
+    """A NaN initial state is caught at tick 0 and named."""
+    cfgs = [_cfg(0.05), _cfg(0.05)]
+    cfgs[1]['plant']['x2_0'] = float('nan')
+    res = simulate_batch(cfgs)
+    assert list(res.diverged) == [False, True]
+    assert res.diverge_time[1] == 0.0
+    assert res.diverge_variable[1] == 'x2'
+    assert np.isfinite(res.metrics['rms_tracking_error'][0])
+
+
+@pytest.mark.timeout(60)
+def test_batch_rejects_mixed_structure():
+    """Runs that differ in dt cannot share a batch; run_configs groups them instead."""
+    a, b = _cfg(0.02), _cfg(0.02, ('sim_clock.dt', 0.002))
+    with pytest.raises(BatchError, match='dt'):
+        simulate_batch([a, b])
+    rows, stats = sweep.run_configs([a, b])
+    assert stats['batches'] == 2 and len(rows) == 2
+    assert not any(r['diverged'] for r in rows)
+
+
+@pytest.mark.timeout(60)
+def test_parallel_batches_equal_one_batch():
+    """Splitting a batch over two processes changes nothing."""
+    cfgs = [_cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', s)) for s in range(4)]
+    one, _ = sweep.run_configs(cfgs, jobs=1)
+    two, stats = sweep.run_configs(cfgs, jobs=2)
+    assert stats['jobs'] == 2
+    assert one == two
+
+
+def test_parse_values():
+    """Comma lists and LO:HI:N ranges."""
+    assert sweep.parse_values('1,2.5,1e2') == [1.0, 2.5, 100.0]
+    assert sweep.parse_values('0:10:3,88') == [0.0, 5.0, 10.0, 88.0]
+    for bad in ('', 'x', '1:2', '1:2:0', 'nan'):
+        with pytest.raises(sweep.SweepError):
+            sweep.parse_values(bad)
+
+
+def test_window_verdict():
+    """The window verdict: clean up to the claim, diverging right above it."""
+    rows = [{'value': v, 'diverged': d} for v, d in ((1, 0), (88, 0), (100, 2), (200, 4))]
+    w = sweep.window(rows, 88.0)
+    assert w == {'stable_up_to': 88, 'first_diverged': 100, 'claimed': 88.0,
+                 'reproduces': True}
+    rows[2]['diverged'] = 0
+    assert not sweep.window(rows, 88.0)['reproduces']
+    assert sweep.window(rows, 88.0)['stable_up_to'] == 100
+
+
+@pytest.mark.timeout(180)
+def test_sweep_command(tmp_path, rosmotor_bin):
+    """rosmotor sweep writes the table, the page and the figure; divergence shows."""
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'ii_observer.k1', '--values',
+                        '1,50,3000', '--noise', '3e-4', '--seeds', '2', '--duration', '0.5',
+                        '--out', str(out), '--quiet', '--jobs', '1'],
+                       capture_output=True, text=True, timeout=170)
+    assert p.returncode == 0, p.stderr
+    for name in ('sweep.json', 'sweep.md', 'sweep.png'):
+        assert (out / name).stat().st_size > 0
+    with open(out / 'sweep.png', 'rb') as f:
+        assert f.read(8) == b'\x89PNG\r\n\x1a\n'
+    res = json.loads((out / 'sweep.json').read_text())
+    assert res['param'] == 'ii_observer.k1'
+    assert res['setup']['seeds'] == [0, 1]
+    assert res['setup']['observers'] == ['ii_observer']
+    assert [r['value'] for r in res['table']] == [1.0, 50.0, 3000.0]
+    assert [r['diverged'] for r in res['table']] == [0, 0, 2]
+    assert res['window']['first_diverged'] == 3000.0
+    assert len(res['runs']) == 6
+    assert 'Divergence starts at ii_observer.k1 = 3000' in (out / 'sweep.md').read_text()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('argv, words', [
+    (['--param', 'ii_observer.nope', '--values', '1'], 'unknown parameter'),
+    (['--param', 'controller.reference', '--values', '1'], 'numeric'),
+    (['--param', 'ii_observer.k1', '--values', '1,x'], '--values'),
+    (['--param', 'ii_observer.k1', '--values', '-1'], 'k1'),
+])
+def test_sweep_bad_requests(tmp_path, rosmotor_bin, argv, words):
+    """A bad request is one line naming the problem, exit non-zero, no traceback."""
+    p = subprocess.run([rosmotor_bin, 'sweep'] + argv + ['--out', str(tmp_path / 'o'),
+                                                         '--quiet'],
+                       capture_output=True, text=True, timeout=50)
+    assert p.returncode != 0
+    assert 'Traceback' not in p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], p.stderr
+    assert not os.path.exists(tmp_path / 'o' / 'sweep.json')
