@@ -50,22 +50,31 @@ def _mcap_file(path):
 
 def integrity(raw, dt_ns, lockstep):
     """
-    Check lockstep topics: same count N, stamps = log times = k*dt for k < N.
+    Check lockstep topics: stamps = log times = k*dt for k < N, no gaps.
 
-    Returns ``(n_ticks, [problems])``.
+    N is the number of /clock ticks. An observer's topics may stop early (the
+    node ended and the run went on without it): they must then hold a gapless
+    prefix of the ticks. Returns ``(n_ticks, [problems], {observer: ticks})``.
     """
     problems = []
     counts = {t: len(raw.get(t, [])) for t in lockstep}
     n = min(counts.values()) if counts else 0
+    ended = {}
+    if '/clock' in counts:
+        n = min(c for t, c in counts.items() if not t.endswith(('/estimate', '/parameters')))
     for t in lockstep:
         if counts[t] != n:
-            problems.append('%s holds %d messages, other topics %d' % (t, counts[t], n))
+            observer = t.split('/')[1]
+            if counts[t] < n and t.endswith(('/estimate', '/parameters')):
+                ended[observer] = min(ended.get(observer, n), counts[t])
+            else:
+                problems.append('%s holds %d messages, other topics %d' % (t, counts[t], n))
         for k, (log_time, data) in enumerate(raw.get(t, [])):
             if log_time != k * dt_ns or msgs.stamp_of(data) != log_time:
                 problems.append('%s: message %d is stamped %d ns, expected %d ns'
                                 % (t, k, msgs.stamp_of(data), k * dt_ns))
                 break
-    return n, problems
+    return n, problems, ended
 
 
 def bag_info(path, stream=sys.stdout):
@@ -95,7 +104,7 @@ def bag_info(path, stream=sys.stdout):
     code = 0
     if os.path.isfile(os.path.join(path, 'metadata.yaml')):
         raw = read_raw(path)
-        n, problems = integrity(raw, dt_ns, lockstep)
+        n, problems, ended = integrity(raw, dt_ns, lockstep)
         w('state:    complete (metadata.yaml and indexed MCAP)\n')
         w('sim time: %.6g .. %.6g s, %d ticks of dt = %g s (%d planned)\n'
           % (0.0, (n - 1) * dt if n else 0.0, n, dt, run.get('ticks', -1)))
@@ -104,6 +113,9 @@ def bag_info(path, stream=sys.stdout):
             w('  %-30s %-28s %8d\n' % (t.name, t.msgtype, len(raw.get(t.name, []))))
         for extra in sorted(set(raw) - {t.name for t in topics}):
             w('  %-30s %-28s %8d\n' % (extra, '?', len(raw[extra])))
+        for observer, m in sorted(ended.items()):
+            w('note:     %s stops at tick %d (the node ended; the run went on without it)\n'
+              % (observer, m))
         if problems:
             code = 1
             w('integrity: DAMAGED\n' + ''.join('  - %s\n' % p for p in problems))

@@ -120,13 +120,14 @@ def main(argv=None):
     """
     from rosmotor.bag import BagError
     from rosmotor.core.loop import DivergenceError
+    from rosmotor.launch import LaunchError
     args = build_parser().parse_args(argv)
     try:
         return args.func(args) or 0
     except config_mod.ConfigError as e:
         print('rosmotor: configuration error: %s' % e, file=sys.stderr)
         return 2
-    except (BagError, UsageError) as e:
+    except (BagError, UsageError, LaunchError) as e:
         print('rosmotor: %s' % e, file=sys.stderr)
         return 2
     except DivergenceError as e:

@@ -98,6 +98,9 @@ class Graph:
         self.n = config_mod.ticks(cfg)
         self.workdir = None
         self.lease = None
+        self.ended = set()
+        self.warnings = []
+        self._ros = None
 
     # -- set-up -------------------------------------------------------------
     def _prepare(self):
@@ -185,6 +188,46 @@ class Graph:
             return ''
         return '\n'.join('    ' + s for s in text[-lines:])
 
+    def _survivable(self, node):
+        """
+        An observer that ended (not by divergence) while another one runs.
+        """
+        observers = self.cfg['controller']['observers']
+        if node not in observers or self.procs[node].returncode == 3:
+            return False
+        return any(self.procs[o].poll() is None for o in observers if o != node)
+
+    def _announce_exit(self, node):
+        """
+        Tell the graph at once that ``node`` ended (DDS would notice only later).
+        """
+        import rclpy
+        from rclpy.context import Context
+        from rosmotor.msgs import encode_string
+        from rosmotor.nodes.base import NODE_EXIT_QOS, NODE_EXIT_TOPIC
+        from std_msgs.msg import String
+        self.ended.add(node)
+        rc = self.procs[node].returncode
+        self.stream.write('\nlaunch: WARNING: %s ended (exit code %s); the run goes on without '
+                          'it\n%s\n' % (node, rc, self.tail(node)))
+        self.warnings.append('%s ended (exit code %s)' % (node, rc))
+        if self._ros is None:
+            os.environ['ROS_DOMAIN_ID'] = str(self.domain)
+            domains.ensure_localhost()
+            context = Context()
+            rclpy.init(context=context)
+            n = rclpy.create_node('rosmotor_launch_%d' % os.getpid(), context=context)
+            self._ros = (context, n, n.create_publisher(String, NODE_EXIT_TOPIC, NODE_EXIT_QOS))
+        self._ros[2].publish(encode_string(node))
+
+    def _close_ros(self):
+        if self._ros is not None:
+            import rclpy
+            context, n, _ = self._ros
+            n.destroy_node()
+            rclpy.try_shutdown(context=context)
+            self._ros = None
+
     def _signal(self, signum, frame):
         self.stop_requested += 1
         if self.stop_requested > 1:
@@ -239,9 +282,14 @@ class Graph:
                         self.failed.append(final)
                     break
                 dead = [n for n, q in self.procs.items()
-                        if q.poll() is not None and not (n == 'sim_clock' and q.returncode == 0)]
-                if dead:
-                    self.failed += dead
+                        if q.poll() is not None and n not in self.ended
+                        and not (n == 'sim_clock' and q.returncode == 0)]
+                fatal = [n for n in dead if not self._survivable(n)]
+                for n in dead:
+                    if n not in fatal:
+                        self._announce_exit(n)
+                if fatal:
+                    self.failed += fatal
                     break
                 now = time.monotonic()
                 if now - last_show > 0.25:
@@ -253,6 +301,7 @@ class Graph:
                 time.sleep(0.05)
         finally:
             self.stop_all()
+            self._close_ros()
             for s, h in old.items():
                 signal.signal(s, h)
             if self.lease is not None:
@@ -292,6 +341,8 @@ def cmd_launch(args):
     if code == 0:
         print('launch: %d ticks in %.1f s wall (%.0f ticks/s%s) -> %s'
               % (g.ticks_recorded, g.wall, rate, ', composed' if args.composed else '', bag))
+        for w in g.warnings:
+            print('launch: warning: %s' % w, file=sys.stderr)
     elif code == 130:
         print('launch: stopped at tick %d; bag %s holds every tick up to the stop'
               % (g.ticks_recorded, bag), file=sys.stderr)

@@ -45,8 +45,8 @@ def test_stop_signal_leaves_complete_bag(sig, tmp_path, ros_env):
     info = rosmotor(['bag', 'info', bag], ros_env)
     assert 'complete' in info.stdout
     raw = read_raw(bag)
-    n, problems = integrity(raw, 1000000, LOCKSTEP)
-    assert problems == []
+    n, problems, ended = integrity(raw, 1000000, LOCKSTEP)
+    assert problems == [] and ended == {}
     assert reached <= n < 60000
 
 

@@ -33,6 +33,12 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 MSG_TYPES = {'sensor_msgs/msg/JointState': JointState, 'rosgraph_msgs/msg/Clock': Clock,
              'std_msgs/msg/String': String}
 PROGRESS_TOPIC = '/recorder/progress'
+# The launcher announces here a node process that ended during the run, so the
+# graph stops waiting for it at once (DDS itself notices only after its lease).
+NODE_EXIT_TOPIC = '/rosmotor/node_exit'
+NODE_EXIT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # Parameters a user may change while the graph runs; everything else is fixed
 # for the run so that a bag always says how it was made.
@@ -149,6 +155,15 @@ class RosmotorNode(Node):
         A subscription handing ``callback`` the raw CDR bytes of each message.
         """
         return self.create_subscription(MSG_TYPES[msgtype], topic, callback, qos, raw=True)
+
+    def on_node_exit(self, callback):
+        """
+        Call ``callback(name)`` when the launcher reports that node ``name`` ended.
+        """
+        def receive(data):
+            from rosmotor.msgs import decode_string
+            callback(decode_string(data))
+        self.raw_sub(NODE_EXIT_TOPIC, 'std_msgs/msg/String', receive, NODE_EXIT_QOS)
 
     def diverged(self, err):
         """

@@ -35,6 +35,27 @@ class ControllerNode(RosmotorNode):
             est_topic, par_topic = msgs.observer_topics(name)
             self.raw_sub(est_topic, msgs.JOINT_STATE, self._store(self.est[name], 'velocity'))
             self.raw_sub(par_topic, msgs.JOINT_STATE, self._store(self.par[name], 'position'))
+        self.gone = set()
+        self.on_node_exit(self._on_node_exit)
+
+    def _on_node_exit(self, name):
+        if name not in self.core.observers or name in self.gone:
+            return
+        self.gone.add(name)
+        if name != self.core.peek(self.next):
+            self.get_logger().warning('standby observer %s ended' % name)
+            return
+        alive = [o for o in self.core.observers if o not in self.gone]
+        if not alive:
+            self.get_logger().error('active observer %s ended and no standby observer is '
+                                    'running: ending the run at tick %d' % (name, self.next))
+            self.exit_code = 4
+            self.done = True
+            return
+        self.get_logger().warning('active observer %s ended: failing over to %s at tick %d'
+                                  % (name, alive[0], self.next))
+        self.core.request(alive[0])
+        self._step()
 
     def _on_y(self, data):
         m = msgs.decode_joint_state(data)
@@ -57,6 +78,12 @@ class ControllerNode(RosmotorNode):
         while not self.done:
             k = self.next
             want = self.core.peek(k)
+            if want in self.gone:
+                alive = [o for o in self.core.observers if o not in self.gone]
+                if not alive:
+                    return
+                self.core.request(alive[0])
+                want = alive[0]
             if k not in self.y or k not in self.est[want] or k not in self.par[want]:
                 return
             active, changed = self.core.select(k)

@@ -47,6 +47,17 @@ class RecorderNode(RosmotorNode):
         for i, name in enumerate(self.lockstep):
             self.raw_sub(name, self.topics[i].msgtype, self._storer(i))
         self.raw_sub('/controller/active_observer', msgs.STRING, self._on_string, LATCHED_QOS)
+        self.expected = [True] * len(self.lockstep)
+        self.on_node_exit(self._on_node_exit)
+
+    def _on_node_exit(self, name):
+        if name not in self.cfg['observers']:
+            return
+        gone = msgs.observer_topics(name)
+        self.expected = [e and t not in gone for e, t in zip(self.expected, self.lockstep)]
+        self.get_logger().warning('%s ended: recording the other topics from tick %d on'
+                                  % (name, self.next))
+        self._flush()
 
     def _storer(self, i):
         tick, width = self.clock_ticks.tick, len(self.lockstep)
@@ -71,7 +82,7 @@ class RecorderNode(RosmotorNode):
         write, names = self.writer.write, self.lockstep
         while not self.done:
             row = self.buf.get(self.next)
-            if row is None or None in row:
+            if row is None or any(d is None and e for d, e in zip(row, self.expected)):
                 return
             active = msgs.decode_joint_state(row[self.i_torque]).frame_id
             latched = None
@@ -82,7 +93,8 @@ class RecorderNode(RosmotorNode):
             del self.buf[self.next]
             stamp = self.clock_ticks.stamp(self.next)
             for name, data in zip(names, row):
-                write(name, stamp, data)
+                if data is not None:
+                    write(name, stamp, data)
             if latched is not None:
                 write('/controller/active_observer', stamp, latched)
                 self.active = active

@@ -30,8 +30,11 @@ class SimClockNode(RosmotorNode):
         for name in self.cfg['observers']:
             waits += list(msgs.observer_topics(name))
         self.full = (1 << len(waits)) - 1
+        self.bits = {}
         for bit, topic in enumerate(waits):
+            self.bits[topic] = 1 << bit
             self.raw_sub(topic, msgs.JOINT_STATE, self._marker(1 << bit))
+        self.on_node_exit(self._on_node_exit)
         self.raw_sub(PROGRESS_TOPIC, msgs.CLOCK, self._on_progress)
         self.t0 = None
 
@@ -44,6 +47,15 @@ class SimClockNode(RosmotorNode):
             if k == self.k:
                 self._advance()
         return callback
+
+    def _on_node_exit(self, name):
+        if name not in self.cfg['observers']:
+            return
+        for topic in msgs.observer_topics(name):
+            self.full &= ~self.bits.get(topic, 0)
+        self.get_logger().warning('%s ended: no longer waiting for it (tick %d)'
+                                  % (name, self.k))
+        self._advance()
 
     def _on_progress(self, data):
         self.recorded = max(self.recorded, self.clock_ticks.tick(msgs.decode_clock(data)))
@@ -64,7 +76,7 @@ class SimClockNode(RosmotorNode):
         return max(0.0, due - time.monotonic())
 
     def _advance(self):
-        while self.k >= 0 and not self.done and self.got.get(self.k, 0) == self.full:
+        while self.k >= 0 and not self.done and self.got.get(self.k, 0) & self.full == self.full:
             if self.k == self.n - 1:
                 self.done = True
                 return
