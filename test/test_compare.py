@@ -274,7 +274,7 @@ def test_paper_report_with_reference_bags(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_paper_report_command_needs_bags_or_reference(rosmotor_bin, tmp_path):
-    """rosmotor paper-report without bags and without --reference explains itself."""
+    """The paper-report command without bags and without --reference explains itself."""
     p = subprocess.run([rosmotor_bin, 'paper-report', '--out', str(tmp_path / 'o')],
                        capture_output=True, text=True, timeout=100)
     assert p.returncode != 0 and 'Traceback' not in p.stderr

@@ -167,7 +167,7 @@ def test_window_verdict():
 
 @pytest.mark.timeout(180)
 def test_sweep_command(tmp_path, rosmotor_bin):
-    """rosmotor sweep writes the table, the page and the figure; divergence shows."""
+    """The sweep command writes the table, the page and the figure; divergence shows."""
     out = tmp_path / 'sw'
     p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'ii_observer.k1', '--values',
                         '1,50,3000', '--noise', '3e-4', '--seeds', '2', '--duration', '0.5',

@@ -145,6 +145,8 @@ def evaluate(metrics):
         'total variation of u: SM %.3g, I&I %.3g per second (x%.2f)'
         % (sm0['chattering'], ii0['chattering'], r))
     converged('sm_theta1_noise-free', 'SM: th1 does not converge (noise-free)', sm0, 0, False)
+    converged('sm_theta2_noise-free', 'SM: th2 converges (noise-free; implied: only th1 is '
+              'singled out)', sm0, 1, True)
     converged('sm_theta1_noisy', 'SM: th1 does not converge (noisy)', sm1, 0, False)
     converged('sm_theta2_noisy', 'SM: th2 does not converge (noisy)', sm1, 1, False)
     r = _ratio(sm1['rms_tracking_error'], ii1['rms_tracking_error'])

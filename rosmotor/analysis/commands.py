@@ -5,6 +5,7 @@ matplotlib and the analysis modules are imported inside the handlers only.
 """
 import os
 import sys
+import time
 
 
 def _usage_error(text):
@@ -17,7 +18,8 @@ def cmd_compare(args):
     ``rosmotor compare BAG... --out DIR``.
     """
     from rosmotor.analysis.report import compare
-    out = compare(args.bags, args.out, window_start=args.window)
+    out = compare(args.bags, args.out, window_start=args.window,
+                  jobs=args.jobs or os.cpu_count() or 1)
     print('compare: %d run(s) -> %s (%d figures), %s'
           % (len(out['metrics']), out['metrics_path'], len(out['figures']), out['report']))
     return 0
@@ -34,15 +36,12 @@ def cmd_sweep(args):
     """
     from rosmotor.analysis import sweep
     from rosmotor.core.batch import BatchError
-    from rosmotor.reference_loop import Progress
     try:
         values = sweep.parse_values(args.values)
         sweep.check_param(args.param)
     except sweep.SweepError as e:
         raise _usage_error(str(e))
-    prog = None
-    if not args.quiet:
-        prog = _TickProgress(sys.stderr, Progress)
+    prog = None if args.quiet else _TickProgress(sys.stderr)
     try:
         result = sweep.run_sweep(args.param, values, noise=args.noise, seeds=args.seeds,
                                  duration=args.duration, config=args.config,
@@ -64,16 +63,24 @@ def cmd_sweep(args):
 
 class _TickProgress:
     """
-    Progress of a batch on one line (the batch reports its ticks).
+    Progress of the batches on one line: ticks done, ticks per second.
     """
 
-    def __init__(self, stream, progress_cls):
-        self.stream, self.cls, self.p = stream, progress_cls, None
+    def __init__(self, stream):
+        self.stream = stream
+        self.start = self.last = time.monotonic()
 
     def __call__(self, done, total):
-        if self.p is None or done == 1:
-            self.p = self.cls(self.stream, 1.0, 'sweep (ticks)')
-        self.p(done, total)
+        now = time.monotonic()
+        if now - self.last < 0.5 and done < total:
+            return
+        self.last = now
+        rate = done / max(now - self.start, 1e-9)
+        self.stream.write('\rsweep: tick %d / %d  %6.0f ticks/s ' % (done, total, rate))
+        if done >= total:
+            self.stream.write('\n')
+            self.start = now
+        self.stream.flush()
 
 
 def cmd_paper_report(args):
@@ -112,6 +119,8 @@ def register(sub):
     p.add_argument('--out', required=True, metavar='DIR', help='output directory')
     p.add_argument('--window', type=float, default=10.0, metavar='S',
                    help='start of the metrics window [s] (default 10)')
+    p.add_argument('--jobs', type=int, default=0, metavar='N',
+                   help='processes reading the bags (default: one per CPU)')
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser('sweep', help='batch runs of the reference loop over a parameter grid',

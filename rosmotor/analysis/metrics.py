@@ -361,8 +361,21 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
-def load_runs(paths):
+def load_runs(paths, jobs=1):
     """
-    Read every bag of ``paths``; the first unreadable one raises BagError naming it.
+    Read every bag of ``paths`` (``jobs`` processes); the first unreadable one raises.
+
+    Raises
+    ------
+    rosmotor.bag.BagError
+        Naming the first bag, in the order given, that is not a readable rosmotor run.
     """
-    return [RunData(p) for p in paths]
+    paths = list(paths)
+    jobs = max(1, min(int(jobs), len(paths)))
+    if jobs == 1:
+        return [RunData(p) for p in paths]
+    import concurrent.futures
+    import multiprocessing
+    ctx = multiprocessing.get_context('fork')
+    with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx) as ex:
+        return list(ex.map(RunData, paths))

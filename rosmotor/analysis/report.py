@@ -78,7 +78,7 @@ def _pairs(runs):
 
 
 def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison',
-            sections=None, runs=None):
+            sections=None, runs=None, jobs=1):
     """
     Compare recorded runs: metrics.json, figures (PNG) and report.md in ``out_dir``.
 
@@ -97,6 +97,8 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
         sections placed after the metrics table.
     runs : list of RunData, optional
         Already loaded runs (then ``bags`` is ignored).
+    jobs : int
+        Processes reading the bags.
 
     Returns
     -------
@@ -109,7 +111,7 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
         Naming the first bag that is not a readable rosmotor run.
     """
     if runs is None:
-        runs = load_runs(bags)
+        runs = load_runs(bags, jobs)
     fig_dir = os.path.join(out_dir, 'figures')
     os.makedirs(fig_dir, exist_ok=True)
     from rosmotor.analysis import figures
@@ -419,7 +421,7 @@ def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extr
     extras_duration : float, optional
         Simulated seconds of the batch runs (default: the configuration's).
     jobs : int
-        Worker processes of the batch runs.
+        Worker processes of the batch runs and of reading the bags.
     progress : callable, optional
         ``progress(text)`` for one-line status messages.
 
@@ -441,5 +443,5 @@ def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extr
 
     say('comparing %d bag(s)' % len(bags))
     out = compare(bags, out_dir, title='Ortega, Fang, Romero: I&I vs sliding-mode adaptive '
-                  'observers, reproduced', sections=sections)
+                  'observers, reproduced', sections=sections, jobs=jobs)
     return out['report']
