@@ -11,6 +11,7 @@ import numpy as np
 import yaml
 
 from rosmotor import msgs
+from rosmotor.config import dump_yaml
 
 RUN_FILE = 'rosmotor_run.yaml'
 FORMAT = 'rosmotor-bag-1'
@@ -61,7 +62,7 @@ class BagWriter:
         self._w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         run = dict(run, format=FORMAT)
-        text = yaml.safe_dump(run, sort_keys=False)
+        text = dump_yaml(run)
         self._w.set_custom_data('rosmotor', text)
         try:
             self._w.open()

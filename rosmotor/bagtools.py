@@ -11,10 +11,10 @@ import glob
 import os
 import sys
 
-import yaml
 
 from rosmotor import msgs
 from rosmotor.bag import BagError, read_raw, run_info
+from rosmotor.config import dump_yaml
 
 
 def scan_mcap(path):
@@ -134,8 +134,8 @@ def bag_info(path, stream=sys.stdout):
         for t in topics:
             w('  %-30s %-28s %8d\n' % (t.name, t.msgtype, counts.get(t.name, 0)))
     w('configuration:\n')
-    w(''.join('  ' + line + '\n' for line in yaml.safe_dump(
-        cfg, sort_keys=False, default_flow_style=None).splitlines()))
+    w(''.join('  ' + line + '\n' for line in dump_yaml(
+        cfg, default_flow_style=None).splitlines()))
     return code
 
 

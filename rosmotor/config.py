@@ -6,6 +6,7 @@ module knows each parameter's type, meaning and rule, and is shared by the
 nodes (declaration and on-set validation), the launcher and the reference
 loop. No ROS imports here.
 """
+import copy
 import math
 import os
 from typing import Any, Callable, NamedTuple, Optional
@@ -386,7 +387,7 @@ def load(path=None, overrides=(), base=None):
             # A shared value (dt, duration, ...) means one thing for the whole graph.
             for other, spec in SCHEMA.items():
                 if name in spec:
-                    cfg[other][name] = cfg[node][name]
+                    cfg[other][name] = copy.deepcopy(cfg[node][name])
     validate(cfg)
     return cfg
 
@@ -426,6 +427,19 @@ def parse_override(text):
     return key.strip(), value
 
 
+class _NoAliasDumper(yaml.SafeDumper):
+    # rcl's params-file parser refuses YAML aliases; a shared list must be written out.
+    def ignore_aliases(self, data):
+        return True
+
+
+def dump_yaml(obj, **kwargs):
+    """
+    ``yaml.safe_dump`` without anchors or aliases (rcl cannot read them).
+    """
+    return yaml.dump(obj, Dumper=_NoAliasDumper, sort_keys=False, **kwargs)
+
+
 def to_params_yaml(cfg):
     """
     Render a configuration as a ROS 2 parameters file, one section per node.
@@ -435,7 +449,7 @@ def to_params_yaml(cfg):
         params = {'use_sim_time': True}
         params.update(cfg[node])
         doc[node] = {'ros__parameters': params}
-    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+    return dump_yaml(doc, default_flow_style=None)
 
 
 def ticks(cfg):

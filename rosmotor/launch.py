@@ -16,7 +16,6 @@ import sys
 import tempfile
 import time
 
-import yaml
 
 from rosmotor import config as config_mod
 from rosmotor import domains
@@ -56,6 +55,27 @@ def executable(node):
             return [candidate]
     raise LaunchError('node %s: no executable found (is rosmotor installed? looked in %s)'
                       % (node, ', '.join([os.path.join(sys.prefix, 'lib', 'rosmotor'), bindir])))
+
+
+def _die_with_parent():
+    # Runs in the child before exec: a node never outlives a killed launcher.
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def popen_node(cmd, env, log):
+    """
+    Start one node process: own session (a terminal Ctrl-C reaches only the
+    launcher, which stops the nodes in order), output to ``log``, and SIGTERM
+    should the launcher itself die.
+    """
+    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=_die_with_parent)
 
 
 def check_bag_path(bag):
@@ -99,6 +119,8 @@ class Graph:
         self.workdir = None
         self.lease = None
         self.ended = set()
+        self.stalled = False
+        self.stall_timeout = 60.0
         self.warnings = []
         self._ros = None
 
@@ -113,7 +135,7 @@ class Graph:
         run.update(self.run_extra)
         run_file = os.path.join(self.workdir, 'run.yaml')
         with open(run_file, 'w', encoding='utf-8') as f:
-            yaml.safe_dump(run, f, sort_keys=False)
+            f.write(config_mod.dump_yaml(run))
         cfg = copy.deepcopy(self.cfg)
         self.progress_file = os.path.join(self.workdir, 'progress')
         cfg['recorder'].update(bag=self.bag, run_file=run_file,
@@ -147,12 +169,7 @@ class Graph:
         log = open(os.path.join(self.workdir, node + '.log'), 'wb')
         self.logs[node] = log.name
         try:
-            # Own session: a terminal Ctrl-C reaches the launcher only, which then
-            # stops the nodes in order.
-            self.procs[node] = subprocess.Popen(cmd, env=self.env, stdout=log,
-                                                stderr=subprocess.STDOUT,
-                                                stdin=subprocess.DEVNULL,
-                                                start_new_session=True)
+            self.procs[node] = popen_node(cmd, self.env, log)
         except OSError as e:
             raise LaunchError('node %s failed to start: %s (%s)' % (node, e, ' '.join(cmd)))
         finally:
@@ -187,6 +204,15 @@ class Graph:
         except (OSError, KeyError):
             return ''
         return '\n'.join('    ' + s for s in text[-lines:])
+
+    def _stall_limit(self):
+        """
+        Seconds without a recorded tick after which the run counts as stuck.
+        """
+        # The recorder reports every 100 ticks; start-up of six processes takes a while.
+        rtf = self.cfg['sim_clock']['real_time_factor']
+        paced = 100 * self.cfg['sim_clock']['dt'] / rtf if rtf > 0 else 0.0
+        return max(self.stall_timeout, 3.0 * paced)
 
     def _survivable(self, node):
         """
@@ -266,6 +292,7 @@ class Graph:
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.monotonic()
         last_show = 0.0
+        last_done, last_change = -1, t0
         code = 0
         try:
             for node in self._nodes():
@@ -298,6 +325,13 @@ class Graph:
                     if show_progress:
                         self._show(done, t0)
                     last_show = now
+                    if done != last_done:
+                        last_done, last_change = done, now
+                    elif now - last_change > self._stall_limit():
+                        self.stream.write('\nlaunch: no progress for %.0f s (stuck at tick %d); '
+                                          'stopping the run\n' % (now - last_change, done))
+                        self.stalled = True
+                        break
                 time.sleep(0.05)
         finally:
             self.stop_all()
@@ -315,6 +349,8 @@ class Graph:
             self._show(done, t0, final=True)
         self.ticks_recorded = done
         self.wall = time.monotonic() - t0
+        if self.stalled:
+            return 1
         if self.failed:
             for node in self.failed:
                 rc = self.procs[node].returncode
@@ -347,8 +383,9 @@ def cmd_launch(args):
         print('launch: stopped at tick %d; bag %s holds every tick up to the stop'
               % (g.ticks_recorded, bag), file=sys.stderr)
     else:
+        why = ', '.join(g.failed) or ('no progress' if g.stalled else 'see above')
         print('launch: run failed (%s); bag %s holds %d ticks'
-              % (', '.join(g.failed), bag, g.ticks_recorded), file=sys.stderr)
+              % (why, bag, g.ticks_recorded), file=sys.stderr)
     return code
 
 

@@ -151,7 +151,7 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     Returns the exit code (0 when every tick was re-estimated).
     """
     from rclpy.node import Node
-    from rosmotor.launch import check_bag_path, executable
+    from rosmotor.launch import check_bag_path, executable, popen_node
     from rosmotor.nodes.base import LOCKSTEP_QOS, MSG_TYPES
     run, raw, cfg, n = _load(path)
     check_bag_path(out)
@@ -236,10 +236,8 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     with _Session() as s:
         env = domains.child_env(int(os.environ['ROS_DOMAIN_ID']))
         log = open(os.path.join(workdir, observer + '.log'), 'wb')
-        proc = subprocess.Popen(executable(observer) + ['--ros-args', '--params-file',
-                                                         params_file],
-                                env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+        proc = popen_node(executable(observer) + ['--ros-args', '--params-file', params_file],
+                          env, log)
         log.close()
         t0 = time.monotonic()
         writer = BagWriter(out, [observer], info)

@@ -77,10 +77,12 @@ class SimClockNode(RosmotorNode):
 
     def _advance(self):
         while self.k >= 0 and not self.done and self.got.get(self.k, 0) & self.full == self.full:
-            if self.k == self.n - 1:
-                self.done = True
-                return
             window = self.cfg['recorder_window']
+            if self.k == self.n - 1:
+                # Stay until the recorder holds the last tick: our /clock history
+                # must outlive every subscriber still catching up.
+                self.done = not window or self.recorded >= self.k
+                return
             if window and self.recorded < self.k + 1 - window:
                 return
             if self._wait() > 0.0:
