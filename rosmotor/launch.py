@@ -397,9 +397,78 @@ def cmd_param(args):
     return set_parameter(args.node, args.name, args.value, timeout=args.timeout)
 
 
+def cmd_paper(args):
+    """
+    ``rosmotor paper``: the four paper runs through the ROS 2 graph, then the report.
+    """
+    from rosmotor.analysis.report import paper_configs, paper_report
+    out = os.path.abspath(args.out or os.path.join(
+        'paper', time.strftime('%Y%m%d-%H%M%S')))
+    if os.path.exists(os.path.join(out, 'bags')):
+        raise LaunchError('paper: %s already holds bags (choose a new --out)' % out)
+    os.makedirs(os.path.join(out, 'bags'))
+    overrides = [config_mod.parse_override(p) for p in args.param]
+    if args.duration is not None:
+        overrides.append(('sim_clock.duration', args.duration))
+    runs = paper_configs(args.config, overrides)
+    exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+    jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
+    pending = list(runs)
+    active = {}
+    bags, failed = [], []
+    t0 = time.monotonic()
+    try:
+        while pending or active:
+            while pending and len(active) < jobs:
+                name, cfg = pending.pop(0)
+                bag = os.path.join(out, 'bags', name)
+                cfg_file = os.path.join(out, 'bags', name + '.yaml')
+                with open(cfg_file, 'w', encoding='utf-8') as f:
+                    f.write(config_mod.to_params_yaml(cfg))
+                cmd = [exe, 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
+                if not args.multi_process:
+                    cmd.append('--composed')
+                env = dict(os.environ)
+                env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
+                print('paper: run %s started' % name, file=sys.stderr)
+                active[name] = (subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
+                                                 stderr=subprocess.PIPE, text=True), bag,
+                                time.monotonic())
+            for name, (p, bag, started) in list(active.items()):
+                if p.poll() is None:
+                    continue
+                outs, errs = p.communicate()
+                del active[name]
+                if p.returncode != 0:
+                    failed.append(name)
+                    print('paper: run %s failed:\n%s' % (name, errs.strip()), file=sys.stderr)
+                else:
+                    bags.append(bag)
+                    print('paper: run %s done in %.0f s (%s)'
+                          % (name, time.monotonic() - started, outs.strip()), file=sys.stderr)
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        for p, _, _ in active.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p, _, _ in active.values():
+            p.wait(timeout=120)
+        raise
+    if failed:
+        raise LaunchError('paper: run(s) %s failed; the report needs all four' % ', '.join(failed))
+    wall_runs = time.monotonic() - t0
+    print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
+          file=sys.stderr)
+    path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
+                        extras=not args.no_extras, jobs=os.cpu_count() or 1,
+                        progress=lambda text: print('paper: %s' % text, file=sys.stderr))
+    print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
+    return 0
+
+
 def register(sub):
     """
-    Add ``launch`` and ``param`` to the command line.
+    Add ``launch``, ``paper`` and ``param`` to the command line.
     """
     from rosmotor.cli import add_run_flags
     p = sub.add_parser('launch', help='run the ROS 2 node graph, recorded to a bag')
@@ -410,6 +479,20 @@ def register(sub):
                    help='re-run the experiment a bag recorded (flags still override)')
     p.add_argument('--quiet', action='store_true', help='no progress line')
     p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser('paper', help="the four paper runs through the graph, then the report")
+    p.add_argument('--out', metavar='DIR', help='output directory (default paper/<time>)')
+    p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file (default paper.yaml)')
+    p.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                   help='set any node parameter for all four runs (repeatable)')
+    p.add_argument('--duration', type=float, metavar='S', help='simulated seconds per run')
+    p.add_argument('--multi-process', action='store_true',
+                   help='one process per node (default: each run composed in one process)')
+    p.add_argument('--jobs', type=int, metavar='N',
+                   help='runs at a time (default: one per core)')
+    p.add_argument('--no-extras', action='store_true',
+                   help='skip the Monte-Carlo and excitation runs of the report')
+    p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser('param', help='parameters of a running node')
     psub = p.add_subparsers(dest='action', metavar='ACTION')
