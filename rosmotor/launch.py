@@ -48,13 +48,18 @@ def executable(node):
     """
     if _ros2_knows_rosmotor():
         return ['ros2', 'run', 'rosmotor', node]
-    bindir = os.path.dirname(sys.executable)
-    for candidate in (os.path.join(sys.prefix, 'lib', 'rosmotor', node),
-                      os.path.join(bindir, node)):
+    # Beside the running rosmotor first (a colcon install's lib/rosmotor), then the
+    # ament prefixes, then this environment's.
+    dirs = [os.path.dirname(os.path.abspath(sys.argv[0]))] if sys.argv and sys.argv[0] else []
+    dirs += [os.path.join(p, 'lib', 'rosmotor')
+             for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    dirs += [os.path.join(sys.prefix, 'lib', 'rosmotor'), os.path.dirname(sys.executable)]
+    for d in dirs:
+        candidate = os.path.join(d, node)
         if os.path.isfile(candidate) and os.access(candidate, os.X_OK):
             return [candidate]
     raise LaunchError('node %s: no executable found (is rosmotor installed? looked in %s)'
-                      % (node, ', '.join([os.path.join(sys.prefix, 'lib', 'rosmotor'), bindir])))
+                      % (node, ', '.join(dirs)))
 
 
 def _die_with_parent():

@@ -59,3 +59,21 @@ def test_colcon_build_installs_the_executables(tmp_path):
                          text=True, timeout=120)
     assert ref.returncode == 0, ref.stderr
     assert os.path.isfile(os.path.join(bag, 'metadata.yaml'))
+    # Each node executable starts (its --help needs rclpy and the package), and the
+    # launcher beside them runs a short graph from these executables.
+    for name in EXECUTABLES[1:]:
+        r = subprocess.run([str(lib / name), '--help'], cwd=str(tmp_path), env=run_env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and 'usage: %s' % name in r.stdout, (name, r.stdout, r.stderr)
+    from rosmotor.domains import child_env, lease
+    held = lease()
+    try:
+        graph_bag = str(tmp_path / 'graph')
+        r = subprocess.run([str(lib / 'rosmotor'), 'launch', '--quiet', '--duration', '0.2',
+                            '--bag', graph_bag], cwd=str(tmp_path),
+                           env=child_env(held.domain_id, run_env), capture_output=True,
+                           text=True, timeout=120)
+    finally:
+        held.release()
+    assert r.returncode == 0, r.stderr
+    assert '200 ticks' in r.stdout
