@@ -1,0 +1,279 @@
+"""
+In-process benchmarks: core, reference loop, batch sweep, scalar baseline, report.
+
+The plain-Python scalar loop here is the batch's baseline, written apart from
+rosmotor.core.
+"""
+import math
+import os
+import shutil
+import tempfile
+import time
+
+
+def paper_config(duration, overrides=()):
+    """
+    The paper scenario (config/paper.yaml) for ``duration`` simulated seconds.
+    """
+    from rosmotor import config as config_mod
+    return config_mod.load(None, [('sim_clock.duration', float(duration))] + list(overrides))
+
+
+def core_per_tick(ticks=10000):
+    """
+    Wall time per tick of plant + both observers + controller (rosmotor.core.loop).
+
+    Runs the tick of SPEC section 3 with the paper's 10 RK4 substeps, timing
+    each component.
+
+    Returns
+    -------
+    dict
+        ``ticks``, ``substeps``, ``us_per_tick`` and ``us`` ``{component: us per tick}``.
+    """
+    from rosmotor.core.loop import Controller, make_observer, Plant
+    cfg = paper_config(ticks * 1e-3)
+    plant = Plant(cfg['plant'])
+    ii = make_observer('ii_observer', cfg['ii_observer'])
+    sm = make_observer('sm_observer', cfg['sm_observer'])
+    ctl = Controller(cfg['controller'])
+    clock = time.perf_counter
+    spent = {'plant': 0.0, 'ii_observer': 0.0, 'sm_observer': 0.0, 'controller': 0.0}
+    u = y_prev = x2_prev = None
+    t_start = clock()
+    for k in range(ticks):
+        t0 = clock()
+        if k:
+            plant.advance(u)
+        y = plant.measure()
+        x2 = plant.x[1]
+        t1 = clock()
+        if k:
+            ii.advance(y_prev, u)
+        e_ii = ii.estimate(y)
+        t2 = clock()
+        if k:
+            sm.advance(y_prev, u, x2_prev)
+        sm.estimate(y)
+        t3 = clock()
+        active, _ = ctl.select(k)
+        u = ctl.torque(k, y, e_ii, ctl.reference(k))
+        t4 = clock()
+        spent['plant'] += t1 - t0
+        spent['ii_observer'] += t2 - t1
+        spent['sm_observer'] += t3 - t2
+        spent['controller'] += t4 - t3
+        y_prev, x2_prev = y, x2
+    total = clock() - t_start
+    return {'ticks': ticks, 'substeps': cfg['plant']['substeps'],
+            'us_per_tick': 1e6 * total / ticks,
+            'us': {k: 1e6 * v / ticks for k, v in spent.items()}}
+
+
+def reference_loop(duration):
+    """
+    ``rosmotor reference``'s loop (rosmotor.reference_loop.run_to_bag), bag included.
+
+    Returns
+    -------
+    dict
+        ``ticks``, ``wall``, ``ticks_per_s``, ``wall_150s`` (extrapolated to the
+        paper's 150 s run).
+    """
+    from rosmotor.reference_loop import run_to_bag
+    cfg = paper_config(duration)
+    tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
+    try:
+        t0 = time.perf_counter()
+        n = run_to_bag(cfg, os.path.join(tmp, 'bag'))
+        wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    rate = n / wall
+    return {'ticks': n, 'wall': wall, 'ticks_per_s': rate, 'wall_150s': 150000.0 / rate}
+
+
+# -- the scalar baseline: one run, plain floats, the math module -------------
+
+def _plant(x, u, th1, th2, vt):
+    return (x[1], -th1 * x[1] - th2 * math.tanh(vt * x[1]) + u)
+
+
+def _logcosh(z):
+    a = abs(z)
+    return a + math.log1p(math.exp(-2.0 * a)) - math.log(2.0)
+
+
+def _ii_out(x, y, k1, vt):
+    xh2 = x[0] + k1 * y
+    th1 = x[1] - vt / (2.0 * k1) * xh2 ** 2
+    th2 = x[2] - _logcosh(vt * xh2) / k1
+    return xh2, th1, th2
+
+
+def _ii(x, y, u, k1, vt):
+    xh2, th1, th2 = _ii_out(x, y, k1, vt)
+    tz = math.tanh(vt * xh2)
+    dx2 = -(th1 + k1) * xh2 - th2 * tz + u
+    g = vt / k1 * (dx2 + k1 * xh2)
+    return (dx2, g * xh2, g * tz)
+
+
+def _sign(z):
+    return 1.0 if z > 0 else (-1.0 if z < 0 else 0.0)
+
+
+def _sm(x, y, u, x2, c1, c2, tb1, tb2, vt):
+    xh1, xh2, d1, d2, g11, g12, g22 = x
+    e = y - xh1
+    s = _sign(e)
+    phi1, phi2 = -xh2, -math.tanh(vt * x2)
+    gp1 = g11 * phi1 + g12 * phi2
+    gp2 = g12 * phi1 + g22 * phi2
+    w = -(phi1 * d1 + phi2 * d2) + c1 * s
+    return (xh2 + c2 * math.sqrt(abs(e)) * s, u + phi1 * tb1 + phi2 * tb2 + c1 * s,
+            gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
+
+
+def _rk4(f, x, dt, substeps, *args):
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = f(x, *args)
+        k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], *args)
+        k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], *args)
+        k4 = f([a + h * b for a, b in zip(x, k3)], *args)
+        x = [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e)
+             for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+    return x
+
+
+def _ref(t):
+    if t < 50.0:
+        return 1.0, 0.0
+    if t < 90.0:
+        return 1.5, 0.0
+    if t < 110.0:
+        return 1.5 - (t - 90.0) / 20.0, -0.05
+    return 0.5, 0.0
+
+
+def scalar_loop(duration, dt=1e-3, substeps=10):
+    """
+    The paper scenario (noise-free, I&I active, SM in standby) in plain Python.
+
+    The baseline of the batch: one run, floats and ``math``, a textbook RK4
+    over lists with the same substeps; written apart from rosmotor.core.
+
+    Returns
+    -------
+    dict
+        ``ticks``, ``wall``, ``run_s_per_s`` (simulated seconds per wall
+        second), ``final`` (x1, x2, u at the last tick).
+    """
+    th1, th2, vt = 0.4, 1.0, 100.0
+    k1 = 1.0
+    c1, c2, tb1, tb2 = 0.5, 25.0, 0.2, 0.5
+    a1, a2 = 0.49, 1.4
+    n = int(round(duration / dt))
+    x = [0.1, 0.5]
+    xi = [0.0, 0.0, 0.0]
+    xs = [0.0, 0.1, -0.5 - tb1, -9.306852821501208 - tb2, 500.0, 0.0, 500.0]
+    u = y_prev = x2_prev = 0.0
+    t0 = time.perf_counter()
+    for k in range(n):
+        if k:
+            x = _rk4(_plant, x, dt, substeps, u, th1, th2, vt)
+            xi = _rk4(_ii, xi, dt, substeps, y_prev, u, k1, vt)
+            xs = _rk4(_sm, xs, dt, substeps, y_prev, u, x2_prev, c1, c2, tb1, tb2, vt)
+        y = x[0]
+        xh2, e1, e2 = _ii_out(xi, y, k1, vt)
+        r, dr = _ref(k * dt)
+        u = e1 * xh2 + e2 * math.tanh(vt * xh2) - a1 * (y - r) - a2 * (xh2 - dr)
+        y_prev, x2_prev = y, x[1]
+    wall = time.perf_counter() - t0
+    return {'ticks': n, 'wall': wall, 'run_s_per_s': n * dt / wall,
+            'final': (x[0], x[1], u)}
+
+
+def batch_sweep(runs, duration, jobs=1):
+    """
+    Throughput of the vectorised batch (rosmotor.analysis.sweep.run_configs).
+
+    ``runs`` paper-scenario runs with ii_observer.k1 spread over [0.5, 2], both
+    observers, run in ``jobs`` worker processes.
+
+    Returns
+    -------
+    dict
+        ``runs``, ``duration``, ``jobs``, ``wall``, ``run_s_per_s``.
+    """
+    from rosmotor.analysis.sweep import run_configs
+    cfgs = [paper_config(duration, [('ii_observer.k1', 0.5 + 1.5 * i / max(1, runs - 1))])
+            for i in range(runs)]
+    _, stats = run_configs(cfgs, jobs=jobs)
+    return {'runs': runs, 'duration': duration, 'jobs': jobs, 'wall': stats['wall'],
+            'run_s_per_s': stats['throughput']}
+
+
+def paper_bags(out_dir, duration):
+    """
+    The four paper runs (I&I and SM, noise-free and noisy) by the reference loop.
+    """
+    from rosmotor.reference_loop import run_to_bag
+    bags = []
+    for obs in ('ii_observer', 'sm_observer'):
+        for noise in (0.0, 3e-4):
+            cfg = paper_config(duration, [('controller.active_observer', obs),
+                                          ('plant.noise', noise)])
+            bags.append(os.path.join(out_dir, '%s-noise%g' % (obs, noise)))
+            run_to_bag(cfg, bags[-1])
+    return bags
+
+
+def report_time(durations, extras_duration, jobs=None):
+    """
+    Wall time of the paper report (``paper_report``), extrapolated to 150 s runs.
+
+    The comparison (bags read, metrics, figures) is timed on the four paper
+    bags of each of the two ``durations`` (recorded first by the reference
+    loop, not timed) and a line ``a + b * duration`` through the two points
+    gives its cost at 150 s. The batch runs beyond the paper (the report's
+    Monte-Carlo and persistent-excitation section, the same configurations
+    and jobs) are timed at ``extras_duration`` and scaled by ticks, as the
+    batch costs the same per tick throughout a run.
+
+    Returns
+    -------
+    dict
+        ``points`` ``[(duration, wall), ...]`` of the comparison, ``compare_150s``,
+        ``extras`` ``(duration, wall, runs)``, ``extras_150s``, ``wall_150s``, ``jobs``.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    from rosmotor.analysis import figures  # noqa: F401  (imports outside the timing)
+    from rosmotor.analysis.report import beyond_configs, paper_report
+    from rosmotor.core.batch import simulate_parallel
+    jobs = jobs or os.cpu_count() or 1
+    points = []
+    for d in durations:
+        tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
+        try:
+            bags = paper_bags(tmp, d)
+            t0 = time.perf_counter()
+            paper_report(bags, os.path.join(tmp, 'report'), extras=False)
+            points.append((d, time.perf_counter() - t0))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    (d1, w1), (d2, w2) = points[0], points[-1]
+    per = max(0.0, (w2 - w1) / (d2 - d1))
+    compare = max(0.0, w1 - per * d1) + per * 150.0
+    cfgs = [c for *_, c in beyond_configs(duration=extras_duration)]
+    n = int(round(extras_duration / cfgs[0]['sim_clock']['dt']))
+    t0 = time.perf_counter()
+    simulate_parallel(cfgs, jobs=jobs, record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
+                      record_every=max(1, n // 1500))
+    w_extras = time.perf_counter() - t0
+    extras = w_extras * 150.0 / extras_duration
+    return {'points': points, 'compare_150s': compare, 'compare_per_sim_s': per,
+            'extras': (extras_duration, w_extras, len(cfgs)), 'extras_150s': extras,
+            'wall_150s': compare + extras, 'jobs': jobs}
