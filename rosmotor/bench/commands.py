@@ -1,0 +1,52 @@
+"""
+``rosmotor bench``: measure the transport, the graph and the core; write BENCHMARKS.md.
+"""
+import sys
+
+
+def cmd_bench(args):
+    """
+    ``rosmotor bench [--quick] [--out FILE]``.
+    """
+    from rosmotor.bench import plan as plan_mod
+    from rosmotor.bench import procs, report, runner
+    plan = plan_mod.QUICK if args.quick else plan_mod.FULL
+    if args.repeat:
+        plan = plan._replace(repeat=args.repeat)
+    command = 'rosmotor bench' + (' --quick' if args.quick else '') + (
+        ' --repeat %d' % args.repeat if args.repeat else '') + (
+        ' --out %s' % args.out if args.out != 'BENCHMARKS.md' else '')
+
+    def say(key, text):
+        print('bench: %s' % text, flush=True)
+    try:
+        results = runner.run(plan, say)
+    except procs.BenchError as e:
+        print('rosmotor bench: %s' % e, file=sys.stderr)
+        return 1
+    print('')
+    print(report.text_table(results))
+    with open(args.out, 'w', encoding='utf-8') as f:
+        f.write(report.markdown(results, command))
+    print('\nbench: wrote %s' % args.out)
+    return 0
+
+
+def register(sub):
+    """
+    Add ``bench`` to the subcommand parsers ``sub``.
+    """
+    p = sub.add_parser('bench', help='benchmarks: DDS hop, lockstep floor, graph, core, batch',
+                       description='Measures, in one run: the ping-pong round trip, the '
+                       'lockstep skeleton (5 processes and composed), the product graph '
+                       '(multi-process and composed), the core per tick, the reference loop, '
+                       'the batch sweep against a plain-Python loop, cost against duration '
+                       'and memory, and the estimate of `rosmotor paper`; prints the ratios '
+                       'and writes a markdown report.')
+    p.add_argument('--quick', action='store_true',
+                   help='short durations (about two minutes; for tests)')
+    p.add_argument('--repeat', type=int, default=0, metavar='N',
+                   help='ROS measurements: best of N runs (default 2, --quick 1)')
+    p.add_argument('--out', default='BENCHMARKS.md', metavar='FILE',
+                   help='markdown report (default BENCHMARKS.md)')
+    p.set_defaults(func=cmd_bench)

@@ -1,0 +1,152 @@
+"""
+The prose of BENCHMARKS.md around the tables, with the measured numbers.
+
+Where the time goes, what was done, and what each proposed change is worth.
+"""
+
+
+def load_note(r):
+    """
+    A remark on the load of the shared machine, for the machine line.
+    """
+    peak = max(r['load_before'], r['load_after'])
+    if peak > 1.5:
+        return (' (a shared machine: other test runs were active, so absolute numbers are '
+                'pessimistic and vary between runs; ratios measured in one run are the more '
+                'telling)')
+    return ''
+
+
+def _batch_fit(r):
+    """
+    ``(fixed us per tick, us per run-tick, runs needed for 100x)`` of the batch rows.
+    """
+    pts = [(b['runs'], b['wall'] / (b['duration'] * 1e3)) for b in r['batch']]
+    if len(pts) < 2:
+        return None
+    (b1, w1), (b2, w2) = pts[-2], pts[-1]
+    per = max((w2 - w1) / (b2 - b1), 1e-12)
+    fixed = max(w1 - per * b1, 0.0)
+    dt = 1e-3
+    goal = 100.0 * r['scalar']['run_s_per_s']
+    need = goal * fixed / (dt - goal * per) if dt > goal * per else float('inf')
+    return 1e6 * fixed, 1e6 * per, need
+
+
+def sections(r):
+    """
+    Markdown lines of the sections after the tables.
+    """
+    sk, pr, prof = r['skeleton'], r['product'], r['profile']
+    us_c = 1e6 / pr['composed']['steady_ticks_per_s']
+    us_m = 1e6 / pr['multi']['steady_ticks_per_s']
+    md = ['', '## Where the time goes', '',
+          'cProfile of the composed product graph (%g s simulated; %.0f ticks/s under the '
+          'profiler). Shares of the running loop (start-up excluded), builtins charged to '
+          'their callers; the last column scales the shares to the unprofiled composed '
+          'tick of %.0f us (the profiler inflates Python calls more than C calls, so the '
+          'Python rows are somewhat overstated).' % (prof['graph_s'], prof['graph_rate'], us_c),
+          '', '| where | share | us per tick |', '|---|---|---|']
+    for cat, share, us in prof['graph_shares']:
+        md.append('| %s | %.0f%% | %.0f |' % (cat, 100 * share, us))
+    md += ['', 'Functions with the most own time (composed graph, profiled run):', '',
+           '| function | own s | calls |', '|---|---|---|']
+    for name, tt, calls in prof['graph_top']:
+        md.append('| `%s` | %.2f | %d |' % (name, tt, calls))
+    c = r['core']
+    md += ['', 'The core alone (no ROS), %.1f us per tick: %s us. Own time of its functions '
+           '(cProfile):' % (c['us_per_tick'], ', '.join('%s %.1f' % kv
+                                                        for kv in c['us'].items())), '',
+           '| function | own s | calls |', '|---|---|---|']
+    for name, tt, calls in prof['core_top']:
+        md.append('| `%s` | %.2f | %d |' % (name, tt, calls))
+
+    base = r['whatif'][0][1]['steady_ticks_per_s']
+    md += ['', '## What the spin loop and the TimeSources cost', '',
+           'The composed skeleton (5 nodes, no math) with one change at a time to the '
+           'machinery the product shares with it:', '',
+           '| composed skeleton | ticks/s | us per tick | vs as-is |', '|---|---|---|---|']
+    for label, m in r['whatif']:
+        rate = m['steady_ticks_per_s']
+        md.append('| %s | %.0f | %.0f | %.2fx |' % (label, rate, 1e6 / rate, rate / base))
+    md += ['', 'Per tick, each of the 6 nodes with `use_sim_time` receives /clock through '
+           'its own TimeSource: one more executor event, a Clock message built in Python and '
+           '`set_ros_time_override` per node and tick. The loop of '
+           '`rosmotor.nodes.base.spin` returns to Python for every event (22 events a tick '
+           'in the skeleton, 33 in the product with the recorder), calls `until()` and the '
+           'clock\'s `poll()` after each.']
+
+    md += ['', '## Already done', '',
+           '- RK4 as straight-line code generated per state length (bit-identical results): '
+           'about 1.6x faster core.',
+           '- The spin loop polls only nodes with timed work (the clock) and checks the '
+           'context every 64 events: composed went from about 456 to about 750 ticks/s on a '
+           'loaded machine.',
+           '- Raw CDR on every lockstep topic (no message objects), noise drawn in blocks.']
+
+    fit = _batch_fit(r)
+    md += ['', '## Proposals (for the owners of rosmotor/nodes and rosmotor/core)', '',
+           'Measured above; in order of what they are worth per tick.', '']
+    wi = {label: m['steady_ticks_per_s'] for label, m in r['whatif']}
+    shared = r['whatif'][1][1]['steady_ticks_per_s']
+    fut = r['whatif'][2][1]['steady_ticks_per_s']
+    both = r['whatif'][3][1]['steady_ticks_per_s']
+    md += [
+        '1. **One TimeSource per process in the composed graph** (`rosmotor/nodes/composed.py`,'
+        ' after `build`): `shared = nodes[0]._time_source`; for every other node '
+        '`n._time_source.detach_node(); shared.attach_clock(n.get_clock())`. Every node keeps '
+        '`use_sim_time: true` and a clock on sim time; only one /clock subscription is '
+        'left. Skeleton: %.0f -> %.0f ticks/s (%.2fx). In the multi-process graph the '
+        'same saving needs each node to set its clock from the /clock or stamps it already '
+        'receives; not proposed, as the SPEC asks for `use_sim_time`.'
+        % (base, shared, shared / base),
+        '2. **Keep the event loop in C++** (`rosmotor/nodes/base.py` `spin`): run '
+        '`executor.spin_until_future_complete(future, timeout_sec=0.5)` in the loop, with a '
+        '`rclpy.task.Future` that the nodes complete when they set `done` or `exit_code` '
+        '(a `done` property or a `finish()` method on RosmotorNode), instead of a Python '
+        '`spin_once` + `until()` + `poll()` per event. The clock\'s timed work (tick 0, '
+        'pacing at `real_time_factor`) moves to a timer on a steady clock '
+        '(`create_timer(period, cb, clock=rclpy.clock.Clock(clock_type=ClockType.'
+        'STEADY_TIME))`) or is published before the spin. Skeleton: %.0f -> %.0f ticks/s '
+        '(%.2fx); with proposal 1: %.0f ticks/s (%.2fx). The stop stays by done flags (a '
+        'future, never an exception in a callback); the stop path must be tested as today.'
+        % (base, fut, fut / base, both, both / base),
+        '3. **`composed.until`** evaluates `any(n.exit_code for n in nodes)` after every '
+        'event (about 0.7 million generator steps in the 5 s profile): let `diverged()` and '
+        'the recorder set one flag, and test that flag. Falls out of proposal 2.',
+        '4. **Fixed-layout CDR on the hot topics** (`rosmotor/msgs.py`): every lockstep '
+        'JointState has a fixed layout (frame_id and names fixed per topic), so encoding can '
+        'be a pre-built template with the stamp and the doubles packed at known offsets '
+        '(one `struct.pack_into` or `head + pack(...) + tail`, as the skeleton does), and '
+        'decoding a length/prefix check against the template plus one `unpack_from` at the '
+        'known offset, falling back to the general decoder when the check fails. Encode and '
+        'decode are about %.0f us of the composed tick (table above) and run in every '
+        'process of the multi-process graph.'
+        % sum(us for cat, _, us in prof['graph_shares'] if cat.startswith('CDR')),
+        '5. **Core: scalar fast path of the models** (`rosmotor/core/models.py`, '
+        '`integrate.py`): the I&I observer costs %.1f us per tick against %.1f us for the '
+        'plant, because `ii_f` calls `ii_output` and `logcosh` through `p.ops` every stage '
+        '(40 stages a tick). Generating, like the RK4, one straight-line function per model '
+        'for floats (model body inlined into the RK4 stage, `math.tanh` and parameters bound '
+        'as locals once per `advance`) removes 3 calls and about 10 attribute look-ups per '
+        'stage; the same generation keeps the array path for the batch.'
+        % (c['us']['ii_observer'], c['us']['plant']),
+    ]
+    if fit is not None:
+        fixed, per, need = fit
+        md.append(
+            '6. **Batch** (`rosmotor/core/batch.py`): the batch costs about %.0f us per tick '
+            'whatever its size plus %.2f us per run-tick, so it is bound by numpy call '
+            'overhead (some 60 array operations per RK4 stage, 40 stages a tick) until '
+            'batches are large: 100x the scalar loop needs about %s runs in one batch. '
+            'Fewer operations per stage (the 12 `d[...] = v` row copies of `_StackedRK4._f` '
+            'could go by letting the models write into the stage rows) lowers the fixed '
+            'part; `rosmotor sweep` also splits a batch over the CPUs (jobs), which halves '
+            'the batch size per process.'
+            % (fixed, per, '%.0f' % need if need != float('inf') else 'more than any'))
+    md += ['', 'Multi-process: the 6 node processes share 2 cores, so every microsecond of '
+           'Python per message in any node lowers the tick rate; the product tick is %.0f us '
+           'against %.0f us for the skeleton in the same layout.'
+           % (us_m, 1e6 / sk['multi']['steady_ticks_per_s'])]
+    del wi
+    return md

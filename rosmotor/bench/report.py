@@ -1,0 +1,226 @@
+"""
+The tables of ``rosmotor bench``: rows, ratios against the targets, BENCHMARKS.md.
+"""
+import math
+import os
+import platform
+import time
+
+PAPER_TICKS = 150000
+PAPER_RUNS = 4
+
+
+def _cpu():
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    return line.split(':', 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or 'unknown CPU'
+
+
+def _rclpy_version():
+    try:
+        from importlib.metadata import version
+        return version('ros-jazzy-rclpy')
+    except Exception:  # noqa: B902  (any failure: just not shown)
+        return 'unknown'
+
+
+def paper_estimate(product, report_s):
+    """
+    Seconds of ``rosmotor paper``: four 150 s graph runs (start-up each) and the report.
+    """
+    run = product['startup_s'] + PAPER_TICKS / product['steady_ticks_per_s']
+    return PAPER_RUNS * run + report_s
+
+
+def ratios(r):
+    """
+    The ratios and targets: ``[(key, label, value, target text, holds)]``.
+
+    ``holds`` is None where there is no target.
+    """
+    sk, pr = r['skeleton'], r['product']
+    rate = {k: v['steady_ticks_per_s'] for k, v in pr.items()}
+    srate = {k: v['steady_ticks_per_s'] for k, v in sk.items()}
+    lin = r['linear']
+    d_ratio = lin['long']['duration'] / lin['short']['duration']
+    durations = (lin['long']['duration'], lin['short']['duration'])
+    big = r['batch'][-1]
+    scalar = r['scalar']['run_s_per_s']
+    est_multi = paper_estimate(pr['multi'], r['report']['wall_150s'])
+    est_comp = paper_estimate(pr['composed'], r['report']['wall_150s'])
+    out = [
+        ('product_skeleton_multi', 'product / skeleton, multi-process',
+         rate['multi'] / srate['multi'], '>= 0.7', rate['multi'] / srate['multi'] >= 0.7),
+        ('product_skeleton_composed', 'product / skeleton, composed',
+         rate['composed'] / srate['composed'], '>= 0.7',
+         rate['composed'] / srate['composed'] >= 0.7),
+        ('product_skeleton_rec_multi', 'product / skeleton with recorder sink, multi-process',
+         rate['multi'] / srate['multi_rec'], '', None),
+        ('product_skeleton_rec_composed', 'product / skeleton with recorder sink, composed',
+         rate['composed'] / srate['composed_rec'], '', None),
+        ('composed_multi_product', 'composed / multi-process, product',
+         rate['composed'] / rate['multi'], '>= 3', rate['composed'] / rate['multi'] >= 3),
+        ('composed_multi_skeleton', 'composed / multi-process, skeleton',
+         srate['composed'] / srate['multi'], '', None),
+        ('core_us', 'core per tick [us]', r['core']['us_per_tick'], '<= 100',
+         r['core']['us_per_tick'] <= 100),
+        ('batch_scalar', 'batch (%d runs) / scalar loop' % big['runs'],
+         big['run_s_per_s'] / scalar, '>= 100', big['run_s_per_s'] / scalar >= 100),
+        ('linear_rate', 'steady ticks/s, %g s / %g s run' % durations,
+         lin['long']['steady_ticks_per_s'] / lin['short']['steady_ticks_per_s'], '~ 1',
+         abs(lin['long']['steady_ticks_per_s'] / lin['short']['steady_ticks_per_s'] - 1)
+         <= 0.25),
+        ('linear_wall', 'wall time ratio, %g s / %g s run (start-up included)' % durations,
+         lin['long']['wall'] / lin['short']['wall'], '~ %g' % d_ratio,
+         abs(lin['long']['wall'] / lin['short']['wall'] / d_ratio - 1) <= 0.25),
+        ('linear_rss', 'peak RSS, %g s / %g s run' % durations,
+         lin['long']['peak_rss_total_mb'] / lin['short']['peak_rss_total_mb'], '~ 1',
+         lin['long']['peak_rss_total_mb'] / lin['short']['peak_rss_total_mb'] <= 1.2),
+        ('paper_multi', '`rosmotor paper` estimate, multi-process [min]', est_multi / 60.0,
+         '<= 10', est_multi <= 600),
+        ('paper_composed', '`rosmotor paper` estimate, composed [min]', est_comp / 60.0,
+         '<= 10', est_comp <= 600),
+    ]
+    return out
+
+
+def _verdict(holds, value, target):
+    if holds is None:
+        return ''
+    if holds:
+        return 'holds'
+    try:
+        goal = float(target.split()[-1])
+    except ValueError:
+        return 'misses'
+    if target.startswith('>='):
+        return 'misses (%.0f%% short)' % (100 * (1 - value / goal))
+    if target.startswith('<='):
+        return 'misses (%.1fx over)' % (value / goal)
+    return 'misses'
+
+
+def _all(m, spec='%.0f'):
+    vals = m.get('all', [])
+    if len(vals) < 2:
+        return ''
+    return ' (runs: %s)' % ', '.join(spec % v for v in vals)
+
+
+def rows(r):
+    """
+    The measurement rows: ``(label, layout, result, per tick or hop)``.
+    """
+    pp, sk, pr = r['pingpong'], r['skeleton'], r['product']
+    out = [('ping-pong round trip (raw CDR, EventsExecutor)', '2 processes',
+            '%.0f us median, %.0f us mean%s'
+            % (pp['median_us'], pp['mean_us'], _all(pp, '%.0f us')),
+            'hop %.0f us' % (pp['median_us'] / 2))]
+    for key, layout in (('multi', '5 processes'), ('composed', '1 process'),
+                        ('multi_rec', '6 processes'), ('composed_rec', '1 process')):
+        m = sk[key]
+        name = 'lockstep skeleton' + (' + recorder sink' if key.endswith('rec') else '')
+        out.append((name, layout, '%.0f ticks/s%s' % (m['steady_ticks_per_s'], _all(m)),
+                    '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
+    for key, layout in (('multi', '6 processes'), ('composed', '1 process')):
+        m = pr[key]
+        out.append(('product graph, %g s simulated' % m['duration'], layout,
+                    '%.0f ticks/s%s; start-up %.1f s; peak RSS %.0f MB' % (
+                        m['steady_ticks_per_s'], _all(m), m['startup_s'],
+                        m['peak_rss_total_mb']),
+                    '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
+    c = r['core']
+    out.append(('core compute (plant + 2 observers + controller, %d substeps)' % c['substeps'],
+                'in process', '%.1f us/tick: %s' % (c['us_per_tick'], ', '.join(
+                    '%s %.1f' % (k, v) for k, v in c['us'].items())),
+                '%.1f us' % c['us_per_tick']))
+    ref = r['reference']
+    out.append(('reference loop (`rosmotor reference`, bag written)', 'in process',
+                '%.0f ticks/s; 150 s run in %.0f s' % (ref['ticks_per_s'], ref['wall_150s']),
+                '%.0f us' % (1e6 / ref['ticks_per_s'])))
+    sc = r['scalar']
+    out.append(('plain-Python scalar loop (baseline)', '1 run',
+                '%.2f run-s per wall s' % sc['run_s_per_s'],
+                '%.0f us' % (1e6 * sc['wall'] / sc['ticks'])))
+    for b in r['batch']:
+        out.append(('batch sweep (%d runs x %g s, jobs=%d)' % (b['runs'], b['duration'],
+                                                               b['jobs']),
+                    'in process', '%.1f run-s per wall s (%.0fx scalar)' % (
+                        b['run_s_per_s'], b['run_s_per_s'] / sc['run_s_per_s']),
+                    '%.2f us per run-tick' % (1e3 / b['run_s_per_s'])))
+    lin = r['linear']
+    for key in ('short', 'long'):
+        m = lin[key]
+        out.append(('composed graph, %g s simulated (linearity)' % m['duration'], '1 process',
+                    'wall %.1f s, %.0f ticks/s, peak RSS %.0f MB' % (
+                        m['wall'], m['steady_ticks_per_s'], m['peak_rss_total_mb']),
+                    '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
+    rp = r['report']
+    out.append(('paper report: comparison of the 4 bags (read, metrics, figures)',
+                'in process', '%s -> %.0f s at 150 s' % (
+                    ', '.join('%g s runs: %.1f s' % p for p in rp['points']),
+                    rp['compare_150s']), ''))
+    d, w, n = rp['extras']
+    out.append(('paper report: batch runs beyond the paper (%d runs, jobs=%d)'
+                % (n, rp['jobs']), 'in process',
+                '%g s runs: %.1f s -> %.0f s at 150 s' % (d, w, rp['extras_150s']), ''))
+    for key, layout in (('multi', 'multi-process'), ('composed', 'composed')):
+        est = paper_estimate(pr[key], rp['wall_150s'])
+        out.append(('`rosmotor paper` estimate (4 x 150 s + report)', layout,
+                    '%.1f min' % (est / 60.0), ''))
+    return out
+
+
+def text_table(r):
+    """
+    The rows and ratios as plain text for the terminal.
+    """
+    lines = []
+    for label, layout, result, per in rows(r):
+        lines.append('%-58s %-12s %s%s' % (label, layout, result, '  [%s]' % per if per else ''))
+    lines.append('')
+    for _, label, value, target, holds in ratios(r):
+        verdict = _verdict(holds, value, target)
+        lines.append('%-62s %8.3g  %-8s %s' % (label, value, target, verdict))
+    return '\n'.join(lines)
+
+
+def _fmt(v):
+    if not math.isfinite(v):
+        return str(v)
+    return '%.3g' % v
+
+
+def markdown(r, command):
+    """
+    BENCHMARKS.md: the table, the ratios, where the time goes, the command and the machine.
+    """
+    from rosmotor.bench import notes
+    plan = r['plan']
+    date = time.strftime('%Y-%m-%d %H:%M %Z', time.localtime(r['t_start']))
+    md = ['# rosmotor benchmarks', '',
+          'Made by `%s` on %s (%s plan, %.0f s).' % (command, date, plan['name'],
+                                                     r['t_end'] - r['t_start']), '',
+          'Machine: %s, %d cores, Python %s, rclpy %s (PyPI wheels), Fast DDS, '
+          'localhost discovery. Load average %.1f before and %.1f after the run%s.'
+          % (_cpu(), os.cpu_count() or 0, platform.python_version(), _rclpy_version(),
+             r['load_before'], r['load_after'], notes.load_note(r)), '',
+          'ROS measurements are the best of %d runs each (other runs in brackets); tick '
+          'rates are steady-state, after the first tenth of the ticks (start-up and '
+          'discovery are reported apart).' % plan['repeat'], '',
+          '## Measurements', '',
+          '| measurement | layout | result | per tick / hop |', '|---|---|---|---|']
+    for label, layout, result, per in rows(r):
+        md.append('| %s | %s | %s | %s |' % (label, layout, result, per))
+    md += ['', '## Ratios and targets', '', '| ratio | value | target | verdict |',
+           '|---|---|---|---|']
+    for _, label, value, target, holds in ratios(r):
+        md.append('| %s | %s | %s | %s |' % (label, _fmt(value), target,
+                                             _verdict(holds, value, target)))
+    md += notes.sections(r)
+    return '\n'.join(md) + '\n'
