@@ -1,0 +1,81 @@
+"""`rosmotor bench --quick`: completes, prints every row, writes the report."""
+import math
+import re
+import subprocess
+
+import pytest
+
+
+ROW_LABELS = (
+    'ping-pong round trip', 'lockstep skeleton', 'lockstep skeleton + recorder sink',
+    'product graph', 'core compute', 'reference loop', 'plain-Python scalar loop',
+    'batch sweep', 'linearity', 'paper report: comparison', 'paper report: batch runs',
+    '`rosmotor paper` estimate',
+)
+RATIO_LABELS = (
+    'product / skeleton, multi-process', 'product / skeleton, composed',
+    'composed / multi-process, product', 'core per tick [us]', 'scalar loop',
+    'steady ticks/s', 'wall time ratio', 'peak RSS', '`rosmotor paper` estimate, multi-process',
+    '`rosmotor paper` estimate, composed',
+)
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(600)
+def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
+    out = tmp_path / 'bench.md'
+    r = subprocess.run([rosmotor_bin, 'bench', '--quick', '--out', str(out)], env=ros_env,
+                       capture_output=True, text=True, timeout=540, cwd=str(tmp_path))
+    assert r.returncode == 0, 'bench failed (%d):\n%s\n%s' % (r.returncode, r.stdout, r.stderr)
+    for label in ROW_LABELS + RATIO_LABELS:
+        assert label in r.stdout, 'row %r not printed:\n%s' % (label, r.stdout)
+    md = out.read_text()
+    assert '`rosmotor bench --quick --out %s`' % out in md
+    assert '| measurement | layout | result | per tick / hop |' in md
+    assert 'Machine:' in md and 'cores' in md
+    assert re.search(r'on \d{4}-\d\d-\d\d', md)
+    assert '## Where the time goes' in md and '## Proposals' in md
+    table = md.split('## Ratios and targets')[1].split('\n## ')[0]
+    rows = [line.split('|')[1:-1] for line in table.splitlines() if line.startswith('| ')]
+    rows = [[c.strip() for c in row] for row in rows if row[0].strip() != 'ratio']
+    assert len(rows) >= len(RATIO_LABELS)
+    for label, value, target, verdict in rows:
+        v = float(value)
+        assert math.isfinite(v) and v > 0, (label, value)
+        if target:
+            assert verdict.startswith(('holds', 'misses')), (label, verdict)
+    for label in ROW_LABELS:
+        assert label in md, label
+
+
+def test_scalar_baseline_is_the_reference_loop():
+    """The batch's baseline computes the paper scenario as the reference loop does."""
+    from rosmotor.bench import compute
+    from rosmotor.reference_loop import simulate
+    last = {}
+    simulate(compute.paper_config(0.5), lambda k, v: last.update(v))
+    x1, x2, u = compute.scalar_loop(0.5)['final']
+    assert x1 == pytest.approx(last['x1'], rel=1e-12, abs=1e-12)
+    assert x2 == pytest.approx(last['x2'], rel=1e-12, abs=1e-12)
+    assert u == pytest.approx(last['u'], rel=1e-12, abs=1e-12)
+
+
+def test_steady_rate_skips_the_start():
+    from rosmotor.bench.graph import steady_rate
+    samples = [(0.0, 0), (5.0, 0), (6.0, 100), (7.0, 600), (8.0, 1100)]
+    assert steady_rate(samples, 1100) == pytest.approx(500.0)
+
+
+def test_profile_breakdown_charges_builtins_to_callers(tmp_path):
+    import cProfile
+
+    from rosmotor import msgs
+    from rosmotor.bench import profiling
+    path = str(tmp_path / 'p.prof')
+    data = msgs.measurement(5, 1.0)
+    prof = cProfile.Profile()
+    prof.runcall(lambda: [msgs.decode_joint_state(data) for _ in range(2000)])
+    prof.dump_stats(path)
+    b = profiling.breakdown(path)
+    assert max(b, key=b.get) == 'CDR decode (rosmotor.msgs)'
+    assert b[max(b, key=b.get)] > 0
