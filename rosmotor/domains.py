@@ -111,6 +111,11 @@ def active_runs():
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
+            # A launch that was killed left its marker behind.
+            try:
+                os.remove(os.path.join(_runs_dir(), name))
+            except OSError:
+                pass
             continue
         except PermissionError:
             pass
