@@ -18,29 +18,31 @@ _NS = 1000000000
 
 class DivergenceError(RuntimeError):
     """
-    A state became non-finite: names the node, the tick and the variable.
+    A state became non-finite: names the node, the tick (and its time) and the variable.
     """
 
-    def __init__(self, node, tick, variable, value):
+    def __init__(self, node, tick, variable, value, dt=None):
         super().__init__(node, tick, variable, value)
         self.node, self.tick, self.variable, self.value = node, tick, variable, value
+        self.dt = dt
 
-    def describe(self, dt):
+    def describe(self, dt=None):
         """
         Human-readable message with the simulated time of the tick.
         """
-        return '%s diverged at tick %d (t = %.6g s): %s = %r' % (
-            self.node, self.tick, self.tick * dt, self.variable, self.value)
+        dt = self.dt if dt is None else dt
+        when = '' if dt is None else ' (t = %.6g s)' % (self.tick * dt)
+        return '%s diverged at tick %d%s: %s = %r' % (
+            self.node, self.tick, when, self.variable, self.value)
 
     def __str__(self):
-        return '%s diverged at tick %d: %s = %r' % (
-            self.node, self.tick, self.variable, self.value)
+        return self.describe()
 
 
-def _check(node, tick, names, values):
+def _check(node, tick, names, values, dt=None):
     for n, v in zip(names, values):
         if not math.isfinite(v):
-            raise DivergenceError(node, tick, n, v)
+            raise DivergenceError(node, tick, n, v, dt)
 
 
 class Clock:
@@ -93,7 +95,7 @@ class Plant:
         self.x = rk4(plant_f, self.k * self.dt, self.x, (u_prev,), self.p, self.dt,
                      self.substeps)
         self.k += 1
-        _check('plant', self.k, self.NAMES, self.x)
+        _check('plant', self.k, self.NAMES, self.x, self.dt)
         return self.k
 
     def measure(self):
@@ -101,7 +103,7 @@ class Plant:
         y_k (consumes the tick's noise draw); call once per tick.
         """
         y = self.noise.sample(self.x[0])
-        _check('plant', self.k, ('y',), (y,))
+        _check('plant', self.k, ('y',), (y,), self.dt)
         return y
 
 
@@ -127,7 +129,7 @@ class IIObserver:
         self.x = rk4(ii_f, self.k * self.dt, self.x, (y_prev, u_prev), self.p, self.dt,
                      self.substeps)
         self.k += 1
-        _check(self.name, self.k, self.NAMES, self.x)
+        _check(self.name, self.k, self.NAMES, self.x, self.dt)
         return self.k
 
     def estimate(self, y):
@@ -135,7 +137,7 @@ class IIObserver:
         ``(xh1, xh2, th1, th2)`` at the current tick from the measurement y_k.
         """
         xh2, th1, th2 = ii_output(self.x, y, self.p)
-        _check(self.name, self.k, ('xh2', 'th1', 'th2'), (xh2, th1, th2))
+        _check(self.name, self.k, ('xh2', 'th1', 'th2'), (xh2, th1, th2), self.dt)
         return y, xh2, th1, th2
 
 
@@ -163,7 +165,7 @@ class SMObserver:
         self.x = rk4(sm_f, self.k * self.dt, self.x, (y_prev, u_prev, x2_prev), self.p,
                      self.dt, self.substeps)
         self.k += 1
-        _check(self.name, self.k, self.NAMES, self.x)
+        _check(self.name, self.k, self.NAMES, self.x, self.dt)
         return self.k
 
     def estimate(self, y=None):
@@ -246,5 +248,5 @@ class Controller:
         u_k from y_k, the active observer's estimate ``(xh1, xh2, th1, th2)`` and the reference.
         """
         u = control(y, est[1], est[2], est[3], ref[0], ref[1], ref[2], self.p)
-        _check('controller', k, ('u',), (u,))
+        _check('controller', k, ('u',), (u,), self.dt)
         return u
