@@ -11,6 +11,7 @@ import os
 
 import numpy as np
 
+from rosmotor import msgs
 from rosmotor.bag import BagError, Run
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.models import control, ControlParams
@@ -22,6 +23,91 @@ WINDOW_START = 10.0
 #: Settling band of the step metrics, relative to the size of the step.
 SETTLING_BAND = 0.02
 OBSERVERS = ('ii_observer', 'sm_observer')
+
+
+def _marker(i):
+    return 1.0e-300 * (1.0 + 0.125 * i)
+
+
+def fast_series(raw):
+    """
+    Decode the JointState messages of one topic with numpy, or None if they vary in layout.
+
+    The messages of a lockstep topic share one layout (same frame_id length,
+    names and array sizes); then every field sits at the same offset in every
+    message and a column is one strided view. The layout is found by encoding
+    a template of the first message, and every byte that is not a stamp, a
+    frame_id character or a number is checked to be the template's.
+
+    Parameters
+    ----------
+    raw : list of tuple
+        ``[(log_time_ns, bytes), ...]`` of one topic.
+
+    Returns
+    -------
+    dict or None
+        As :meth:`rosmotor.bag.Run.series`.
+    """
+    if not raw:
+        return None
+    datas = [d for _, d in raw]
+    size = len(datas[0])
+    if any(len(d) != size for d in datas):
+        return None
+    m0 = msgs.decode_joint_state(datas[0])
+    counts = (len(m0.position), len(m0.velocity), len(m0.effort))
+    fields, i = [], 0
+    for c in counts:
+        fields.append(tuple(_marker(i + j) for j in range(c)))
+        i += c
+    tpl = msgs.encode_joint_state(0, fields[0], fields[1], fields[2], names=m0.names,
+                                  frame_id=m0.frame_id)
+    if len(tpl) != size:
+        return None
+    buf = np.frombuffer(b''.join(datas), dtype=np.uint8).reshape(len(datas), size)
+    fixed = np.ones(size, dtype=bool)
+    fixed[4:12] = False                      # header stamp (after the 4-byte encapsulation)
+    nf = len(m0.frame_id.encode('utf-8'))
+    fixed[16:16 + nf] = False               # frame_id characters (after its length)
+    offsets = []
+    for vals in fields:
+        if not vals:
+            offsets.append(None)
+            continue
+        off = tpl.find(np.array(vals, dtype='<f8').tobytes())
+        if off < 0:
+            return None
+        fixed[off:off + 8 * len(vals)] = False
+        offsets.append(off)
+    tb = np.frombuffer(tpl, dtype=np.uint8)
+    if not (buf[:, fixed] == tb[fixed]).all():
+        return None
+    sec = np.ascontiguousarray(buf[:, 4:8]).view('<i4')[:, 0].astype(np.int64)
+    nsec = np.ascontiguousarray(buf[:, 8:12]).view('<u4')[:, 0].astype(np.int64)
+    stamp = sec * 1000000000 + nsec
+    out = {'t': stamp * 1e-9, 'stamp_ns': stamp}
+    for name, off, c in zip(('position', 'velocity', 'effort'), offsets, counts):
+        if off is None:
+            out[name] = np.zeros((len(datas), 0))
+        else:
+            out[name] = np.ascontiguousarray(buf[:, off:off + 8 * c]).view('<f8').reshape(
+                len(datas), c).astype(float)
+    if nf:
+        chars = np.ascontiguousarray(buf[:, 16:16 + nf]).view('S%d' % nf)[:, 0]
+        uniq, inv = np.unique(chars, return_inverse=True)
+        names = np.array([u.decode('utf-8') for u in uniq], dtype=object)
+        out['frame_id'] = list(names[inv.ravel()])
+    else:
+        out['frame_id'] = [''] * len(datas)
+    return out
+
+
+def _series(run, topic):
+    if topic not in run.raw:
+        raise BagError('bag %s: has no topic %s' % (run.path, topic))
+    s = fast_series(run.raw[topic])
+    return s if s is not None else run.series(topic)
 
 
 def step_segments(ctl, duration):
@@ -130,7 +216,7 @@ class RunData:
     def _load(self, run):
         self.info = run.info
         self.config = run.config
-        state = run.series('/plant/state')
+        state = _series(run, '/plant/state')
         if not len(state['t']):
             raise BagError('bag %s: has no messages on /plant/state (empty run)' % self.path)
         stamps = state['stamp_ns']
@@ -138,8 +224,12 @@ class RunData:
         self.x1 = state['position'][:, 0]
         self.x2 = state['velocity'][:, 0]
 
+        cache = {}
+
         def aligned(topic, field, col):
-            s = run.series(topic)
+            if topic not in cache:
+                cache[topic] = _series(run, topic)
+            s = cache[topic]
             out = np.full(len(stamps), np.nan)
             if len(s['t']) and s[field].shape[1] > col:
                 i = np.searchsorted(stamps, s['stamp_ns'])
@@ -159,7 +249,7 @@ class RunData:
                            'xh2': aligned('/%s/estimate' % o, 'velocity', 0),
                            'th1': aligned('/%s/parameters' % o, 'position', 0),
                            'th2': aligned('/%s/parameters' % o, 'position', 1)}
-        self.active = self._active(run, stamps)
+        self.active = self._active(cache['/controller/torque'], run, stamps)
         self._derive()
 
     def _derive(self):
@@ -176,8 +266,7 @@ class RunData:
         self.noise = float(p['noise'])
         self.dt = float(cfg['sim_clock']['dt'])
 
-    def _active(self, run, stamps):
-        tq = run.series('/controller/torque')
+    def _active(self, tq, run, stamps):
         names = np.array([''] * len(stamps), dtype=object)
         if len(tq['t']):
             i = np.searchsorted(stamps, tq['stamp_ns'])
