@@ -86,3 +86,21 @@ def alive(pid):
             return f.read().split(')')[-1].split()[0] != 'Z'
     except FileNotFoundError:
         return False
+
+
+class running:
+    """
+    ``with running(args, env) as p``: a background rosmotor command that is
+    killed (by PID) if the block leaves it running.
+    """
+
+    def __init__(self, args, env):
+        self.p = start(args, env)
+
+    def __enter__(self):
+        return self.p
+
+    def __exit__(self, *exc):
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()

@@ -6,7 +6,8 @@ import time
 
 import pytest
 
-from graphutil import alive, assert_same_bag, children, cmdline, rosmotor, start, wait_for_ticks
+from graphutil import (
+    alive, assert_same_bag, children, cmdline, rosmotor, running, start, wait_for_ticks)
 from rosmotor import msgs
 from rosmotor.bag import read_raw, Run
 from rosmotor.bagtools import integrity
@@ -53,17 +54,12 @@ def test_stop_signal_leaves_complete_bag(sig, tmp_path, ros_env):
 @pytest.mark.timeout(240)
 def test_killed_recorder_loses_at_most_its_last_chunk(tmp_path, ros_env):
     bag = str(tmp_path / 'killed')
-    p = start(['launch', '--bag', bag, '--duration', '60'] + RUN, ros_env)
-    try:
+    with running(['launch', '--bag', bag, '--duration', '60'] + RUN, ros_env) as p:
         reached = wait_for_ticks(p, 3000)
         recorder = [k for k in children(p.pid) if 'recorder' in cmdline(k)]
         assert len(recorder) == 1
         os.kill(recorder[0], signal.SIGKILL)
         out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode != 0
     assert 'recorder' in err and 'Traceback' not in err
     info = rosmotor(['bag', 'info', bag], ros_env, check=False)

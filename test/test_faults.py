@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from graphutil import alive, children, cmdline, rosmotor, start, wait_for_ticks
+from graphutil import alive, children, cmdline, rosmotor, running, start, wait_for_ticks
 from rosmotor import msgs
 from rosmotor.bag import read_raw, Run
 from rosmotor.bagtools import integrity
@@ -24,18 +24,14 @@ def _node_pid(launcher, node):
 
 def _kill_during_run(tmp_path, env, victim, extra=(), duration='6'):
     bag = str(tmp_path / 'bag')
-    p = start(['launch', '--bag', bag, '--duration', duration, '--quiet'] + list(extra), env)
-    try:
+    args = ['launch', '--bag', bag, '--duration', duration, '--quiet'] + list(extra)
+    with running(args, env) as p:
         wait_for_ticks(p, 800)
         kids = children(p.pid)
         os.kill(_node_pid(p, victim), signal.SIGKILL)
         t_kill = time.monotonic()
         out, err = p.communicate(timeout=180)
         t_end = time.monotonic()
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert not [k for k in kids if alive(k)], 'orphan node processes'
     assert 'Traceback' not in err
     return bag, p.returncode, out, err, t_end - t_kill
@@ -155,9 +151,8 @@ def test_malformed_yaml_refused(tmp_path, ros_env):
 @pytest.mark.timeout(240)
 def test_bad_runtime_parameters_refused_run_unaffected(tmp_path, ros_env):
     bag = str(tmp_path / 'bag')
-    p = start(['launch', '--bag', bag, '--duration', '12', '--quiet',
-               '--param', 'sim_clock.real_time_factor=2.0'], ros_env)
-    try:
+    with running(['launch', '--bag', bag, '--duration', '12', '--quiet',
+               '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
         wait_for_ticks(p, 100)
         for node, name, value, why in [
                 ('/sim_clock', 'real_time_factor', '-1.0', 'real_time_factor'),
@@ -168,10 +163,6 @@ def test_bad_runtime_parameters_refused_run_unaffected(tmp_path, ros_env):
             assert why in r.stderr.lower() or why in r.stderr, r.stderr
             assert 'Traceback' not in r.stderr
         out, err = p.communicate(timeout=200)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode == 0, err
     n, problems, ended = integrity(read_raw(bag), 1000000, LOCKSTEP)
     assert (n, problems, ended) == (12000, [], {})
@@ -232,8 +223,8 @@ def test_unusable_bags_named_clearly(command, kind, bad_bags, tmp_path, ros_env)
 def test_every_node_is_localhost_only(tmp_path, ros_env):
     env = dict(ros_env)
     env.pop('ROS_AUTOMATIC_DISCOVERY_RANGE')
-    p = start(['launch', '--bag', str(tmp_path / 'b'), '--duration', '30', '--quiet'], env)
-    try:
+    args = ['launch', '--bag', str(tmp_path / 'b'), '--duration', '30', '--quiet']
+    with running(args, env) as p:
         wait_for_ticks(p, 10)
         kids = children(p.pid)
         assert len(kids) == 6
@@ -244,10 +235,6 @@ def test_every_node_is_localhost_only(tmp_path, ros_env):
             assert environ[b'ROS_DOMAIN_ID'] == ros_env['ROS_DOMAIN_ID'].encode()
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
 
 
 @pytest.mark.timeout(120)
@@ -263,16 +250,12 @@ def test_ctrl_c_during_startup_and_forced_stop(tmp_path, ros_env):
     assert p.returncode == 130 and 'Traceback' not in err
     assert not [k for k in kids if alive(k)]
     # A second Ctrl-C forces: every node is killed at once.
-    p = start(['launch', '--bag', str(tmp_path / 'b'), '--duration', '30', '--quiet'], ros_env)
-    try:
+    args = ['launch', '--bag', str(tmp_path / 'b'), '--duration', '30', '--quiet']
+    with running(args, ros_env) as p:
         wait_for_ticks(p, 10)
         kids = children(p.pid)
         p.send_signal(signal.SIGINT)
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=90)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode != 0 and 'Traceback' not in err
     assert not [k for k in kids if alive(k)]

@@ -3,7 +3,7 @@ import os
 
 import pytest
 
-from graphutil import assert_same_bag, rosmotor, start
+from graphutil import assert_same_bag, rosmotor, running, start
 from rosmotor import msgs
 from rosmotor.bag import Run
 
@@ -63,9 +63,8 @@ def test_scheduled_swap_equals_reference(tmp_path, ros_env):
 def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
     """`rosmotor param set` swaps the observer mid-run; an unknown name is refused."""
     bag = str(tmp_path / 'live')
-    p = start(['launch', '--bag', bag, '--duration', '20', '--quiet',
-               '--param', 'sim_clock.real_time_factor=2.0'], ros_env)
-    try:
+    with running(['launch', '--bag', bag, '--duration', '20', '--quiet',
+               '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
         bad = rosmotor(['param', 'set', '/controller', 'active_observer', 'kalman'], ros_env,
                        timeout=60, check=False)
         assert bad.returncode != 0
@@ -78,10 +77,6 @@ def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
                       ros_env, timeout=60)
         assert 'active_observer' in ok.stdout
         out, err = p.communicate(timeout=240)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode == 0, err
     run = Run(bag)
     swaps = run.strings('/controller/active_observer')

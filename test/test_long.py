@@ -3,7 +3,7 @@ import os
 
 import pytest
 
-from graphutil import children, rosmotor, start, wait_for_ticks
+from graphutil import children, rosmotor, running, wait_for_ticks
 from rosmotor import msgs
 from rosmotor.bag import read_raw
 from rosmotor.bagtools import integrity
@@ -25,18 +25,14 @@ def _rss_kb(pid):
 def test_full_paper_run_every_tick_and_flat_memory(tmp_path, ros_env):
     """150,000 messages per lockstep topic, stamps k*dt, the graph's memory does not grow."""
     bag = str(tmp_path / 'full')
-    p = start(['launch', '--composed', '--bag', bag, '--noise', '3e-4', '--quiet'], ros_env)
-    try:
+    args = ['launch', '--composed', '--bag', bag, '--noise', '3e-4', '--quiet']
+    with running(args, ros_env) as p:
         wait_for_ticks(p, 15000, timeout=300)
         (graph,) = children(p.pid)
         early = _rss_kb(graph)
         wait_for_ticks(p, 140000, timeout=900)
         late = _rss_kb(graph)
         out, err = p.communicate(timeout=300)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode == 0, err
     # Streaming: nothing per tick is kept. 125,000 ticks of leaked 100-byte objects
     # would already add 12 MB.
