@@ -145,6 +145,7 @@ def test_parallel_batches_equal_one_batch():
     assert one == two
 
 
+@pytest.mark.timeout(30)
 def test_parse_values():
     """Comma lists and LO:HI:N ranges."""
     assert sweep.parse_values('1,2.5,1e2') == [1.0, 2.5, 100.0]
@@ -154,6 +155,7 @@ def test_parse_values():
             sweep.parse_values(bad)
 
 
+@pytest.mark.timeout(30)
 def test_window_verdict():
     """The window verdict: clean up to the claim, diverging right above it."""
     rows = [{'value': v, 'diverged': d} for v, d in ((1, 0), (88, 0), (100, 2), (200, 4))]

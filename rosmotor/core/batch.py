@@ -32,7 +32,7 @@ from rosmotor.core.models import (
 from rosmotor.core.ops import ARRAY
 
 #: Magnitude beyond which a state or output counts as diverged.
-LIMIT = 1e6
+LIMIT = 1e10
 #: Noise draws taken per generator at a time (any block size gives the same sequence).
 _BLOCK = 1024
 
