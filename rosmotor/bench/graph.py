@@ -35,7 +35,8 @@ def run(duration, composed, commands=None, overrides=()):
     -------
     dict
         ``ticks``, ``wall`` (start of the first process to the end of the
-        last), ``steady_ticks_per_s``, ``startup_s`` (wall minus the ticks at
+        last), ``steady_ticks_per_s``, ``halves`` (ticks/s over the first and
+        the second half of the run), ``startup_s`` (wall minus the ticks at
         the steady rate), ``processes``, ``peak_rss_mb`` (per process) and
         ``peak_rss_total_mb``.
     """
@@ -72,7 +73,10 @@ def run(duration, composed, commands=None, overrides=()):
         shutil.rmtree(tmp, ignore_errors=True)
     n = g.n
     rate = steady_rate(samples, n)
-    return {'ticks': n, 'wall': wall, 'steady_ticks_per_s': rate,
+    half = [(t, k) for t, k in samples if k <= 0.55 * n] or samples[:1]
+    halves = (steady_rate(half, max(half[-1][1], 1)),
+              steady_rate([(t, k) for t, k in samples if k >= half[-1][1]], n, skip=0.0))
+    return {'ticks': n, 'wall': wall, 'steady_ticks_per_s': rate, 'halves': halves,
             'startup_s': max(0.0, wall - n / rate), 'processes': len(g.procs),
             'peak_rss_mb': {k: v / 1024.0 for k, v in sampler.peak_kb.items()},
             'peak_rss_total_mb': sum(sampler.peak_kb.values()) / 1024.0}

@@ -21,7 +21,8 @@ def _batch_fit(r):
     """
     ``(fixed us per tick, us per run-tick, runs needed for 100x)`` of the batch rows.
     """
-    pts = [(b['runs'], b['wall'] / (b['duration'] * 1e3)) for b in r['batch']]
+    pts = [(b['runs'], b['wall'] / (b['duration'] * 1e3)) for b in r['batch']
+           if b['jobs'] == 1]
     if len(pts) < 2:
         return None
     (b1, w1), (b2, w2) = pts[-2], pts[-1]
@@ -66,9 +67,12 @@ def sections(r):
            'The composed skeleton (5 nodes, no math) with one change at a time to the '
            'machinery the product shares with it:', '',
            '| composed skeleton | ticks/s | us per tick | vs as-is |', '|---|---|---|---|']
+    rec_base = next((m['steady_ticks_per_s'] for label, m in r['whatif']
+                     if label.startswith('+ recorder sink, as')), base)
     for label, m in r['whatif']:
         rate = m['steady_ticks_per_s']
-        md.append('| %s | %.0f | %.0f | %.2fx |' % (label, rate, 1e6 / rate, rate / base))
+        ref = rec_base if label.startswith('+ recorder') else base
+        md.append('| %s | %.0f | %.0f | %.2fx |' % (label, rate, 1e6 / rate, rate / ref))
     md += ['', 'Per tick, each of the 6 nodes with `use_sim_time` receives /clock through '
            'its own TimeSource: one more executor event, a Clock message built in Python and '
            '`set_ros_time_override` per node and tick. The loop of '
@@ -87,7 +91,6 @@ def sections(r):
     fit = _batch_fit(r)
     md += ['', '## Proposals (for the owners of rosmotor/nodes and rosmotor/core)', '',
            'Measured above; in order of what they are worth per tick.', '']
-    wi = {label: m['steady_ticks_per_s'] for label, m in r['whatif']}
     shared = r['whatif'][1][1]['steady_ticks_per_s']
     fut = r['whatif'][2][1]['steady_ticks_per_s']
     both = r['whatif'][3][1]['steady_ticks_per_s']
@@ -140,15 +143,86 @@ def sections(r):
             '6. **Batch** (`rosmotor/core/batch.py`): the batch costs about %.0f us per tick '
             'whatever its size plus %.2f us per run-tick, so it is bound by numpy call '
             'overhead (some 60 array operations per RK4 stage, 40 stages a tick) until '
-            'batches are large: 100x the scalar loop needs about %s runs in one batch. '
+            'batches are large: %s. '
             'Fewer operations per stage (the 12 `d[...] = v` row copies of `_StackedRK4._f` '
             'could go by letting the models write into the stage rows) lowers the fixed '
             'part; `rosmotor sweep` also splits a batch over the CPUs (jobs), which halves '
             'the batch size per process.'
-            % (fixed, per, '%.0f' % need if need != float('inf') else 'more than any'))
+            % (fixed, per, '100x the scalar loop needs about %.0f runs in one batch' % need
+               if need != float('inf') else 'on one core it stays below 100x the scalar '
+               'loop at any size'))
+    md.append(
+        '7. **The recorder in the composed graph** (`rosmotor/nodes/recorder.py`, '
+        '`composed.py`): the recorder\'s 9 lockstep subscriptions are 9 more executor '
+        'events a tick (plus its TimeSource); adding the recorder sink to the composed '
+        'skeleton takes it from %.0f to %.0f ticks/s. In one process the publishing nodes '
+        'could hand the bytes they publish to the recorder directly (a hook in '
+        '`RosmotorNode.raw_pub` that the composed build sets), the recorder keeping its '
+        'subscriptions for the multi-process graph; the bag stays byte-identical.'
+        % (sk['composed']['steady_ticks_per_s'], sk['composed_rec']['steady_ticks_per_s']))
+    md += findings(r)
     md += ['', 'Multi-process: the 6 node processes share 2 cores, so every microsecond of '
            'Python per message in any node lowers the tick rate; the product tick is %.0f us '
            'against %.0f us for the skeleton in the same layout.'
            % (us_m, 1e6 / sk['multi']['steady_ticks_per_s'])]
-    del wi
+    return md
+
+
+def findings(r):
+    """
+    Markdown lines: which targets hold, which miss, and why, from the numbers.
+    """
+    from rosmotor.bench.report import PAPER_RUNS, PAPER_TICKS
+    sk, pr, lin, rp = r['skeleton'], r['product'], r['linear'], r['report']
+    rate = {k: v['steady_ticks_per_s'] for k, v in pr.items()}
+    srate = {k: v['steady_ticks_per_s'] for k, v in sk.items()}
+    scalar = r['scalar']['run_s_per_s']
+    fit = _batch_fit(r)
+    graph_m = PAPER_RUNS * (pr['multi']['startup_s'] + PAPER_TICKS / rate['multi'])
+    graph_c = PAPER_RUNS * (pr['composed']['startup_s'] + PAPER_TICKS / rate['composed'])
+    md = ['', '## Reading the targets', '',
+          '- **product / skeleton >= 0.7**: %.2f multi-process, %.2f composed against the '
+          '5-node skeleton the target names; against the skeleton with a recorder sink (the '
+          'product has a recorder) %.2f and %.2f. Most of the gap is the recorder: its '
+          'subscriptions alone cost the composed skeleton %.0f%% of its rate. The rest is '
+          'CDR, the core and bag writing (profile above).'
+          % (rate['multi'] / srate['multi'], rate['composed'] / srate['composed'],
+             rate['multi'] / srate['multi_rec'], rate['composed'] / srate['composed_rec'],
+             100 * (1 - srate['composed_rec'] / srate['composed'])),
+          '- **composed / multi-process >= 3**: %.2f for the product; the skeleton itself '
+          'reaches %.2f on this machine, as the multi-process layout spreads its work over '
+          'both cores. The target needs the composed process to gain more than the '
+          'transport gives: proposals 1, 2 and 7 act on the composed graph only.'
+          % (rate['composed'] / rate['multi'], srate['composed'] / srate['multi']),
+          '- **core <= 100 us**: %.1f us per tick; the observers are %.0f%% of it '
+          '(proposal 5).' % (r['core']['us_per_tick'], 100 * (
+              r['core']['us']['ii_observer'] + r['core']['us']['sm_observer'])
+              / r['core']['us_per_tick'])]
+    if fit is not None:
+        per = fit[1]
+        one = [b for b in r['batch'] if b['jobs'] == 1][-1]
+        md.append(
+            '- **batch >= 100x the scalar loop**: %.0fx at %d runs on one core. The batch '
+            'costs %.2f us per run-tick at large sizes against %.0f us per tick for the '
+            'scalar loop, so one core tops out near %.0fx whatever the size; with every '
+            'core (`rosmotor sweep` default) %.0fx.'
+            % (one['run_s_per_s'] / scalar, one['runs'], per, 1e3 / scalar,
+               1e3 / per / scalar, r['batch'][-1]['run_s_per_s'] / scalar))
+    md += [
+        '- **cost linear in duration, memory flat**: %g s and %g s composed runs at %.0f and '
+        '%.0f ticks/s, the halves of the long run at %.0f and %.0f ticks/s; peak RSS %.0f '
+        'and %.0f MB. Differences in rate follow the load of the shared machine, not the '
+        'length of the run.'
+        % (lin['short']['duration'], lin['long']['duration'],
+           lin['short']['steady_ticks_per_s'], lin['long']['steady_ticks_per_s'],
+           lin['long']['halves'][0], lin['long']['halves'][1],
+           lin['short']['peak_rss_total_mb'], lin['long']['peak_rss_total_mb']),
+        '- **`rosmotor paper` <= 10 min**: the four graph runs take %.1f min multi-process '
+        'or %.1f min composed; the report adds %.1f min, of which %.1f min are its batch '
+        'runs beyond the paper (%d runs of 150 s, jobs=%d), batches too small for the '
+        'vectorisation to pay (proposal 6). Composed graph runs plus a report without the '
+        'batch section (or with shorter batch runs, `--extras-duration`) would fit.'
+        % (graph_m / 60, graph_c / 60, rp['wall_150s'] / 60, rp['extras_150s'] / 60,
+           rp['extras'][2], rp['jobs']),
+    ]
     return md

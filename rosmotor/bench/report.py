@@ -49,7 +49,8 @@ def ratios(r):
     lin = r['linear']
     d_ratio = lin['long']['duration'] / lin['short']['duration']
     durations = (lin['long']['duration'], lin['short']['duration'])
-    big = r['batch'][-1]
+    big = [b for b in r['batch'] if b['jobs'] == 1][-1]
+    par = r['batch'][-1]
     scalar = r['scalar']['run_s_per_s']
     est_multi = paper_estimate(pr['multi'], r['report']['wall_150s'])
     est_comp = paper_estimate(pr['composed'], r['report']['wall_150s'])
@@ -71,10 +72,15 @@ def ratios(r):
          r['core']['us_per_tick'] <= 100),
         ('batch_scalar', 'batch (%d runs) / scalar loop' % big['runs'],
          big['run_s_per_s'] / scalar, '>= 100', big['run_s_per_s'] / scalar >= 100),
+        ('batch_scalar_jobs', 'batch (%d runs, jobs=%d) / scalar loop (1 core)'
+         % (par['runs'], par['jobs']), par['run_s_per_s'] / scalar, '', None),
         ('linear_rate', 'steady ticks/s, %g s / %g s run' % durations,
          lin['long']['steady_ticks_per_s'] / lin['short']['steady_ticks_per_s'], '~ 1',
          abs(lin['long']['steady_ticks_per_s'] / lin['short']['steady_ticks_per_s'] - 1)
          <= 0.25),
+        ('linear_halves', 'ticks/s, second / first half of the %g s run'
+         % lin['long']['duration'], lin['long']['halves'][1] / lin['long']['halves'][0],
+         '~ 1', abs(lin['long']['halves'][1] / lin['long']['halves'][0] - 1) <= 0.25),
         ('linear_wall', 'wall time ratio, %g s / %g s run (start-up included)' % durations,
          lin['long']['wall'] / lin['short']['wall'], '~ %g' % d_ratio,
          abs(lin['long']['wall'] / lin['short']['wall'] / d_ratio - 1) <= 0.25),
@@ -157,8 +163,9 @@ def rows(r):
     for key in ('short', 'long'):
         m = lin[key]
         out.append(('composed graph, %g s simulated (linearity)' % m['duration'], '1 process',
-                    'wall %.1f s, %.0f ticks/s, peak RSS %.0f MB' % (
-                        m['wall'], m['steady_ticks_per_s'], m['peak_rss_total_mb']),
+                    'wall %.1f s, %.0f ticks/s (halves %.0f, %.0f), peak RSS %.0f MB' % (
+                        m['wall'], m['steady_ticks_per_s'], m['halves'][0], m['halves'][1],
+                        m['peak_rss_total_mb']),
                     '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
     rp = r['report']
     out.append(('paper report: comparison of the 4 bags (read, metrics, figures)',
@@ -210,9 +217,10 @@ def markdown(r, command):
           'localhost discovery. Load average %.1f before and %.1f after the run%s.'
           % (_cpu(), os.cpu_count() or 0, platform.python_version(), _rclpy_version(),
              r['load_before'], r['load_after'], notes.load_note(r)), '',
-          'ROS measurements are the best of %d runs each (other runs in brackets); tick '
-          'rates are steady-state, after the first tenth of the ticks (start-up and '
-          'discovery are reported apart).' % plan['repeat'], '',
+          '%s; tick rates are steady-state, after the first tenth of the ticks (start-up '
+          'and discovery are reported apart).' % (
+              'ROS measurements are the best of %d runs each (every run in brackets)'
+              % plan['repeat'] if plan['repeat'] > 1 else 'Every measurement ran once'), '',
           '## Measurements', '',
           '| measurement | layout | result | per tick / hop |', '|---|---|---|---|']
     for label, layout, result, per in rows(r):

@@ -16,6 +16,9 @@ WHATIF = (
      {'shared_clock': True, 'spin_mode': 'future'}),
     ('no use_sim_time at all (not allowed by the SPEC; bound)',
      {'sim_time': False, 'spin_mode': 'future'}),
+    ('+ recorder sink, as the product', {'recorder': True}),
+    ('+ recorder sink, shared TimeSource + spin_until_future_complete',
+     {'recorder': True, 'shared_clock': True, 'spin_mode': 'future'}),
 )
 
 
@@ -103,6 +106,14 @@ def run(plan, say=print):
         r['batch'].append(b)
         say('batch', 'batch sweep, %d runs: %.1f run-s per wall s (%.0fx the scalar loop)'
             % (runs, b['run_s_per_s'], b['run_s_per_s'] / r['scalar']['run_s_per_s']))
+
+    jobs = os.cpu_count() or 1
+    if jobs > 1:
+        runs = plan.batch_runs[-1]
+        b = best(lambda: compute.batch_sweep(runs, plan.batch_s, jobs), rep, 'run_s_per_s')
+        r['batch'].append(b)
+        say('batch', 'batch sweep, %d runs, %d jobs: %.1f run-s per wall s (%.0fx)'
+            % (runs, jobs, b['run_s_per_s'], b['run_s_per_s'] / r['scalar']['run_s_per_s']))
 
     short = dict(pr['composed'])
     long_ = best(lambda: graph.run(plan.linear_long_s, True), plan.linear_repeat,
