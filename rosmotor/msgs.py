@@ -74,10 +74,9 @@ def _put_doubles(parts, pos, values):
     return pos + 8 * n
 
 
-def encode_joint_state(stamp_ns, position=(), velocity=(), effort=(), names=('joint',),
-                       frame_id=''):
+def _encode(stamp_ns, position, velocity, effort, names, frame_id):
     """
-    Serialise a sensor_msgs/msg/JointState to CDR (little endian).
+    CDR bytes of a JointState and the body offsets where its three arrays start.
     """
     parts = [_CDR_LE, struct.pack('<iI', *divmod(stamp_ns, _NS))]
     pos = _put_string(parts, 8, frame_id)
@@ -86,9 +85,74 @@ def encode_joint_state(stamp_ns, position=(), velocity=(), effort=(), names=('jo
     pos += pad + 4
     for name in names:
         pos = _put_string(parts, pos, name)
+    starts = []
     for seq in (position, velocity, effort):
-        pos = _put_doubles(parts, pos, seq)
-    return b''.join(parts)
+        end = _put_doubles(parts, pos, seq)
+        starts.append(end - 8 * len(seq))
+        pos = end
+    return b''.join(parts), starts
+
+
+class Shape:
+    """
+    The fixed layout of JointState messages with given names, frame_id and
+    array lengths: encodes and decodes with one precompiled struct.
+
+    Only the stamp and the doubles vary between such messages; everything else
+    (strings, counts, padding) is a constant checked on decode.
+    """
+
+    def __init__(self, n_position=0, n_velocity=0, n_effort=0, names=('joint',), frame_id=''):
+        self.n = (n_position, n_velocity, n_effort)
+        zeros = [(0.0,) * k for k in self.n]
+        data, starts = _encode(0, zeros[0], zeros[1], zeros[2], tuple(names), frame_id)
+        # Offsets in the whole message (4-byte encapsulation header first).
+        cuts = [(4 + a, 4 + a + 8 * k) for a, k in zip(starts, self.n)]
+        self.consts = (data[:4], data[12:cuts[0][0]], data[cuts[0][1]:cuts[1][0]],
+                       data[cuts[1][1]:cuts[2][0]])
+        self.struct = struct.Struct('<4siI%ds%dd%ds%dd%ds%dd' % (
+            len(self.consts[1]), self.n[0], len(self.consts[2]), self.n[1],
+            len(self.consts[3]), self.n[2]))
+        assert self.struct.size == len(data) and cuts[2][1] == len(data)
+        a, b, c = self.n
+        self._slices = (slice(4, 4 + a), slice(5 + a, 5 + a + b), slice(6 + a + b, 6 + a + b + c))
+        self._const_at = (0, 3, 4 + a, 5 + a + b)
+
+    def encode(self, stamp_ns, position=(), velocity=(), effort=()):
+        """
+        CDR bytes of the message.
+        """
+        sec, nsec = divmod(stamp_ns, _NS)
+        c0, c1, c2, c3 = self.consts
+        return self.struct.pack(c0, sec, nsec, c1, *position, c2, *velocity, c3, *effort)
+
+    def decode(self, data):
+        """
+        ``(stamp_ns, position, velocity, effort)``, or None if ``data`` has another layout.
+        """
+        if len(data) != self.struct.size:
+            return None
+        v = self.struct.unpack(data)
+        for i, c in zip(self._const_at, self.consts):
+            if v[i] != c:
+                return None
+        p, q, r = self._slices
+        return v[1] * _NS + v[2], v[p], v[q], v[r]
+
+
+_SHAPES = {}
+
+
+def encode_joint_state(stamp_ns, position=(), velocity=(), effort=(), names=('joint',),
+                       frame_id=''):
+    """
+    Serialise a sensor_msgs/msg/JointState to CDR (little endian).
+    """
+    key = (frame_id, tuple(names), len(position), len(velocity), len(effort))
+    shape = _SHAPES.get(key)
+    if shape is None:
+        shape = _SHAPES[key] = Shape(key[2], key[3], key[4], key[1], frame_id)
+    return shape.encode(stamp_ns, position, velocity, effort)
 
 
 class JointState(NamedTuple):
@@ -256,3 +320,24 @@ def reference(stamp_ns, r, dr):
     /controller/reference: position [r(t_k)], velocity [r'(t_k)].
     """
     return encode_joint_state(stamp_ns, position=(r,), velocity=(dr,))
+
+
+# Layouts the nodes exchange, tried first when decoding (a miss falls back to the
+# general parser, so messages from any publisher are understood).
+_KNOWN = [Shape(1), Shape(1, 1), Shape(2, names=THETA_NAMES)] + [
+    Shape(0, 0, 1, frame_id=f) for f in ('', 'ii_observer', 'sm_observer')]
+_BY_SIZE = {}
+for _s in _KNOWN:
+    _BY_SIZE.setdefault(_s.struct.size, []).append(_s)
+
+
+def joint_values(data):
+    """
+    ``(stamp_ns, position, velocity, effort)`` of a JointState, fast for the node layouts.
+    """
+    for shape in _BY_SIZE.get(len(data), ()):
+        v = shape.decode(data)
+        if v is not None:
+            return v
+    m = decode_joint_state(data)
+    return m.stamp_ns, m.position, m.velocity, m.effort

@@ -58,14 +58,16 @@ class ControllerNode(RosmotorNode):
         self._step()
 
     def _on_y(self, data):
-        m = msgs.decode_joint_state(data)
-        self.y[self.clock_ticks.tick(m.stamp_ns)] = m.position[0]
+        stamp, position, _, _ = msgs.joint_values(data)
+        self.y[self.clock_ticks.tick(stamp)] = position[0]
         self._step()
 
     def _store(self, buf, field):
+        index = {'position': 1, 'velocity': 2}[field]
+
         def callback(data):
-            m = msgs.decode_joint_state(data)
-            buf[self.clock_ticks.tick(m.stamp_ns)] = getattr(m, field)
+            v = msgs.joint_values(data)
+            buf[self.clock_ticks.tick(v[0])] = v[index]
             self._step()
         return callback
 

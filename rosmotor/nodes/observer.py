@@ -30,18 +30,18 @@ class ObserverNode(RosmotorNode):
             self.raw_sub('/plant/state', msgs.JOINT_STATE, self._on_state)
 
     def _on_y(self, data):
-        m = msgs.decode_joint_state(data)
-        self.y[self.clock_ticks.tick(m.stamp_ns)] = m.position[0]
+        stamp, position, _, _ = msgs.joint_values(data)
+        self.y[self.clock_ticks.tick(stamp)] = position[0]
         self._step()
 
     def _on_u(self, data):
-        m = msgs.decode_joint_state(data)
-        self.u[self.clock_ticks.tick(m.stamp_ns)] = m.effort[0]
+        stamp, _, _, effort = msgs.joint_values(data)
+        self.u[self.clock_ticks.tick(stamp)] = effort[0]
         self._step()
 
     def _on_state(self, data):
-        m = msgs.decode_joint_state(data)
-        self.x2[self.clock_ticks.tick(m.stamp_ns)] = m.velocity[0]
+        stamp, _, velocity, _ = msgs.joint_values(data)
+        self.x2[self.clock_ticks.tick(stamp)] = velocity[0]
         self._step()
 
     def _step(self):

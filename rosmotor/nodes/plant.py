@@ -34,8 +34,8 @@ class PlantNode(RosmotorNode):
         self._step()
 
     def _on_torque(self, data):
-        m = msgs.decode_joint_state(data)
-        self.torque[self.clock_ticks.tick(m.stamp_ns)] = m.effort[0]
+        stamp, _, _, effort = msgs.joint_values(data)
+        self.torque[self.clock_ticks.tick(stamp)] = effort[0]
         self._step()
 
     def _step(self):
