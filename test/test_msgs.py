@@ -240,3 +240,23 @@ def test_malformed_string_and_clock_raise_decode_error():
     for data in [clock[:n] for n in range(len(clock))] + [b'\x00\x00' + clock[2:]]:
         with pytest.raises(msgs.DecodeError):
             msgs.decode_clock(data)
+
+
+@pytest.mark.timeout(30)
+def test_fast_layouts_agree_with_the_general_parser():
+    """joint_values (precompiled layouts) equals the general parser on every node message,
+    and falls back to it for any other layout, including one of the same size."""
+    cases = [msgs.measurement(7, 0.25), msgs.state(8, 0.1, -0.2), msgs.estimate(9, 1.0, 2.0),
+             msgs.parameters(10, 0.4, 1.0), msgs.torque(11, -3.5, 'ii_observer'),
+             msgs.torque(12, 3.5, 'sm_observer'), msgs.reference(13, 1.5, -0.05),
+             msgs.encode_joint_state(14, position=(1.0,), names=('other',)),
+             msgs.encode_joint_state(15, effort=(2.0,), frame_id='xx_observer'),
+             msgs.encode_joint_state(16, position=(1.0, 2.0, 3.0), velocity=(4.0,),
+                                     names=('a', 'bb', 'ccc'), frame_id='base')]
+    for data in cases:
+        m = msgs.decode_joint_state(data)
+        assert msgs.joint_values(data) == (m.stamp_ns, m.position, m.velocity, m.effort)
+    same_size = msgs.encode_joint_state(17, position=(5.0,), names=('jOint',))
+    assert len(same_size) == len(msgs.measurement(0, 0.0))
+    assert msgs.Shape(1).decode(same_size) is None
+    assert msgs.joint_values(same_size) == (17, (5.0,), (), ())
