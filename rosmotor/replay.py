@@ -11,7 +11,6 @@ this observer have estimated on this very data?".
 import copy
 import os
 import subprocess
-import sys
 import tempfile
 import time
 

@@ -152,7 +152,7 @@ def test_malformed_yaml_refused(tmp_path, ros_env):
 def test_bad_runtime_parameters_refused_run_unaffected(tmp_path, ros_env):
     bag = str(tmp_path / 'bag')
     with running(['launch', '--bag', bag, '--duration', '12', '--quiet',
-               '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
+                  '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
         wait_for_ticks(p, 100)
         for node, name, value, why in [
                 ('/sim_clock', 'real_time_factor', '-1.0', 'real_time_factor'),

@@ -64,7 +64,7 @@ def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
     """`rosmotor param set` swaps the observer mid-run; an unknown name is refused."""
     bag = str(tmp_path / 'live')
     with running(['launch', '--bag', bag, '--duration', '20', '--quiet',
-               '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
+                  '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
         bad = rosmotor(['param', 'set', '/controller', 'active_observer', 'kalman'], ros_env,
                        timeout=60, check=False)
         assert bad.returncode != 0

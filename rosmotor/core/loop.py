@@ -10,7 +10,7 @@ import math
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.integrate import rk4
 from rosmotor.core.models import (
-    ControlParams, control, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
+    control, ControlParams, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
 from rosmotor.core.noise import Noise
 
 _NS = 1000000000

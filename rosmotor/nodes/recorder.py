@@ -7,9 +7,9 @@ reports its progress on /recorder/progress (the clock lets it lag a bounded
 number of ticks) and ends when it holds every message of the last tick. On
 Ctrl-C or SIGTERM it closes the bag with every complete tick.
 """
+from collections import deque
 import os
 import sys
-from collections import deque
 
 import yaml
 
