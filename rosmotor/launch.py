@@ -465,7 +465,8 @@ def cmd_paper(args):
     print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
           file=sys.stderr)
     path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
-                        extras=not args.no_extras, jobs=os.cpu_count() or 1,
+                        extras=not args.no_extras, seeds=args.seeds,
+                        extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
                         progress=lambda text: print('paper: %s' % text, file=sys.stderr))
     print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
     return 0
@@ -497,6 +498,10 @@ def register(sub):
                    help='runs at a time (default: one per core)')
     p.add_argument('--no-extras', action='store_true',
                    help='skip the Monte-Carlo and excitation runs of the report')
+    p.add_argument('--seeds', type=int, default=4, metavar='N',
+                   help='noise seeds of the Monte-Carlo runs (default 4)')
+    p.add_argument('--extras-duration', type=float, default=60.0, metavar='S',
+                   help='simulated seconds of the Monte-Carlo and excitation runs (default 60)')
     p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser('param', help='parameters of a running node')
