@@ -183,16 +183,16 @@ def findings(r):
     md = ['', '## Reading the targets', '',
           '- **product / skeleton >= 0.7**: %.2f multi-process, %.2f composed against the '
           '5-node skeleton the target names; against the skeleton with a recorder sink (the '
-          'product has a recorder) %.2f and %.2f. Most of the gap is the recorder: its '
-          'subscriptions alone cost the composed skeleton %.0f%% of its rate. The rest is '
-          'CDR, the core and bag writing (profile above).'
+          'product has a recorder) %.2f and %.2f. The recorder\'s subscriptions alone cost '
+          'the composed skeleton %.0f%% of its rate; the rest of the gap is the per-message '
+          'Python of the nodes: CDR, the core, bag writing and the matching (profile above).'
           % (rate['multi'] / srate['multi'], rate['composed'] / srate['composed'],
              rate['multi'] / srate['multi_rec'], rate['composed'] / srate['composed_rec'],
              100 * (1 - srate['composed_rec'] / srate['composed'])),
-          '- **composed / multi-process >= 3**: %.2f for the product; the skeleton itself '
-          'reaches %.2f on this machine, as the multi-process layout spreads its work over '
-          'both cores. The target needs the composed process to gain more than the '
-          'transport gives: proposals 1, 2 and 7 act on the composed graph only.'
+          '- **composed / multi-process >= 3**: %.2f for the product, %.2f for the skeleton. '
+          'The composed process carries the Python work of every node on one core, while '
+          'the multi-process graph spreads it over both; the more Python per tick, the '
+          'smaller the ratio. Proposals 1, 2 and 7 act on the composed graph only.'
           % (rate['composed'] / rate['multi'], srate['composed'] / srate['multi']),
           '- **core <= 100 us**: %.1f us per tick; the observers are %.0f%% of it '
           '(proposal 5).' % (r['core']['us_per_tick'], 100 * (
