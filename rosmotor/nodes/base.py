@@ -86,6 +86,9 @@ class RosmotorNode(Node):
     (a refusal carries the reason) and applied in the post-set callback.
     """
 
+    # Set when any node of this process stops on an error (composed runs end then).
+    failed = False
+
     def __init__(self, name, **kwargs):
         super().__init__(name, **kwargs)
         ensure_localhost()
@@ -172,6 +175,7 @@ class RosmotorNode(Node):
         self.get_logger().error('%s; stopping' % err.describe(self.clock_ticks.dt))
         self.exit_code = 3
         self.done = True
+        RosmotorNode.failed = True
 
     def close(self):
         """

@@ -13,7 +13,7 @@ from rclpy.utilities import remove_ros_args
 from rosmotor import config as config_mod
 from rosmotor.bag import BagError
 from rosmotor.domains import ensure_localhost
-from rosmotor.nodes.base import spin
+from rosmotor.nodes.base import RosmotorNode, spin
 
 
 def build(observers, cli_args, with_recorder=True):
@@ -30,6 +30,19 @@ def build(observers, cli_args, with_recorder=True):
     nodes += [ObserverNode(name, cli_args=cli_args) for name in observers]
     nodes += [PlantNode(cli_args=cli_args), SimClockNode(cli_args=cli_args)]
     return nodes
+
+
+def share_time_source(nodes):
+    """
+    Let one /clock subscription drive the clocks of all ``nodes`` of this process.
+
+    Every node keeps ``use_sim_time: true`` and its clock follows /clock as
+    before; the process just stops deserialising each tick's /clock once per node.
+    """
+    shared = nodes[0]._time_source
+    for n in nodes[1:]:
+        n._time_source.detach_node()
+        shared.attach_clock(n.get_clock())
 
 
 def main(args=None):
@@ -51,10 +64,11 @@ def main(args=None):
         cfg = config_mod.load(files[-1] if files else None)
         observers = cfg['controller']['observers']
         nodes = build(list(observers), cli_args)
+        share_time_source(nodes)
         recorder = nodes[0]
 
         def until():
-            return recorder.done or any(n.exit_code for n in nodes)
+            return recorder.done or RosmotorNode.failed
         spin(nodes, until=until)
         bad = [n.get_name() for n in nodes if n.exit_code]
         if bad:

@@ -51,6 +51,7 @@ class ControllerNode(RosmotorNode):
                                     'running: ending the run at tick %d' % (name, self.next))
             self.exit_code = 4
             self.done = True
+            RosmotorNode.failed = True
             return
         self.get_logger().warning('active observer %s ended: failing over to %s at tick %d'
                                   % (name, alive[0], self.next))
