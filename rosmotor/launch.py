@@ -22,6 +22,9 @@ from rosmotor import domains
 from rosmotor.bag import BagError
 
 STOP_ORDER_HEAD = ('sim_clock', 'recorder')
+# The report of `rosmotor paper`: Monte-Carlo and excitation runs (batch loop).
+PAPER_SEEDS = 4
+PAPER_EXTRAS_DURATION = 60.0
 
 
 class LaunchError(RuntimeError):
@@ -498,10 +501,11 @@ def register(sub):
                    help='runs at a time (default: one per core)')
     p.add_argument('--no-extras', action='store_true',
                    help='skip the Monte-Carlo and excitation runs of the report')
-    p.add_argument('--seeds', type=int, default=4, metavar='N',
-                   help='noise seeds of the Monte-Carlo runs (default 4)')
-    p.add_argument('--extras-duration', type=float, default=60.0, metavar='S',
-                   help='simulated seconds of the Monte-Carlo and excitation runs (default 60)')
+    p.add_argument('--seeds', type=int, default=PAPER_SEEDS, metavar='N',
+                   help='noise seeds of the Monte-Carlo runs (default %d)' % PAPER_SEEDS)
+    p.add_argument('--extras-duration', type=float, default=PAPER_EXTRAS_DURATION, metavar='S',
+                   help='simulated seconds of the Monte-Carlo and excitation runs '
+                   '(default %g)' % PAPER_EXTRAS_DURATION)
     p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser('param', help='parameters of a running node')

@@ -267,13 +267,15 @@ def report_time(durations, extras_duration, jobs=None):
     (d1, w1), (d2, w2) = points[0], points[-1]
     per = max(0.0, (w2 - w1) / (d2 - d1))
     compare = max(0.0, w1 - per * d1) + per * 150.0
-    cfgs = [c for *_, c in beyond_configs(duration=extras_duration)]
+    from rosmotor.launch import PAPER_EXTRAS_DURATION, PAPER_SEEDS
+    cfgs = [c for *_, c in beyond_configs(seeds=PAPER_SEEDS, duration=extras_duration)]
     n = int(round(extras_duration / cfgs[0]['sim_clock']['dt']))
     t0 = time.perf_counter()
     simulate_parallel(cfgs, jobs=jobs, record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
                       record_every=max(1, n // 1500))
     w_extras = time.perf_counter() - t0
-    extras = w_extras * 150.0 / extras_duration
+    # `rosmotor paper` runs these for PAPER_EXTRAS_DURATION simulated seconds.
+    extras = w_extras * PAPER_EXTRAS_DURATION / extras_duration
     return {'points': points, 'compare_150s': compare, 'compare_per_sim_s': per,
             'extras': (extras_duration, w_extras, len(cfgs)), 'extras_150s': extras,
             'wall_150s': compare + extras, 'jobs': jobs}

@@ -173,6 +173,7 @@ def findings(r):
     Markdown lines: which targets hold, which miss, and why, from the numbers.
     """
     from rosmotor.bench.report import PAPER_RUNS, PAPER_TICKS
+    from rosmotor.launch import PAPER_EXTRAS_DURATION
     sk, pr, lin, rp = r['skeleton'], r['product'], r['linear'], r['report']
     rate = {k: v['steady_ticks_per_s'] for k, v in pr.items()}
     srate = {k: v['steady_ticks_per_s'] for k, v in sk.items()}
@@ -219,10 +220,9 @@ def findings(r):
            lin['short']['peak_rss_total_mb'], lin['long']['peak_rss_total_mb']),
         '- **`rosmotor paper` <= 10 min**: the four graph runs take %.1f min multi-process '
         'or %.1f min composed; the report adds %.1f min, of which %.1f min are its batch '
-        'runs beyond the paper (%d runs of 150 s, jobs=%d), batches too small for the '
-        'vectorisation to pay (proposal 6). Composed graph runs plus a report without the '
-        'batch section (or with shorter batch runs, `--extras-duration`) would fit.'
+        'runs beyond the paper (%d runs of %g s, jobs=%d), batches too small for the '
+        'vectorisation to pay (proposal 6).'
         % (graph_m / 60, graph_c / 60, rp['wall_150s'] / 60, rp['extras_150s'] / 60,
-           rp['extras'][2], rp['jobs']),
+           rp['extras'][2], PAPER_EXTRAS_DURATION, rp['jobs']),
     ]
     return md

@@ -167,6 +167,7 @@ def rows(r):
                         m['wall'], m['steady_ticks_per_s'], m['halves'][0], m['halves'][1],
                         m['peak_rss_total_mb']),
                     '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
+    from rosmotor.launch import PAPER_EXTRAS_DURATION
     rp = r['report']
     out.append(('paper report: comparison of the 4 bags (read, metrics, figures)',
                 'in process', '%s -> %.0f s at 150 s' % (
@@ -175,7 +176,8 @@ def rows(r):
     d, w, n = rp['extras']
     out.append(('paper report: batch runs beyond the paper (%d runs, jobs=%d)'
                 % (n, rp['jobs']), 'in process',
-                '%g s runs: %.1f s -> %.0f s at 150 s' % (d, w, rp['extras_150s']), ''))
+                '%g s runs: %.1f s -> %.0f s at the %g s of `rosmotor paper`'
+                % (d, w, rp['extras_150s'], PAPER_EXTRAS_DURATION), ''))
     for key, layout in (('multi', 'multi-process'), ('composed', 'composed')):
         est = paper_estimate(pr[key], rp['wall_150s'])
         out.append(('`rosmotor paper` estimate (4 x 150 s + report)', layout,
