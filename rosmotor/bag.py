@@ -24,13 +24,14 @@ class BagError(RuntimeError):
 
 
 def _qos(latched):
+    # What the nodes offer (rosmotor.nodes.base): reliable and transient-local, depth
+    # 1000 on lockstep topics and 1 on the latched one; `ros2 bag play` honours it.
     from rosbags.interfaces import (
         Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime)
     # rosbag2 (Jazzy) writes an infinite duration like this.
     inf = QosTime(9223372036, 854775807)
     return Qos(QosHistory.KEEP_LAST, 1 if latched else 1000, QosReliability.RELIABLE,
-               QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
-               inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+               QosDurability.TRANSIENT_LOCAL, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
 
 
 class BagWriter:

@@ -173,3 +173,25 @@ def test_second_reader_agrees_with_rosbags(ref_bag):
                 assert m1.data == m2.data
             else:
                 assert m1.clock.nanosec == m2.clock.nanosec
+
+
+@pytest.mark.timeout(60)
+def test_recorded_qos_is_what_the_nodes_offer(ref_bag):
+    """metadata.yaml's offered_qos_profiles match the publishers' QoS, for `ros2 bag play`."""
+    import yaml
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+    from rosmotor.nodes.base import LATCHED_QOS, LOCKSTEP_QOS
+    with open(os.path.join(ref_bag, 'metadata.yaml')) as f:
+        meta = yaml.safe_load(f)['rosbag2_bagfile_information']
+    seen = 0
+    for entry in meta['topics_with_message_count']:
+        topic = entry['topic_metadata']
+        (qos,) = topic['offered_qos_profiles']
+        want = LATCHED_QOS if topic['name'] == '/controller/active_observer' else LOCKSTEP_QOS
+        assert qos['depth'] == want.depth
+        assert qos['history'] == 'keep_last'
+        assert want.reliability == ReliabilityPolicy.RELIABLE and qos['reliability'] == 'reliable'
+        assert want.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        assert qos['durability'] == 'transient_local'
+        seen += 1
+    assert seen == len(msgs.topics(['ii_observer', 'sm_observer']))
