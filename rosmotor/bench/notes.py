@@ -86,24 +86,23 @@ def sections(r):
            '- The spin loop polls only nodes with timed work (the clock) and checks the '
            'context every 64 events: composed went from about 456 to about 750 ticks/s on a '
            'loaded machine.',
-           '- Raw CDR on every lockstep topic (no message objects), noise drawn in blocks.']
+           '- Raw CDR on every lockstep topic (no message objects), noise drawn in blocks.',
+           '- Fixed-layout CDR (`rosmotor.msgs.Shape`): each node message is packed and '
+           'unpacked with one precompiled struct, the general parser as fallback (encode '
+           'about 4x, decode about 4.5x faster).',
+           '- Composed graph: one TimeSource per process drives every node\'s clock '
+           '(`composed.share_time_source`; `use_sim_time` stays true), and the stop check '
+           'after each event is one flag instead of a loop over the nodes. On the composed '
+           'skeleton the shared TimeSource alone is worth %.2fx (table above).'
+           % (r['whatif'][1][1]['steady_ticks_per_s'] / base)]
 
     fit = _batch_fit(r)
     md += ['', '## Proposals (for the owners of rosmotor/nodes and rosmotor/core)', '',
            'Measured above; in order of what they are worth per tick.', '']
-    shared = r['whatif'][1][1]['steady_ticks_per_s']
     fut = r['whatif'][2][1]['steady_ticks_per_s']
     both = r['whatif'][3][1]['steady_ticks_per_s']
     md += [
-        '1. **One TimeSource per process in the composed graph** (`rosmotor/nodes/composed.py`,'
-        ' after `build`): `shared = nodes[0]._time_source`; for every other node '
-        '`n._time_source.detach_node(); shared.attach_clock(n.get_clock())`. Every node keeps '
-        '`use_sim_time: true` and a clock on sim time; only one /clock subscription is '
-        'left. Skeleton: %.0f -> %.0f ticks/s (%.2fx). In the multi-process graph the '
-        'same saving needs each node to set its clock from the /clock or stamps it already '
-        'receives; not proposed, as the SPEC asks for `use_sim_time`.'
-        % (base, shared, shared / base),
-        '2. **Keep the event loop in C++** (`rosmotor/nodes/base.py` `spin`): run '
+        '1. **Keep the event loop in C++** (`rosmotor/nodes/base.py` `spin`): run '
         '`executor.spin_until_future_complete(future, timeout_sec=0.5)` in the loop, with a '
         '`rclpy.task.Future` that the nodes complete when they set `done` or `exit_code` '
         '(a `done` property or a `finish()` method on RosmotorNode), instead of a Python '
@@ -111,22 +110,11 @@ def sections(r):
         'pacing at `real_time_factor`) moves to a timer on a steady clock '
         '(`create_timer(period, cb, clock=rclpy.clock.Clock(clock_type=ClockType.'
         'STEADY_TIME))`) or is published before the spin. Skeleton: %.0f -> %.0f ticks/s '
-        '(%.2fx); with proposal 1: %.0f ticks/s (%.2fx). The stop stays by done flags (a '
-        'future, never an exception in a callback); the stop path must be tested as today.'
+        '(%.2fx); with a shared TimeSource (done in the product): %.0f ticks/s (%.2fx). '
+        'The stop stays by done flags (a future, never an exception in a callback); the '
+        'stop path must be tested as today.'
         % (base, fut, fut / base, both, both / base),
-        '3. **`composed.until`** evaluates `any(n.exit_code for n in nodes)` after every '
-        'event (about 0.7 million generator steps in the 5 s profile): let `diverged()` and '
-        'the recorder set one flag, and test that flag. Falls out of proposal 2.',
-        '4. **Fixed-layout CDR on the hot topics** (`rosmotor/msgs.py`): every lockstep '
-        'JointState has a fixed layout (frame_id and names fixed per topic), so encoding can '
-        'be a pre-built template with the stamp and the doubles packed at known offsets '
-        '(one `struct.pack_into` or `head + pack(...) + tail`, as the skeleton does), and '
-        'decoding a length/prefix check against the template plus one `unpack_from` at the '
-        'known offset, falling back to the general decoder when the check fails. Encode and '
-        'decode are about %.0f us of the composed tick (table above) and run in every '
-        'process of the multi-process graph.'
-        % sum(us for cat, _, us in prof['graph_shares'] if cat.startswith('CDR')),
-        '5. **Core: scalar fast path of the models** (`rosmotor/core/models.py`, '
+        '2. **Core: scalar fast path of the models** (`rosmotor/core/models.py`, '
         '`integrate.py`): the I&I observer costs %.1f us per tick against %.1f us for the '
         'plant, because `ii_f` calls `ii_output` and `logcosh` through `p.ops` every stage '
         '(40 stages a tick). Generating, like the RK4, one straight-line function per model '
@@ -140,7 +128,7 @@ def sections(r):
     if fit is not None:
         fixed, per, need = fit
         md.append(
-            '6. **Batch** (`rosmotor/core/batch.py`): the batch costs about %.0f us per tick '
+            '3. **Batch** (`rosmotor/core/batch.py`): the batch costs about %.0f us per tick '
             'whatever its size plus %.2f us per run-tick, so it is bound by numpy call '
             'overhead (some 60 array operations per RK4 stage, 40 stages a tick) until '
             'batches are large: %s. '
@@ -152,7 +140,7 @@ def sections(r):
                if need != float('inf') else 'on one core it stays below 100x the scalar '
                'loop at any size'))
     md.append(
-        '7. **The recorder in the composed graph** (`rosmotor/nodes/recorder.py`, '
+        '4. **The recorder in the composed graph** (`rosmotor/nodes/recorder.py`, '
         '`composed.py`): the recorder\'s 9 lockstep subscriptions are 9 more executor '
         'events a tick (plus its TimeSource); adding the recorder sink to the composed '
         'skeleton takes it from %.0f to %.0f ticks/s. In one process the publishing nodes '
@@ -193,10 +181,10 @@ def findings(r):
           '- **composed / multi-process >= 3**: %.2f for the product, %.2f for the skeleton. '
           'The composed process carries the Python work of every node on one core, while '
           'the multi-process graph spreads it over both; the more Python per tick, the '
-          'smaller the ratio. Proposals 1, 2 and 7 act on the composed graph only.'
+          'smaller the ratio. Proposals 1 and 4 act on the composed graph only.'
           % (rate['composed'] / rate['multi'], srate['composed'] / srate['multi']),
           '- **core <= 100 us**: %.1f us per tick; the observers are %.0f%% of it '
-          '(proposal 5).' % (r['core']['us_per_tick'], 100 * (
+          '(proposal 2).' % (r['core']['us_per_tick'], 100 * (
               r['core']['us']['ii_observer'] + r['core']['us']['sm_observer'])
               / r['core']['us_per_tick'])]
     if fit is not None:
@@ -221,7 +209,7 @@ def findings(r):
         '- **`rosmotor paper` <= 10 min**: the four graph runs take %.1f min multi-process '
         'or %.1f min composed; the report adds %.1f min, of which %.1f min are its batch '
         'runs beyond the paper (%d runs of %g s, jobs=%d), batches too small for the '
-        'vectorisation to pay (proposal 6).'
+        'vectorisation to pay (proposal 3).'
         % (graph_m / 60, graph_c / 60, rp['wall_150s'] / 60, rp['extras_150s'] / 60,
            rp['extras'][2], PAPER_EXTRAS_DURATION, rp['jobs']),
     ]
