@@ -54,10 +54,11 @@ def _plot(ax, t, v, **kw):
     ax.plot(tt, vv, linewidth=0.8, **kw)
 
 
-def _finish(fig, axes, path, title):
+def _finish(fig, axes, path, title, xlabel='t [s]'):
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        ax.set_xlabel('t [s]')
+        if xlabel is not None:
+            ax.set_xlabel(xlabel)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc='best', fontsize=8)
     fig.suptitle(title, fontsize=10)
@@ -274,15 +275,7 @@ def sweep_figure(table, param, path, title):
     b.set_ylabel('diverged runs [%]')
     b.set_xlabel(param)
     b.set_title('(b) divergence', fontsize=9)
-    for ax in (a, b):
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc='best', fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _finish(fig, (a, b), path, title, xlabel=None)
 
 
 def _nan(v):
