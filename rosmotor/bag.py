@@ -75,14 +75,12 @@ class BagWriter:
         for t in msgs.topics(observers):
             self.conn[t.name] = self._w.add_connection(
                 t.name, t.msgtype, typestore=ts, offered_qos_profiles=[_qos(t.latched)])
-        self.count = 0
 
     def write(self, topic, log_time_ns, data):
         """
         Append one serialised message.
         """
         self._w.write(self.conn[topic], log_time_ns, data)
-        self.count += 1
 
     def close(self):
         """

@@ -104,13 +104,7 @@ def build_parser():
     ref.add_argument('--quiet', action='store_true', help='no progress line')
     ref.set_defaults(func=cmd_reference)
     for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if not (name == e.name or name.startswith(e.name + '.')):
-                raise
-            continue
-        mod.register(sub)
+        importlib.import_module(name).register(sub)
     return p
 
 

@@ -191,17 +191,6 @@ class Graph:
         except (OSError, ValueError, IndexError):
             return 0
 
-    def _show(self, done, t0, final=False):
-        wall = max(time.monotonic() - t0, 1e-9)
-        rate = done / wall
-        dt = self.cfg['sim_clock']['dt']
-        eta = (self.n - done) / rate if rate > 0 else float('inf')
-        self.stream.write('\rlaunch t = %8.3f / %.3f s  %6.0f ticks/s  RTF %5.2f  ETA %5.0f s '
-                          % (done * dt, self.n * dt, rate, rate * dt, eta))
-        if final:
-            self.stream.write('\n')
-        self.stream.flush()
-
     def tail(self, node, lines=8):
         """
         The last lines a node printed.
@@ -298,6 +287,8 @@ class Graph:
         """
         self._prepare()
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        from rosmotor.reference_loop import Progress
+        show = Progress(self.stream, self.cfg['sim_clock']['dt'], 'launch')
         t0 = time.monotonic()
         last_show = 0.0
         last_done, last_change = -1, t0
@@ -331,7 +322,7 @@ class Graph:
                     done = self._progress()
                     domains.register_run(self.domain, self.bag, done)
                     if show_progress:
-                        self._show(done, t0)
+                        show(done, self.n)
                     last_show = now
                     if done != last_done:
                         last_done, last_change = done, now
@@ -354,7 +345,7 @@ class Graph:
                 pass
         done = self._progress()
         if show_progress:
-            self._show(done, t0, final=True)
+            show(done, self.n, final=True)
         self.ticks_recorded = done
         self.wall = time.monotonic() - t0
         if self.stalled:

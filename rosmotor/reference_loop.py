@@ -99,9 +99,13 @@ class Progress:
         self.start = time.monotonic()
         self.last = self.start
 
-    def __call__(self, done, total):
+    def __call__(self, done, total, final=False):
+        """
+        Show ``done`` of ``total`` ticks; ``final`` (or the last tick) ends the line.
+        """
         now = time.monotonic()
-        if now - self.last < 0.5 and done < total:
+        final = final or done >= total
+        if now - self.last < 0.5 and not final:
             return
         self.last = now
         wall = max(now - self.start, 1e-9)
@@ -110,6 +114,6 @@ class Progress:
         self.stream.write('\r%s t = %8.3f / %.3f s  %7.0f ticks/s  RTF %6.2f  ETA %5.0f s '
                           % (self.label, done * self.dt, total * self.dt, rate,
                              rate * self.dt, eta))
-        if done >= total:
+        if final:
             self.stream.write('\n')
         self.stream.flush()

@@ -3,7 +3,6 @@ What every rosmotor node shares: parameters from the schema, lockstep QoS,
 raw CDR publishing, and the Jazzy-style ``main()``.
 """
 import argparse
-import math
 import sys
 
 from rcl_interfaces.msg import (
@@ -261,10 +260,3 @@ def spin(nodes, until=None, executor=None):
     finally:
         for n in nodes:
             ex.remove_node(n)
-
-
-def finite(*values):
-    """
-    True when every value is a finite float.
-    """
-    return all(math.isfinite(v) for v in values)
