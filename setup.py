@@ -15,7 +15,10 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
     ],
-    install_requires=['setuptools'],
+    # What pip must bring beside a ROS 2 install (rclpy and the messages come from ROS 2);
+    # the exact versions are pinned in constraints.txt.
+    install_requires=['setuptools', 'numpy', 'PyYAML', 'matplotlib', 'rosbags', 'mcap',
+                      'mcap-ros2-support', 'tqdm'],
     zip_safe=True,
     maintainer='rosmotor maintainers',
     maintainer_email='rosmotor@example.org',

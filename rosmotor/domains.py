@@ -6,6 +6,7 @@ A domain is held by an flock on ``$TMPDIR/rosmotor-domains/<id>.lock`` for the
 life of the holder, so two launches (or two test runs) never share one.
 """
 import fcntl
+import hashlib
 import os
 import random
 import tempfile
@@ -38,6 +39,16 @@ class DomainLease:
             self._fd = None
 
 
+def _try_lock(path):
+    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def lease(exclude=()):
     """
     Hold a domain id that no other rosmotor process holds.
@@ -50,14 +61,40 @@ def lease(exclude=()):
     ids = [i for i in DOMAIN_RANGE if i not in exclude]
     random.shuffle(ids)
     for i in ids:
-        fd = os.open(os.path.join(_lock_dir(), '%d.lock' % i), os.O_CREAT | os.O_RDWR, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        return DomainLease(i, fd)
+        fd = _try_lock(os.path.join(_lock_dir(), '%d.lock' % i))
+        if fd is not None:
+            return DomainLease(i, fd)
     raise RuntimeError('no free ROS_DOMAIN_ID in %d..%d' % (DOMAIN_RANGE[0], DOMAIN_RANGE[-1]))
+
+
+class BagInUse(RuntimeError):
+    """
+    Another rosmotor process on this machine is writing the same bag.
+    """
+
+
+def reserve_bag(path):
+    """
+    Hold the output bag ``path`` for this process, atomically.
+
+    Two runs started together into the same ``--bag`` both see it absent; only
+    one gets the reservation, so the other is refused before any node starts.
+    Returns a lease to release when the bag is closed.
+
+    Raises
+    ------
+    BagInUse
+        If another rosmotor process holds it.
+    """
+    real = os.path.realpath(path)
+    d = os.path.join(tempfile.gettempdir(), 'rosmotor-bags')
+    os.makedirs(d, exist_ok=True)
+    key = hashlib.sha256(real.encode('utf-8', 'surrogateescape')).hexdigest()[:32]
+    fd = _try_lock(os.path.join(d, key + '.lock'))
+    if fd is None:
+        raise BagInUse('bag %s: another rosmotor run is writing it (choose a new directory)'
+                       % path)
+    return DomainLease(None, fd)
 
 
 def child_env(domain_id=None, base=None):

@@ -8,6 +8,7 @@ stops the clock first, lets the recorder close the bag, then stops the rest.
 Exits non-zero naming any node that died or failed to start.
 """
 import copy
+import glob
 import os
 import shutil
 import signal
@@ -16,12 +17,13 @@ import sys
 import tempfile
 import time
 
+import yaml
 
 from rosmotor import config as config_mod
-from rosmotor import domains
+from rosmotor import domains, processes
 from rosmotor.bag import BagError
+from rosmotor.progress import TickProgress
 
-STOP_ORDER_HEAD = ('sim_clock', 'recorder')
 # The report of `rosmotor paper`: Monte-Carlo and excitation runs (batch loop).
 PAPER_SEEDS = 4
 PAPER_EXTRAS_DURATION = 60.0
@@ -45,11 +47,15 @@ def _ros2_knows_rosmotor():
     return r.returncode == 0
 
 
-def executable(node):
+def executable(node, ros2=None):
     """
     The command that starts ``node``: ``ros2 run`` or the installed executable.
+
+    ``ros2`` says whether a ROS 2 install knows rosmotor (asked when None).
     """
-    if _ros2_knows_rosmotor():
+    if ros2 is None:
+        ros2 = _ros2_knows_rosmotor()
+    if ros2:
         return ['ros2', 'run', 'rosmotor', node]
     # Beside the running rosmotor first (a colcon install's lib/rosmotor), then the
     # ament prefixes, then this environment's.
@@ -65,36 +71,47 @@ def executable(node):
                       % (node, ', '.join(dirs)))
 
 
-def _die_with_parent():
-    # Runs in the child before exec: a node never outlives a killed launcher.
-    try:
-        import ctypes
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-def popen_node(cmd, env, log):
-    """
-    Start one node process: own session (a terminal Ctrl-C reaches only the
-    launcher, which stops the nodes in order), output to ``log``, and SIGTERM
-    should the launcher itself die.
-    """
-    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, start_new_session=True,
-                            preexec_fn=_die_with_parent)
-
-
 def check_bag_path(bag):
     """
-    Refuse an output bag path that exists or whose parent is missing.
+    Refuse an output bag path that exists or whose parent is not a directory.
     """
-    if os.path.exists(bag):
+    if os.path.lexists(bag):
         raise BagError('bag %s: already exists (choose a new directory)' % bag)
     parent = os.path.dirname(os.path.abspath(bag))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise BagError('bag %s: parent %s is not a directory' % (bag, parent))
     if not os.path.isdir(parent):
         raise BagError('bag %s: parent directory %s does not exist' % (bag, parent))
+
+
+def bag_holds(path, observers):
+    """
+    What a bag holds, read as ``bag info`` reads it: ``(closed, complete ticks)``.
+
+    A closed bag is counted from its metadata.yaml, an unclosed one by scanning
+    its MCAP stream up to the first unreadable record.
+    """
+    from rosmotor import msgs
+    lockstep = [t.name for t in msgs.topics(observers) if t.lockstep
+                and not t.name.endswith(('/estimate', '/parameters'))]
+    meta = os.path.join(path, 'metadata.yaml')
+    counts = None
+    closed = os.path.isfile(meta)
+    if closed:
+        try:
+            with open(meta, encoding='utf-8') as f:
+                info = yaml.safe_load(f)['rosbag2_bagfile_information']
+            counts = {t['topic_metadata']['name']: t['message_count']
+                      for t in info['topics_with_message_count']}
+        except (OSError, yaml.YAMLError, KeyError, TypeError):
+            closed = False
+    if counts is None:
+        from rosmotor.bagtools import scan_mcap
+        files = sorted(glob.glob(os.path.join(path, '*.mcap')))
+        if not files:
+            return False, 0
+        counts = scan_mcap(files[0])[0]
+    return closed, min((counts.get(t, 0) for t in lockstep), default=0)
 
 
 class Graph:
@@ -111,29 +128,46 @@ class Graph:
         All nodes in one process instead of one process per node.
     commands : dict, optional
         ``{node: argv}`` to start a node differently (tests of failure paths).
+    stream : file
+        Where progress and warnings go.
+    run_extra : dict, optional
+        Further entries of the run description stored in the bag.
+    domain : int, optional
+        ROS_DOMAIN_ID of the run (default: the environment's, else a leased one).
     """
 
     def __init__(self, cfg, bag, composed=False, commands=None, stream=sys.stderr,
-                 run_extra=None):
+                 run_extra=None, domain=None):
         self.cfg, self.bag, self.composed = cfg, os.path.abspath(bag), composed
         self.commands = commands or {}
         self.stream = stream
         self.run_extra = run_extra or {}
+        self.domain = domain
         self.procs = {}
-        self.logs = {}
         self.stop_requested = 0
+        self.stop_signal = None
         self.failed = []
+        self.killed = []
         self.n = config_mod.ticks(cfg)
         self.workdir = None
         self.lease = None
+        self.bag_lease = None
+        self.run_marker = None
         self.ended = set()
         self.stalled = False
         self.stall_timeout = 60.0
         self.warnings = []
+        self.ticks_recorded = 0
+        self.wall = 0.0
         self._ros = None
+        self._ros2 = None
 
     # -- set-up -------------------------------------------------------------
     def _prepare(self):
+        try:
+            self.bag_lease = domains.reserve_bag(self.bag)
+        except domains.BagInUse as e:
+            raise BagError(str(e))
         check_bag_path(self.bag)
         self.workdir = tempfile.mkdtemp(prefix='rosmotor-run-')
         stored = copy.deepcopy(self.cfg)
@@ -151,9 +185,9 @@ class Graph:
         self.params = os.path.join(self.workdir, 'params.yaml')
         with open(self.params, 'w', encoding='utf-8') as f:
             f.write(config_mod.to_params_yaml(cfg))
-        if 'ROS_DOMAIN_ID' in os.environ:
+        if self.domain is None and 'ROS_DOMAIN_ID' in os.environ:
             self.domain = int(os.environ['ROS_DOMAIN_ID'])
-        else:
+        elif self.domain is None:
             self.lease = domains.lease()
             self.domain = self.lease.domain_id
         self.env = domains.child_env(self.domain)
@@ -170,18 +204,17 @@ class Graph:
             return list(self.commands[node])
         if node == 'composed':
             return [sys.executable, '-m', 'rosmotor.nodes.composed']
-        return executable(node)
+        if self._ros2 is None:
+            self._ros2 = _ros2_knows_rosmotor()
+        return executable(node, self._ros2)
 
     def _start(self, node):
         cmd = self._command(node) + ['--ros-args', '--params-file', self.params]
-        log = open(os.path.join(self.workdir, node + '.log'), 'wb')
-        self.logs[node] = log.name
         try:
-            self.procs[node] = popen_node(cmd, self.env, log)
+            self.procs[node] = processes.start(node, cmd, self.env,
+                                               log=os.path.join(self.workdir, node + '.log'))
         except OSError as e:
             raise LaunchError('node %s failed to start: %s (%s)' % (node, e, ' '.join(cmd)))
-        finally:
-            log.close()
 
     # -- monitoring ---------------------------------------------------------
     def _progress(self):
@@ -195,12 +228,7 @@ class Graph:
         """
         The last lines a node printed.
         """
-        try:
-            with open(self.logs[node], 'rb') as f:
-                text = f.read().decode('utf-8', 'replace').strip().splitlines()
-        except (OSError, KeyError):
-            return ''
-        return '\n'.join('    ' + s for s in text[-lines:])
+        return self.procs[node].tail(lines) if node in self.procs else ''
 
     def _stall_limit(self):
         """
@@ -235,10 +263,9 @@ class Graph:
                           'it\n%s\n' % (node, rc, self.tail(node)))
         self.warnings.append('%s ended (exit code %s)' % (node, rc))
         if self._ros is None:
-            os.environ['ROS_DOMAIN_ID'] = str(self.domain)
             domains.ensure_localhost()
             context = Context()
-            rclpy.init(context=context)
+            rclpy.init(context=context, domain_id=self.domain)
             n = rclpy.create_node('rosmotor_launch_%d' % os.getpid(), context=context)
             self._ros = (context, n, n.create_publisher(String, NODE_EXIT_TOPIC, NODE_EXIT_QOS))
         self._ros[2].publish(encode_string(node))
@@ -253,85 +280,94 @@ class Graph:
 
     def _signal(self, signum, frame):
         self.stop_requested += 1
+        if self.stop_signal is None:
+            self.stop_signal = signum
         if self.stop_requested > 1:
             self.stream.write('\nlaunch: second interrupt: killing every node now\n')
-            for p in self.procs.values():
-                if p.poll() is None:
-                    p.kill()
+            processes.kill_all(self.procs.values())
 
-    def _stop(self, node, sig=signal.SIGINT, timeout=10.0):
-        p = self.procs.get(node)
-        if p is None or p.poll() is not None:
-            return
-        try:
-            p.send_signal(sig)
-            p.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
+    def _stop(self, nodes, timeout):
+        def report(child):
+            self.killed.append(child.name)
             self.stream.write('launch: %s did not stop within %.0f s; killing it\n'
-                              % (node, timeout))
-            p.kill()
-            p.wait(timeout=10)
+                              % (child.name, timeout))
+        processes.stop([self.procs[n] for n in nodes if n in self.procs], signal.SIGINT,
+                       timeout, on_kill=report)
 
     def stop_all(self):
         """
         Stop the clock, let the recorder close the bag, then stop the rest.
+
+        Each node hears SIGINT in its whole process group (through ``ros2 run``
+        as when started directly); whatever is left of any node's session
+        afterwards is killed, so nothing this run started outlives it.
         """
-        for node in STOP_ORDER_HEAD + ('composed',):
-            self._stop(node, timeout=60.0 if node in ('recorder', 'composed') else 10.0)
-        for node in list(self.procs):
-            self._stop(node)
+        self._stop(['sim_clock'], 10.0)
+        self._stop(['recorder', 'composed'], 60.0)
+        self._stop(list(self.procs), 10.0)
+        left = processes.strays(self.procs.values())
+        if left:
+            self.stream.write('launch: killing %d leftover process(es) of the run: %s\n'
+                              % (len(left), ' '.join(map(str, left))))
+            processes.kill_all(self.procs.values())
+
+    def _watch(self, show):
+        """
+        Watch the run until it ends or is stopped; returns the exit code so far.
+        """
+        last_show = 0.0
+        last_done, last_change = -1, time.monotonic()
+        final = 'composed' if self.composed else 'recorder'
+        while True:
+            if self.stop_requested:
+                self.stream.write('\nlaunch: stopping (clock first, then recorder)\n')
+                return 128 + int(self.stop_signal or signal.SIGINT)
+            p = self.procs[final]
+            if p.poll() is not None:
+                if p.returncode != 0:
+                    self.failed.append(final)
+                return 0
+            dead = [n for n, q in self.procs.items()
+                    if q.poll() is not None and n not in self.ended
+                    and not (n == 'sim_clock' and q.returncode == 0)]
+            fatal = [n for n in dead if not self._survivable(n)]
+            for n in dead:
+                if n not in fatal:
+                    self._announce_exit(n)
+            if fatal:
+                self.failed += fatal
+                return 0
+            now = time.monotonic()
+            if now - last_show > 0.25:
+                done = self._progress()
+                domains.register_run(self.domain, self.bag, done)
+                if show is not None:
+                    show(done, self.n)
+                last_show = now
+                if done != last_done:
+                    last_done, last_change = done, now
+                elif now - last_change > self._stall_limit():
+                    self.stream.write('\nlaunch: no progress for %.0f s (stuck at tick %d); '
+                                      'stopping the run\n' % (now - last_change, done))
+                    self.stalled = True
+                    return 0
+            time.sleep(0.05)
 
     def run(self, show_progress=True):
         """
         Run the graph to the end (or to a stop request); returns the exit code.
         """
-        self._prepare()
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        from rosmotor.reference_loop import Progress
-        show = Progress(self.stream, self.cfg['sim_clock']['dt'], 'launch')
+        show = None
         t0 = time.monotonic()
-        last_show = 0.0
-        last_done, last_change = -1, t0
         code = 0
         try:
+            self._prepare()
+            if show_progress:
+                show = TickProgress(self.stream, self.cfg['sim_clock']['dt'], 'launch')
             for node in self._nodes():
                 self._start(node)
-            final = 'composed' if self.composed else 'recorder'
-            while True:
-                if self.stop_requested:
-                    self.stream.write('\nlaunch: stopping (clock first, then recorder)\n')
-                    code = 130
-                    break
-                p = self.procs[final]
-                if p.poll() is not None:
-                    if p.returncode != 0:
-                        self.failed.append(final)
-                    break
-                dead = [n for n, q in self.procs.items()
-                        if q.poll() is not None and n not in self.ended
-                        and not (n == 'sim_clock' and q.returncode == 0)]
-                fatal = [n for n in dead if not self._survivable(n)]
-                for n in dead:
-                    if n not in fatal:
-                        self._announce_exit(n)
-                if fatal:
-                    self.failed += fatal
-                    break
-                now = time.monotonic()
-                if now - last_show > 0.25:
-                    done = self._progress()
-                    domains.register_run(self.domain, self.bag, done)
-                    if show_progress:
-                        show(done, self.n)
-                    last_show = now
-                    if done != last_done:
-                        last_done, last_change = done, now
-                    elif now - last_change > self._stall_limit():
-                        self.stream.write('\nlaunch: no progress for %.0f s (stuck at tick %d); '
-                                          'stopping the run\n' % (now - last_change, done))
-                        self.stalled = True
-                        break
-                time.sleep(0.05)
+            code = self._watch(show)
         finally:
             self.stop_all()
             self._close_ros()
@@ -339,15 +375,17 @@ class Graph:
                 signal.signal(s, h)
             if self.lease is not None:
                 self.lease.release()
-            try:
-                os.remove(self.run_marker)
-            except OSError:
-                pass
-        done = self._progress()
-        if show_progress:
-            show(done, self.n, final=True)
-        self.ticks_recorded = done
-        self.wall = time.monotonic() - t0
+            if self.run_marker is not None:
+                try:
+                    os.remove(self.run_marker)
+                except OSError:
+                    pass
+            if show is not None:
+                show(self._progress(), self.n, final=True)
+            self.wall = time.monotonic() - t0
+            if self.bag_lease is not None:
+                self.bag_lease.release()
+        self.ticks_recorded = self._progress()
         if self.stalled:
             return 1
         if self.failed:
@@ -357,6 +395,27 @@ class Graph:
                                   % (node, rc, self.tail(node)))
             return 1
         return code
+
+    def cleanup(self):
+        """
+        Remove the run's working directory (parameters, node logs).
+        """
+        if self.workdir is not None:
+            shutil.rmtree(self.workdir, ignore_errors=True)
+            self.workdir = None
+
+
+def describe_bag(bag, observers):
+    """
+    One phrase saying what ``bag`` holds, as ``bag info`` would find it.
+    """
+    if not os.path.isdir(bag):
+        return 'no bag was written at %s' % bag
+    closed, n = bag_holds(bag, observers)
+    if closed:
+        return 'bag %s holds %d complete ticks' % (bag, n)
+    return ('bag %s was not closed; %d complete ticks are readable (rosmotor bag info %s)'
+            % (bag, n, bag))
 
 
 def cmd_launch(args):
@@ -370,21 +429,30 @@ def cmd_launch(args):
         base = run_info(args.from_bag)['config']
     cfg = run_config(args, base=base)
     bag = args.bag or default_bag('graph', cfg)
+    # Orphans of the nodes (a node whose ``ros2 run`` ended) come back here to be reaped.
+    processes.become_subreaper()
     g = Graph(cfg, bag, composed=args.composed)
     code = g.run(show_progress=not args.quiet)
-    rate = g.ticks_recorded / max(g.wall, 1e-9)
+    observers = cfg['controller']['observers']
+    held = describe_bag(bag, observers)
     if code == 0:
+        closed, n = bag_holds(bag, observers)
         print('launch: %d ticks in %.1f s wall (%.0f ticks/s%s) -> %s'
-              % (g.ticks_recorded, g.wall, rate, ', composed' if args.composed else '', bag))
+              % (n, g.wall, n / max(g.wall, 1e-9), ', composed' if args.composed else '', bag))
+        if not closed:
+            print('launch: %s' % held, file=sys.stderr)
+            code = 1
         for w in g.warnings:
             print('launch: warning: %s' % w, file=sys.stderr)
-    elif code == 130:
-        print('launch: stopped at tick %d; bag %s holds every tick up to the stop'
-              % (g.ticks_recorded, bag), file=sys.stderr)
+    elif code in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        print('launch: stopped at tick %d; %s' % (g.ticks_recorded, held), file=sys.stderr)
     else:
         why = ', '.join(g.failed) or ('no progress' if g.stalled else 'see above')
-        print('launch: run failed (%s); bag %s holds %d ticks'
-              % (why, bag, g.ticks_recorded), file=sys.stderr)
+        print('launch: run failed (%s); %s' % (why, held), file=sys.stderr)
+    if code in (0, 128 + signal.SIGINT, 128 + signal.SIGTERM):
+        g.cleanup()
+    elif g.workdir is not None:
+        print('launch: node logs kept in %s' % g.workdir, file=sys.stderr)
     return code
 
 
@@ -405,17 +473,19 @@ def cmd_paper(args):
         'paper', time.strftime('%Y%m%d-%H%M%S')))
     if os.path.exists(os.path.join(out, 'bags')):
         raise LaunchError('paper: %s already holds bags (choose a new --out)' % out)
-    os.makedirs(os.path.join(out, 'bags'))
     overrides = [config_mod.parse_override(p) for p in args.param]
     if args.duration is not None:
         overrides.append(('sim_clock.duration', args.duration))
-    runs = paper_configs(args.config, overrides)
+    runs = paper_configs(args.config, overrides)   # refuses bad values before any output
+    os.makedirs(os.path.join(out, 'bags'))
     exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
     jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
     pending = list(runs)
     active = {}
     bags, failed = [], []
     t0 = time.monotonic()
+    env = dict(os.environ)
+    env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
     try:
         while pending or active:
             while pending and len(active) < jobs:
@@ -427,32 +497,25 @@ def cmd_paper(args):
                 cmd = [exe, 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
                 if not args.multi_process:
                     cmd.append('--composed')
-                env = dict(os.environ)
-                env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
                 print('paper: run %s started' % name, file=sys.stderr)
-                active[name] = (subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
-                                                 stderr=subprocess.PIPE, text=True), bag,
+                active[name] = (processes.start(name, cmd, env, log=bag + '.log'), bag,
                                 time.monotonic())
             for name, (p, bag, started) in list(active.items()):
-                if p.poll() is None:
+                if not p.gone():
                     continue
-                outs, errs = p.communicate()
                 del active[name]
                 if p.returncode != 0:
                     failed.append(name)
-                    print('paper: run %s failed:\n%s' % (name, errs.strip()), file=sys.stderr)
+                    print('paper: run %s failed:\n%s' % (name, p.tail(12)), file=sys.stderr)
                 else:
                     bags.append(bag)
                     print('paper: run %s done in %.0f s (%s)'
-                          % (name, time.monotonic() - started, outs.strip()), file=sys.stderr)
+                          % (name, time.monotonic() - started, p.tail(1).strip()),
+                          file=sys.stderr)
             time.sleep(0.2)
-    except KeyboardInterrupt:
-        for p, _, _ in active.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p, _, _ in active.values():
-            p.wait(timeout=120)
-        raise
+    finally:
+        # Ctrl-C: each launch stops its graph in order and closes its bag.
+        processes.stop([p for p, _, _ in active.values()], signal.SIGINT, 120.0)
     if failed:
         raise LaunchError('paper: run(s) %s failed; the report needs all four' % ', '.join(failed))
     wall_runs = time.monotonic() - t0

@@ -41,8 +41,6 @@ def set_parameter(node, name, value, timeout=10.0):
     except ParamError as e:
         print('rosmotor param: %s' % e, file=sys.stderr)
         return 1
-    if domain is not None:
-        os.environ['ROS_DOMAIN_ID'] = str(domain)
     domains.ensure_localhost()
     try:
         parsed = yaml.safe_load(value)
@@ -56,7 +54,7 @@ def set_parameter(node, name, value, timeout=10.0):
         print('rosmotor param: value %r: %s' % (value, e), file=sys.stderr)
         return 1
     context = Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, domain_id=domain)
     try:
         n = rclpy.create_node('rosmotor_param_%d' % os.getpid(), context=context)
         from rclpy.executors import SingleThreadedExecutor

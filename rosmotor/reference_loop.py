@@ -4,12 +4,11 @@ The in-process reference loop (no ROS): SPEC section 3 exactly, recorded to a ba
 It writes the bag a graph run records, message for message; the graph's
 integration tests compare against it.
 """
-import time
-
 from rosmotor import msgs
 from rosmotor.bag import BagWriter
 from rosmotor.config import ticks
 from rosmotor.core.loop import Clock, Controller, make_observer, Plant
+from rosmotor.progress import TickProgress as Progress  # noqa: F401 - the progress display
 
 
 def simulate(cfg, on_tick, stop=None):
@@ -87,33 +86,3 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
                 progress(k + 1, clock.n)
 
         return simulate(cfg, on_tick)
-
-
-class Progress:
-    """
-    A one-line progress display on a stream, refreshed at most every half second.
-    """
-
-    def __init__(self, stream, dt, label='sim'):
-        self.stream, self.dt, self.label = stream, dt, label
-        self.start = time.monotonic()
-        self.last = self.start
-
-    def __call__(self, done, total, final=False):
-        """
-        Show ``done`` of ``total`` ticks; ``final`` (or the last tick) ends the line.
-        """
-        now = time.monotonic()
-        final = final or done >= total
-        if now - self.last < 0.5 and not final:
-            return
-        self.last = now
-        wall = max(now - self.start, 1e-9)
-        rate = done / wall
-        eta = (total - done) / rate if rate > 0 else float('inf')
-        self.stream.write('\r%s t = %8.3f / %.3f s  %7.0f ticks/s  RTF %6.2f  ETA %5.0f s '
-                          % (self.label, done * self.dt, total * self.dt, rate,
-                             rate * self.dt, eta))
-        if final:
-            self.stream.write('\n')
-        self.stream.flush()

@@ -10,12 +10,13 @@ this observer have estimated on this very data?".
 """
 import copy
 import os
-import subprocess
+import shutil
+import signal
 import tempfile
 import time
 
 from rosmotor import config as config_mod
-from rosmotor import domains, msgs
+from rosmotor import domains, msgs, processes
 from rosmotor.bag import BagError, BagWriter, read_raw, run_info
 from rosmotor.core.loop import Clock
 
@@ -42,18 +43,19 @@ class _Session:
         from rclpy.context import Context
         domains.ensure_localhost()
         self.lease = None
-        if 'ROS_DOMAIN_ID' not in os.environ:
+        if 'ROS_DOMAIN_ID' in os.environ:
+            self.domain = int(os.environ['ROS_DOMAIN_ID'])
+        else:
             self.lease = domains.lease()
-            os.environ['ROS_DOMAIN_ID'] = str(self.lease.domain_id)
+            self.domain = self.lease.domain_id
         self.context = Context()
-        rclpy.init(context=self.context)
+        rclpy.init(context=self.context, domain_id=self.domain)
         return self
 
     def __exit__(self, *exc):
         import rclpy
         rclpy.try_shutdown(context=self.context)
         if self.lease is not None:
-            del os.environ['ROS_DOMAIN_ID']
             self.lease.release()
 
 
@@ -150,7 +152,7 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     Returns the exit code (0 when every tick was re-estimated).
     """
     from rclpy.node import Node
-    from rosmotor.launch import check_bag_path, executable, popen_node
+    from rosmotor.launch import check_bag_path, executable
     from rosmotor.nodes.base import LOCKSTEP_QOS, MSG_TYPES
     run, raw, cfg, n = _load(path)
     check_bag_path(out)
@@ -233,11 +235,13 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
             return None
 
     with _Session() as s:
-        env = domains.child_env(int(os.environ['ROS_DOMAIN_ID']))
-        log = open(os.path.join(workdir, observer + '.log'), 'wb')
-        proc = popen_node(executable(observer) + ['--ros-args', '--params-file', params_file],
-                          env, log)
-        log.close()
+        try:
+            proc = processes.start(observer, executable(observer) + [
+                '--ros-args', '--params-file', params_file], domains.child_env(s.domain),
+                log=os.path.join(workdir, observer + '.log'))
+        except OSError as e:
+            shutil.rmtree(workdir, ignore_errors=True)
+            raise BagError('replay: %s failed to start: %s' % (observer, e))
         t0 = time.monotonic()
         writer = BagWriter(out, [observer], info)
         node = Driver(s.context, writer)
@@ -247,13 +251,8 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
             done = node.k + 1 if node.done else max(node.k, 0)
             node.destroy_node()
             writer.close()
-            if proc.poll() is None:
-                proc.send_signal(2)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            processes.stop([proc], signal.SIGINT, 10.0)
+            shutil.rmtree(workdir, ignore_errors=True)
     wall = time.monotonic() - t0
     if show_progress:
         print('replay: %s re-estimated %d ticks of %s in %.1f s -> %s'

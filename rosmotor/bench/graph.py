@@ -44,12 +44,11 @@ def run(duration, composed, commands=None, overrides=()):
     from rosmotor.launch import Graph
     cfg = config_mod.load(None, [('sim_clock.duration', float(duration))] + list(overrides))
     tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
-    saved = os.environ.get('ROS_DOMAIN_ID')
+    g = None
     try:
         with procs.leased_env() as (_, domain):
-            os.environ['ROS_DOMAIN_ID'] = str(domain)
             g = Graph(cfg, os.path.join(tmp, 'bag'), composed=composed, commands=commands,
-                      stream=io.StringIO())
+                      stream=io.StringIO(), domain=domain)
             samples = []
 
             def progress():
@@ -66,10 +65,8 @@ def run(duration, composed, commands=None, overrides=()):
                 'composed' if composed else 'multi-process', code, ', '.join(g.failed),
                 '\n'.join(g.tail(n) for n in g.failed)))
     finally:
-        if saved is None:
-            os.environ.pop('ROS_DOMAIN_ID', None)
-        else:
-            os.environ['ROS_DOMAIN_ID'] = saved
+        if g is not None:
+            g.cleanup()
         shutil.rmtree(tmp, ignore_errors=True)
     n = g.n
     rate = steady_rate(samples, n)

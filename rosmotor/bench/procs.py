@@ -1,15 +1,14 @@
 """
-Child processes of the benchmarks: started in their own session, ended by PID.
+Child processes of the benchmarks (:mod:`rosmotor.processes`), on leased domains.
 
 Also samples the resident memory of running children from ``/proc``.
 """
 import contextlib
 import os
-import subprocess
 import threading
 import time
 
-from rosmotor import domains
+from rosmotor import domains, processes
 
 
 class BenchError(RuntimeError):
@@ -117,58 +116,29 @@ def start(cmd, env, log_path):
     """
     Start ``cmd`` in its own session with output to ``log_path``.
     """
-    with open(log_path, 'wb') as log:
-        return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
-
-
-def stop(proc, grace=5.0):
-    """
-    End a child by its PID: SIGINT, then SIGKILL after ``grace`` seconds.
-    """
-    if proc.poll() is not None:
-        return
-    try:
-        proc.send_signal(2)
-        proc.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=10.0)
+    return processes.start(os.path.basename(cmd[0]), cmd, env, log=log_path)
 
 
 def wait_all(procs, timeout, what):
     """
-    Wait for every process of ``{label: Popen}`` to exit within ``timeout`` s.
+    Wait for every process of ``{label: Child}`` to exit within ``timeout`` s.
 
     Raises
     ------
     BenchError
-        On a timeout (all are then killed) or a non-zero exit, naming the process.
+        On a timeout (all are then stopped) or a non-zero exit, naming the process.
     """
     deadline = time.monotonic() + timeout
     try:
         for label, p in procs.items():
-            left = deadline - time.monotonic()
-            try:
-                p.wait(timeout=max(left, 0.01))
-            except subprocess.TimeoutExpired:
+            if not p.wait(max(deadline - time.monotonic(), 0.01)):
                 raise BenchError('%s: %s did not finish within %.0f s' % (what, label, timeout))
     finally:
-        for p in procs.values():
-            stop(p)
+        processes.stop(procs.values(), timeout=5.0)
     bad = ['%s (exit %d)' % (label, p.returncode) for label, p in procs.items()
            if p.returncode != 0]
     if bad:
         raise BenchError('%s: %s failed' % (what, ', '.join(bad)))
 
 
-def tail(path, lines=10):
-    """
-    The last lines of a log file, indented (for error messages).
-    """
-    try:
-        with open(path, 'rb') as f:
-            text = f.read().decode('utf-8', 'replace').strip().splitlines()
-    except OSError:
-        return ''
-    return '\n'.join('    ' + s for s in text[-lines:])
+tail = processes.tail_file

@@ -20,6 +20,7 @@ from rosmotor.bag import BagError
 from rosmotor.core.loop import Clock as TickClock
 from rosmotor.core.loop import DivergenceError
 from rosmotor.domains import ensure_localhost
+from rosmotor.processes import die_with_parent_if_asked
 
 # Lockstep topics: reliable, and transient-local so that a node that joins late
 # (start-up order is up to the OS) still receives every tick it missed.
@@ -199,6 +200,7 @@ def run_node(factory, name, doc, args=None):
     from rclpy.utilities import remove_ros_args
     _help(name, doc, remove_ros_args(argv)[1:])
     ensure_localhost()
+    die_with_parent_if_asked()
     rclpy.init(args=argv)
     node = None
     code = 0

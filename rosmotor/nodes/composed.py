@@ -14,6 +14,7 @@ from rosmotor import config as config_mod
 from rosmotor.bag import BagError
 from rosmotor.domains import ensure_localhost
 from rosmotor.nodes.base import RosmotorNode, spin
+from rosmotor.processes import die_with_parent_if_asked
 
 
 def build(observers, cli_args, with_recorder=True):
@@ -56,6 +57,7 @@ def main(args=None):
         return 2
     cli_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
     ensure_localhost()
+    die_with_parent_if_asked()
     rclpy.init(args=argv)
     nodes = []
     code = 0

@@ -1,0 +1,89 @@
+"""
+Progress of a run in ticks: a tqdm bar on a terminal, plain lines elsewhere.
+
+Off a terminal (CI, ``> log``) a redrawn bar would fill the log with carriage
+returns, so one plain line is printed every few seconds and a summary at the end.
+"""
+import sys
+import time
+
+from tqdm import tqdm
+
+LINE_PERIOD_S = 5.0
+
+
+def _isatty(stream):
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+class TickProgress:
+    """
+    Progress of ``total`` ticks of ``dt`` simulated seconds each.
+
+    Call it with the ticks done so far (and the total); ``final=True``, or
+    reaching the total, ends the display with a summary.
+
+    Parameters
+    ----------
+    stream : file
+        Where the display goes (default stderr).
+    dt : float
+        Simulated seconds per tick.
+    label : str
+        What is running (``launch``, ``reference``, ...).
+    """
+
+    def __init__(self, stream=None, dt=1e-3, label='sim'):
+        self.stream = stream if stream is not None else sys.stderr
+        self.dt, self.label = dt, label
+        self.start = time.monotonic()
+        self.last_line = self.start
+        self.done = 0
+        self.closed = False
+        self._bar = None
+        self._tty = _isatty(self.stream)
+
+    def _text(self, done, total):
+        wall = max(time.monotonic() - self.start, 1e-9)
+        rate = done / wall
+        eta = (total - done) / rate if rate > 0 else float('inf')
+        return ('%s t = %.3f / %.3f s, %.0f ticks/s, RTF %.2f, ETA %.0f s'
+                % (self.label, done * self.dt, total * self.dt, rate, rate * self.dt, eta))
+
+    def __call__(self, done, total, final=False):
+        """
+        Show ``done`` of ``total`` ticks.
+        """
+        if self.closed:
+            return
+        final = final or done >= total
+        if self._tty:
+            if self._bar is None:
+                self._bar = tqdm(total=total, desc=self.label, unit='tick', file=self.stream,
+                                 mininterval=0.5, dynamic_ncols=True, leave=True)
+            if done > self.done:
+                self._bar.set_postfix_str('t=%.3f s, RTF %.2f' % (
+                    done * self.dt, self._bar.format_dict['rate'] * self.dt
+                    if self._bar.format_dict.get('rate') else 0.0), refresh=False)
+                self._bar.update(done - self.done)
+            self.done = done
+            if final:
+                self._bar.close()
+                self.closed = True
+            return
+        self.done = done
+        now = time.monotonic()
+        if final:
+            wall = now - self.start
+            self.stream.write('%s: %d of %d ticks (%.3f s simulated) in %.1f s wall, '
+                              '%.0f ticks/s\n' % (self.label, done, total, done * self.dt, wall,
+                                                  done / max(wall, 1e-9)))
+            self.stream.flush()
+            self.closed = True
+        elif now - self.last_line >= LINE_PERIOD_S:
+            self.last_line = now
+            self.stream.write(self._text(done, total) + '\n')
+            self.stream.flush()
