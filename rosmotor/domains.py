@@ -14,6 +14,8 @@ import tempfile
 # Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
 DOMAIN_RANGE = range(1, 102)
 LOCALHOST = 'LOCALHOST'
+# Exit code of a node that found another graph in its domain (it then stops the run).
+EXIT_FOREIGN_GRAPH = 5
 
 
 def _lock_dir():
@@ -65,6 +67,36 @@ def lease(exclude=()):
         if fd is not None:
             return DomainLease(i, fd)
     raise RuntimeError('no free ROS_DOMAIN_ID in %d..%d' % (DOMAIN_RANGE[0], DOMAIN_RANGE[-1]))
+
+
+class DomainInUse(RuntimeError):
+    """
+    Another rosmotor graph runs in the same ROS domain on this machine.
+    """
+
+
+def hold_graph(domain_id):
+    """
+    Hold ``domain_id`` as the domain of one running graph.
+
+    A domain leased by :func:`lease` is already this process's; a domain the user
+    set (``ROS_DOMAIN_ID`` in ``.bashrc``) may be shared, and two graphs in one
+    domain would hear each other. Returns a lease to release when the graph ends.
+
+    Raises
+    ------
+    DomainInUse
+        If another rosmotor graph on this machine holds it.
+    """
+    fd = _try_lock(os.path.join(_lock_dir(), '%d.graph.lock' % domain_id))
+    if fd is None:
+        others = [b for _, d, b, _ in active_runs() if d == domain_id]
+        raise DomainInUse(
+            'ROS_DOMAIN_ID=%d is in use by another rosmotor graph on this machine%s; two '
+            'graphs in one domain would record each other\'s messages: unset ROS_DOMAIN_ID '
+            'to get a free domain, or export another one'
+            % (domain_id, ' (bag %s)' % others[0] if others else ''))
+    return DomainLease(domain_id, fd)
 
 
 class BagInUse(RuntimeError):

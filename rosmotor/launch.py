@@ -152,6 +152,7 @@ class Graph:
         self.workdir = None
         self.lease = None
         self.bag_lease = None
+        self.graph_lease = None
         self.run_marker = None
         self.ended = set()
         self.stalled = False
@@ -169,6 +170,7 @@ class Graph:
         except domains.BagInUse as e:
             raise BagError(str(e))
         check_bag_path(self.bag)
+        self._hold_domain()
         self.workdir = tempfile.mkdtemp(prefix='rosmotor-run-')
         stored = copy.deepcopy(self.cfg)
         stored['recorder'].update(bag='', run_file='', progress_file='')
@@ -185,13 +187,33 @@ class Graph:
         self.params = os.path.join(self.workdir, 'params.yaml')
         with open(self.params, 'w', encoding='utf-8') as f:
             f.write(config_mod.to_params_yaml(cfg))
-        if self.domain is None and 'ROS_DOMAIN_ID' in os.environ:
-            self.domain = int(os.environ['ROS_DOMAIN_ID'])
-        elif self.domain is None:
-            self.lease = domains.lease()
-            self.domain = self.lease.domain_id
         self.env = domains.child_env(self.domain)
         self.run_marker = domains.register_run(self.domain, self.bag)
+
+    def _hold_domain(self):
+        """
+        Choose the run's domain and hold it, so no other graph of this machine joins it.
+        """
+        if self.domain is None and 'ROS_DOMAIN_ID' in os.environ:
+            self.domain = int(os.environ['ROS_DOMAIN_ID'])
+        if self.domain is not None:
+            try:
+                self.graph_lease = domains.hold_graph(self.domain)
+            except domains.DomainInUse as e:
+                raise LaunchError(str(e))
+            return
+        held = []
+        try:
+            while self.graph_lease is None:
+                self.lease = domains.lease(exclude=[h.domain_id for h in held])
+                try:
+                    self.graph_lease = domains.hold_graph(self.lease.domain_id)
+                except domains.DomainInUse:
+                    held.append(self.lease)   # a user-set domain of another run; skip it
+        finally:
+            for h in held:
+                h.release()
+        self.domain = self.lease.domain_id
 
     def _nodes(self):
         if self.composed:
@@ -373,8 +395,9 @@ class Graph:
             self._close_ros()
             for s, h in old.items():
                 signal.signal(s, h)
-            if self.lease is not None:
-                self.lease.release()
+            for held in (self.lease, self.graph_lease):
+                if held is not None:
+                    held.release()
             if self.run_marker is not None:
                 try:
                     os.remove(self.run_marker)
@@ -391,10 +414,25 @@ class Graph:
         if self.failed:
             for node in self.failed:
                 rc = self.procs[node].returncode
-                self.stream.write('launch: node %s exited with code %s\n%s\n'
-                                  % (node, rc, self.tail(node)))
+                why = self.foreign_graph_line(node)
+                if why:
+                    self.stream.write('launch: %s\n' % why)
+                else:
+                    self.stream.write('launch: node %s exited with code %s\n%s\n'
+                                      % (node, rc, self.tail(node)))
             return 1
         return code
+
+    def foreign_graph_line(self, node):
+        """
+        The line in which ``node`` said it found another graph in the domain, or None.
+        """
+        if self.procs[node].returncode != domains.EXIT_FOREIGN_GRAPH:
+            return None
+        for line in reversed(self.tail(node, 40).splitlines()):
+            if 'another graph' in line:
+                return line[line.index('another graph'):]
+        return None
 
     def cleanup(self):
         """
@@ -432,7 +470,11 @@ def cmd_launch(args):
     # Orphans of the nodes (a node whose ``ros2 run`` ended) come back here to be reaped.
     processes.become_subreaper()
     g = Graph(cfg, bag, composed=args.composed)
-    code = g.run(show_progress=not args.quiet)
+    try:
+        code = g.run(show_progress=not args.quiet)
+    except Exception:
+        g.cleanup()
+        raise
     observers = cfg['controller']['observers']
     held = describe_bag(bag, observers)
     if code == 0:

@@ -11,7 +11,12 @@ import sys
 import time
 
 from rosmotor import msgs
+from rosmotor.domains import EXIT_FOREIGN_GRAPH
 from rosmotor.nodes.base import PROGRESS_TOPIC, RosmotorNode, run_node
+
+# Wall seconds between two looks at the ROS graph for a foreign graph.
+GRAPH_CHECK_S = 0.5
+GRAPH_NODES = ('sim_clock', 'plant', 'controller', 'recorder')
 
 
 class SimClockNode(RosmotorNode):
@@ -37,6 +42,10 @@ class SimClockNode(RosmotorNode):
         self.on_node_exit(self._on_node_exit)
         self.raw_sub(PROGRESS_TOPIC, msgs.CLOCK, self._on_progress)
         self.t0 = None
+        self.next_check = 0.0
+        # Each of these has exactly one publisher in a graph: a second one is another graph's.
+        self.single = ['/clock'] + [t.name for t in msgs.topics(self.cfg['observers'])
+                                    if t.lockstep and t.name != '/clock']
 
     def _marker(self, bit):
         tick = self.clock_ticks.tick
@@ -90,7 +99,39 @@ class SimClockNode(RosmotorNode):
             del self.got[self.k]
             self._publish(self.k + 1)
 
+    def foreign_graph(self):
+        """
+        What shows another graph in this domain (a second publisher, a twin node), or None.
+        """
+        for topic in self.single:
+            n = self.count_publishers(topic)
+            if n > 1:
+                return '%d publishers on %s' % (n, topic)
+        names = [name for name, ns in self.get_node_names_and_namespaces() if ns == '/']
+        for name in GRAPH_NODES:
+            if names.count(name) > 1:
+                return '%d nodes named /%s' % (names.count(name), name)
+        return None
+
+    def _check_graph(self):
+        now = time.monotonic()
+        if now < self.next_check:
+            return
+        self.next_check = now + GRAPH_CHECK_S
+        found = self.foreign_graph()
+        if found:
+            self.get_logger().error(
+                'another graph runs in ROS_DOMAIN_ID=%d (%s); stopping at tick %d. Stop the '
+                'other graph, or run this one in another domain (unset ROS_DOMAIN_ID for a '
+                'free one)' % (self.context.get_domain_id(), found, self.k))
+            self.exit_code = EXIT_FOREIGN_GRAPH
+            self.done = True
+            RosmotorNode.failed = True
+
     def poll(self):
+        self._check_graph()
+        if self.done:
+            return None
         if self.k < 0:
             self.t0 = time.monotonic()
             self._publish(0)
