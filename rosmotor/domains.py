@@ -99,6 +99,50 @@ def hold_graph(domain_id):
     return DomainLease(domain_id, fd)
 
 
+class GraphDomain:
+    """
+    The domain of one graph of this process, held until :meth:`release`.
+
+    ``domain_id`` given (or ``ROS_DOMAIN_ID`` set) is used as it is; otherwise a
+    free domain is leased. Either way no other rosmotor graph of this machine
+    can join it (:func:`hold_graph`).
+
+    Raises
+    ------
+    DomainInUse
+        If the given domain is another graph's.
+    """
+
+    def __init__(self, domain_id=None):
+        if domain_id is None and 'ROS_DOMAIN_ID' in os.environ:
+            domain_id = int(os.environ['ROS_DOMAIN_ID'])
+        self._held = []
+        if domain_id is not None:
+            self._held.append(hold_graph(domain_id))
+            self.domain_id = domain_id
+            return
+        skipped = []
+        try:
+            while not self._held:
+                leased = lease(exclude=[s.domain_id for s in skipped])
+                try:
+                    self._held = [leased, hold_graph(leased.domain_id)]
+                except DomainInUse:
+                    skipped.append(leased)   # a user-set domain of another graph
+        finally:
+            for s in skipped:
+                s.release()
+        self.domain_id = leased.domain_id
+
+    def release(self):
+        """
+        Give the domain back.
+        """
+        for h in self._held:
+            h.release()
+        self._held = []
+
+
 class BagInUse(RuntimeError):
     """
     Another rosmotor process on this machine is writing the same bag.

@@ -152,7 +152,6 @@ class Graph:
         self.workdir = None
         self.lease = None
         self.bag_lease = None
-        self.graph_lease = None
         self.run_marker = None
         self.ended = set()
         self.stalled = False
@@ -194,25 +193,10 @@ class Graph:
         """
         Choose the run's domain and hold it, so no other graph of this machine joins it.
         """
-        if self.domain is None and 'ROS_DOMAIN_ID' in os.environ:
-            self.domain = int(os.environ['ROS_DOMAIN_ID'])
-        if self.domain is not None:
-            try:
-                self.graph_lease = domains.hold_graph(self.domain)
-            except domains.DomainInUse as e:
-                raise LaunchError(str(e))
-            return
-        held = []
         try:
-            while self.graph_lease is None:
-                self.lease = domains.lease(exclude=[h.domain_id for h in held])
-                try:
-                    self.graph_lease = domains.hold_graph(self.lease.domain_id)
-                except domains.DomainInUse:
-                    held.append(self.lease)   # a user-set domain of another run; skip it
-        finally:
-            for h in held:
-                h.release()
+            self.lease = domains.GraphDomain(self.domain)
+        except domains.DomainInUse as e:
+            raise LaunchError(str(e))
         self.domain = self.lease.domain_id
 
     def _nodes(self):
@@ -395,9 +379,8 @@ class Graph:
             self._close_ros()
             for s, h in old.items():
                 signal.signal(s, h)
-            for held in (self.lease, self.graph_lease):
-                if held is not None:
-                    held.release()
+            if self.lease is not None:
+                self.lease.release()
             if self.run_marker is not None:
                 try:
                     os.remove(self.run_marker)

@@ -73,6 +73,13 @@ def set_parameter(node, name, value, timeout=10.0):
                   file=sys.stderr)
             return 1
         result = future.result().results[0]
+        if not result.successful and 'undeclared' in (result.reason or ''):
+            names = client.list_parameters()
+            ex.spin_until_future_complete(names, timeout_sec=timeout)
+            known = sorted(names.result().result.names) if names.done() else []
+            print('rosmotor param: %s has no parameter %s (its parameters: %s)'
+                  % (remote, name, ', '.join(known) or 'none listed'), file=sys.stderr)
+            return 1
         if not result.successful:
             print('rosmotor param: %s refused %s = %s: %s'
                   % (remote, name, value, result.reason or 'no reason given'), file=sys.stderr)

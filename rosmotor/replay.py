@@ -9,6 +9,7 @@ reproduces the recorded estimates exactly; with others it answers "what would
 this observer have estimated on this very data?".
 """
 import copy
+import math
 import os
 import shutil
 import signal
@@ -42,12 +43,11 @@ class _Session:
         import rclpy
         from rclpy.context import Context
         domains.ensure_localhost()
-        self.lease = None
-        if 'ROS_DOMAIN_ID' in os.environ:
-            self.domain = int(os.environ['ROS_DOMAIN_ID'])
-        else:
-            self.lease = domains.lease()
-            self.domain = self.lease.domain_id
+        try:
+            self.lease = domains.GraphDomain()
+        except domains.DomainInUse as e:
+            raise BagError('replay: %s' % e)
+        self.domain = self.lease.domain_id
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain)
         return self
@@ -55,8 +55,7 @@ class _Session:
     def __exit__(self, *exc):
         import rclpy
         rclpy.try_shutdown(context=self.context)
-        if self.lease is not None:
-            self.lease.release()
+        self.lease.release()
 
 
 def _spin(context, node, timeout=None):
@@ -84,6 +83,9 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
     from rclpy.duration import Duration
     from rclpy.node import Node
     from rosmotor.nodes.base import LATCHED_QOS, LOCKSTEP_QOS, MSG_TYPES
+    if not (rate >= 0.0 and math.isfinite(rate)):
+        raise BagError('replay: --rate %r: must be a finite number >= 0 (simulated seconds per '
+                       'wall second; 0 = as fast as possible)' % rate)
     run, raw, cfg, n = _load(path)
     known = {t.name: t for t in msgs.topics(cfg['controller']['observers'])}
     wanted = [t for t in raw if t in known and (topics is None or t in topics or t == '/clock')]

@@ -40,8 +40,7 @@ def test_stop_signal_leaves_complete_bag(sig, tmp_path, ros_env):
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert p.returncode == 130, err
-    assert 'every tick up to the stop' in err
+    assert p.returncode == 128 + sig, err
     assert not [k for k in kids if alive(k)], 'orphan node processes'
     info = rosmotor(['bag', 'info', bag], ros_env)
     assert 'complete' in info.stdout
@@ -49,6 +48,8 @@ def test_stop_signal_leaves_complete_bag(sig, tmp_path, ros_env):
     n, problems, ended = integrity(raw, 1000000, LOCKSTEP)
     assert problems == [] and ended == {}
     assert reached <= n < 60000
+    # The last line says what the bag holds, as read from it.
+    assert 'holds %d complete ticks' % n in err.strip().splitlines()[-1], err
 
 
 @pytest.mark.timeout(240)
@@ -66,6 +67,8 @@ def test_killed_recorder_loses_at_most_its_last_chunk(tmp_path, ros_env):
     assert info.returncode == 1
     assert 'NOT CLOSED' in info.stdout
     readable = int(info.stdout.split('readable: ')[1].split()[0])
+    # The launcher claims no more than bag info finds.
+    assert 'was not closed; %d complete ticks are readable' % readable in err, err
     # A chunk holds about 1 MiB of messages (~900 ticks); at most the open one is lost.
     assert reached - 1500 <= readable
     assert readable > 0

@@ -259,3 +259,11 @@ def test_ctrl_c_during_startup_and_forced_stop(tmp_path, ros_env):
         out, err = p.communicate(timeout=90)
     assert p.returncode != 0 and 'Traceback' not in err
     assert not [k for k in kids if alive(k)]
+    # What the last line claims is what bag info reads from the bag.
+    info = rosmotor(['bag', 'info', str(tmp_path / 'b')], ros_env, check=False)
+    if 'NOT CLOSED' in info.stdout:
+        readable = int(info.stdout.split('readable: ')[1].split()[0])
+        assert 'was not closed; %d complete ticks are readable' % readable in err, err
+    else:
+        n = int(info.stdout.split('ticks of dt')[0].split()[-1])
+        assert 'holds %d complete ticks' % n in err, err
