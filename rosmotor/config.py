@@ -374,14 +374,18 @@ def load(path=None, overrides=(), base=None):
                 if key == 'use_sim_time':
                     continue
                 if key not in spec:
-                    raise ConfigError('config file %s: unknown parameter %s.%s' % (f, node, key))
+                    raise ConfigError('config file %s: unknown parameter %s.%s (%s has: %s)'
+                                      % (f, node, key, node, ', '.join(spec)))
                 cfg[node][key] = coerce(node, key, value)
     for item, value in overrides:
         node, _, name = item.partition('.')
         node = node.lstrip('/')
-        if node not in SCHEMA or name not in SCHEMA[node]:
-            raise ConfigError('--param %s: unknown parameter (NODE.NAME with NODE one of %s)'
-                              % (item, ', '.join(NODES)))
+        if node not in SCHEMA:
+            raise ConfigError('--param %s: unknown parameter, no node %r (NODE.NAME with NODE '
+                              'one of %s)' % (item, node, ', '.join(NODES)))
+        if name not in SCHEMA[node]:
+            raise ConfigError('--param %s: unknown parameter, %s has no %r (its parameters: %s)'
+                              % (item, node, name, ', '.join(SCHEMA[node])))
         cfg[node][name] = coerce(node, name, value)
         if name in SHARED:
             # A shared value (dt, duration, ...) means one thing for the whole graph.

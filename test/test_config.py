@@ -121,6 +121,30 @@ def test_bad_value_refused_by_name(key, value, name, rule):
 
 
 @pytest.mark.timeout(10)
+def test_unknown_parameter_of_a_known_node_lists_its_parameters(tmp_path):
+    """
+    A misspelt parameter of a real node names the node and lists what it has.
+
+    An unknown node gets a different text: the list of nodes.
+    """
+    with pytest.raises(ConfigError) as info:
+        config.load(overrides=[('ii_observer.nosuch', 1)])
+    msg = str(info.value)
+    assert "ii_observer has no 'nosuch'" in msg, msg
+    for name in config.SCHEMA['ii_observer']:
+        assert name in msg.split('its parameters:')[1], msg
+    with pytest.raises(ConfigError) as node_info:
+        config.load(overrides=[('nosuch_node.k1', 1)])
+    assert "no node 'nosuch_node'" in str(node_info.value)
+    assert str(node_info.value) != msg
+    path = _write(tmp_path, 'typo.yaml', 'ii_observer:\n  ros__parameters:\n    kk1: 2.0\n')
+    with pytest.raises(ConfigError) as file_info:
+        config.load(path)
+    assert 'ii_observer.kk1' in str(file_info.value)
+    assert 'k1' in str(file_info.value).split('ii_observer has:')[1]
+
+
+@pytest.mark.timeout(10)
 @pytest.mark.parametrize('name,text,what,rule', BAD_FILES, ids=[f[0] for f in BAD_FILES])
 def test_bad_file_refused(tmp_path, name, text, what, rule):
     """
