@@ -160,11 +160,26 @@ def test_window_verdict():
     """The window verdict: clean up to the claim, diverging right above it."""
     rows = [{'value': v, 'diverged': d} for v, d in ((1, 0), (88, 0), (100, 2), (200, 4))]
     w = sweep.window(rows, 88.0)
-    assert w == {'stable_up_to': 88, 'first_diverged': 100, 'claimed': 88.0,
-                 'reproduces': True}
+    assert w['reproduces'] is True
+    assert (w['stable_up_to'], w['first_diverged'], w['claimed']) == (88, 100, 88.0)
+    assert w['edge'] == [88, 100]
     rows[2]['diverged'] = 0
-    assert not sweep.window(rows, 88.0)['reproduces']
+    assert sweep.window(rows, 88.0)['reproduces'] is False
     assert sweep.window(rows, 88.0)['stable_up_to'] == 100
+    rows[1]['diverged'] = 1
+    assert sweep.window(rows, 88.0)['reproduces'] is False
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize('grid', [((1, 0), (5000, 1)), ((1, 0), (50, 0)),
+                                  ((1, 0), (88, 0), (500, 1)), ((50, 0), (100, 1))])
+def test_window_verdict_needs_a_grid_that_resolves_the_edge(grid):
+    """A grid too coarse near the claim draws no conclusion and says what it cannot tell."""
+    rows = [{'value': v, 'diverged': d} for v, d in grid]
+    w = sweep.window(rows, 88.0)
+    assert w['reproduces'] is None
+    assert 'cannot tell' in w['verdict'] and '88' in w['verdict']
+    assert sweep.verdict_text(w) == 'cannot be judged on this grid'
 
 
 @pytest.mark.timeout(180)
@@ -188,7 +203,25 @@ def test_sweep_command(tmp_path, rosmotor_bin):
     assert [r['diverged'] for r in res['table']] == [0, 0, 2]
     assert res['window']['first_diverged'] == 3000.0
     assert len(res['runs']) == 6
-    assert 'Divergence starts at ii_observer.k1 = 3000' in (out / 'sweep.md').read_text()
+    md = (out / 'sweep.md').read_text()
+    assert 'First divergence on this grid at ii_observer.k1 = 3000' in md
+    assert 'somewhere in (50, 3000]' in md
+
+
+@pytest.mark.timeout(120)
+def test_sweep_two_point_grid_draws_no_window_conclusion(tmp_path, rosmotor_bin):
+    """`--values 1,5000` cannot say whether the paper's window (0, 88] reproduces."""
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'ii_observer.k1', '--values',
+                        '1,5000', '--duration', '0.5', '--out', str(out), '--quiet',
+                        '--jobs', '1'], capture_output=True, text=True, timeout=110)
+    assert p.returncode == 0, p.stderr
+    assert 'paper window (0, 88] reproduces' not in p.stdout
+    assert 'cannot be judged on this grid' in p.stdout, p.stdout
+    assert 'somewhere in (1, 5000]' in p.stdout
+    res = json.loads((out / 'sweep.json').read_text())
+    assert res['window']['reproduces'] is None
+    assert 'cannot be judged' in (out / 'sweep.md').read_text()
 
 
 @pytest.mark.timeout(60)

@@ -52,10 +52,10 @@ def cmd_sweep(args):
     paths = sweep.write(result, args.out)
     w, st = result['window'], result['stats']
     text = ('no run diverged' if w['first_diverged'] is None
-            else 'divergence from %g' % w['first_diverged'])
+            else 'first divergence on the grid at %g' % w['first_diverged'])
     if 'reproduces' in w:
-        text += '; paper window (0, %g] %s' % (
-            w['claimed'], 'reproduces' if w['reproduces'] else 'does not reproduce')
+        text += '; paper window (0, %g] %s (%s)' % (w['claimed'], sweep.verdict_text(w),
+                                                    w['verdict'])
     print('sweep: %d runs, %s; %.1f run-s per wall s -> %s'
           % (st['runs'], text, st['throughput'], ', '.join(paths)))
     return 0

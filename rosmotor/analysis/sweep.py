@@ -18,6 +18,8 @@ from rosmotor.core import batch as batch_mod
 
 #: The paper's claimed window of k1 (Appendix A): stable and performing well for k1 in (0, 88].
 PAPER_K1_WINDOW = 88.0
+#: How close (as a factor) the grid must bracket a claimed edge to confirm it.
+RESOLUTION = 1.25
 
 
 class SweepError(ValueError):
@@ -58,9 +60,12 @@ def check_param(param):
     """
     node, _, name = param.partition('.')
     node = node.lstrip('/')
-    if node not in config_mod.SCHEMA or name not in config_mod.SCHEMA[node]:
-        raise SweepError('--param %s: unknown parameter (NODE.NAME, NODE one of %s)'
-                         % (param, ', '.join(config_mod.NODES)))
+    if node not in config_mod.SCHEMA:
+        raise SweepError('--param %s: unknown parameter, no node %r (NODE.NAME, NODE one of %s)'
+                         % (param, node, ', '.join(config_mod.NODES)))
+    if name not in config_mod.SCHEMA[node]:
+        raise SweepError('--param %s: unknown parameter, %s has no %r (its parameters: %s)'
+                         % (param, node, name, ', '.join(config_mod.SCHEMA[node])))
     if config_mod.SCHEMA[node][name].kind not in ('float', 'int'):
         raise SweepError('--param %s: only numeric parameters can be swept' % param)
     return node, name
@@ -242,7 +247,7 @@ def summarise(values, runs):
 
 def window(table, claimed=None):
     """
-    Where divergence starts on the grid, and whether a claimed upper bound matches.
+    Where divergence starts on the grid, and what it says about a claimed upper bound.
 
     Parameters
     ----------
@@ -256,18 +261,48 @@ def window(table, claimed=None):
     dict
         ``stable_up_to`` (largest value below which no run diverged),
         ``first_diverged`` (smallest value with a diverged run, or None) and,
-        with ``claimed``, ``reproduces``: every value <= claimed is free of
-        divergence and the first grid value above it has diverged runs.
+        with ``claimed``, ``edge`` (``[lo, hi]``: the grid puts the onset of
+        divergence in (lo, hi]; either may be None), ``reproduces`` and
+        ``verdict`` (one sentence). ``reproduces`` is True when the grid is
+        stable at a value within a factor :data:`RESOLUTION` below the claim and
+        diverges within that factor above it, False when it diverges
+        at or below the claim or is stable above it, and None when the grid
+        is too coarse to tell.
     """
     first_bad = next((r['value'] for r in table if r['diverged']), None)
     stable = [r['value'] for r in table if first_bad is None or r['value'] < first_bad]
     out = {'stable_up_to': max(stable) if stable else None, 'first_diverged': first_bad}
-    if claimed is not None:
-        above = [r for r in table if r['value'] > claimed]
-        below_ok = all(not r['diverged'] for r in table if r['value'] <= claimed)
-        out['claimed'] = claimed
-        out['reproduces'] = bool(below_ok and above and above[0]['diverged'] > 0)
+    if claimed is None:
+        return out
+    lo, hi = out['stable_up_to'], first_bad
+    out['claimed'] = claimed
+    out['edge'] = [lo, hi]
+    if hi is not None and hi <= claimed:
+        out['reproduces'] = False
+        out['verdict'] = 'runs diverge at %g, inside the claimed window' % hi
+    elif lo is not None and lo > claimed:
+        out['reproduces'] = False
+        out['verdict'] = 'no run diverges up to %g, beyond the claimed edge' % lo
+    elif (lo is not None and hi is not None and lo * RESOLUTION >= claimed
+          and hi <= claimed * RESOLUTION):
+        out['reproduces'] = True
+        out['verdict'] = 'stable at %g, diverging at %g' % (lo, hi)
+    else:
+        # The onset lies somewhere in (lo, hi]; the grid cannot place it near the claim.
+        out['reproduces'] = None
+        out['verdict'] = ('the grid cannot tell: divergence sets in somewhere in (%s, %s], '
+                          'add values near %g' % ('0' if lo is None else '%g' % lo,
+                                                  'beyond the grid' if hi is None
+                                                  else '%g' % hi, claimed))
     return out
+
+
+def verdict_text(w):
+    """
+    ``reproduces``, ``does not reproduce`` or ``cannot be judged on this grid``.
+    """
+    return {True: 'reproduces', False: 'does not reproduce'}.get(
+        w['reproduces'], 'cannot be judged on this grid')
 
 
 def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, overrides=(),
@@ -329,14 +364,18 @@ def markdown(result):
         lines.append('**No run diverged** on this grid (largest value %g).'
                      % result['values'][-1])
     else:
-        lines.append('**Divergence starts at %s = %g**; every value up to %s is free of it.'
-                     % (result['param'], w['first_diverged'], _fmt(w['stable_up_to'], '%g')))
+        # The grid brackets the onset; it does not pin it to the first diverging value.
+        lines.append('**First divergence on this grid at %s = %g**; %s.'
+                     % (result['param'], w['first_diverged'],
+                        'it diverges already at the smallest value'
+                        if w['stable_up_to'] is None else
+                        'no run diverged up to %g, so divergence sets in somewhere in (%g, %g]'
+                        % (w['stable_up_to'], w['stable_up_to'], w['first_diverged'])))
     if 'claimed' in w:
         lines.append('')
         lines.append('Paper (Appendix A): k1 in (0, %g] is stable, larger k1 may diverge. '
-                     'On this grid at dt = %g s that window **%s**.'
-                     % (w['claimed'], s['dt'],
-                        'reproduces' if w['reproduces'] else 'does not reproduce'))
+                     'On this grid at dt = %g s that window **%s** (%s).'
+                     % (w['claimed'], s['dt'], verdict_text(w), w['verdict']))
     lines += ['', '| %s | runs | diverged | first divergence [s] | rms x2-xh2 median (min-max) '
               '| rms r-x1 median (max) | max abs x2-xh2 | th1-theta1 | th2-theta2 |'
               % result['param'].split('.')[-1],
