@@ -5,7 +5,11 @@ Every bag holds the run's full configuration twice: in metadata.yaml's
 ``custom_data`` (written on close) and in ``rosmotor_run.yaml`` beside the
 MCAP file (written on open, so it survives a killed recorder).
 """
+from contextlib import suppress
+import errno
+import glob
 import os
+import shutil
 
 import numpy as np
 import yaml
@@ -15,12 +19,106 @@ from rosmotor.config import dump_yaml
 
 RUN_FILE = 'rosmotor_run.yaml'
 FORMAT = 'rosmotor-bag-1'
+#: Left in the bag directory when writing failed part-way; its name ends with the errno
+#: name (a full disk may leave no room for its text, but a name needs no data block).
+WRITE_ERROR_MARKER = 'rosmotor_write_error'
+#: Errors that mean the disk (or the user's quota) is full.
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+#: Exit code of a command or node stopped because its bag's disk is full.
+EXIT_DISK = 4
 
 
 class BagError(RuntimeError):
     """
     A bag that cannot be written or read; the message names the file and the problem.
     """
+
+
+class BagWriteError(BagError):
+    """
+    Writing a bag failed part-way; what was written before stays readable.
+
+    Attributes
+    ----------
+    path : str
+        The bag directory.
+    cause : OSError
+        The error of the write.
+    readable : int
+        Complete ticks readable from the MCAP stream after the failure.
+    """
+
+    def __init__(self, path, cause, readable, text=None):
+        super().__init__(text or 'bag %s: cannot write (%s); the bag is not closed, %d '
+                         'complete tick(s) are readable (rosmotor bag info %s)'
+                         % (path, describe_os_error(cause), readable, path))
+        self.path, self.cause, self.readable = path, cause, readable
+
+    @property
+    def disk_full(self):
+        """
+        True when the cause is a full disk or quota.
+        """
+        return self.cause.errno in DISK_FULL
+
+
+def describe_os_error(e):
+    """
+    ``strerror [ENAME]`` of an OSError, or its text.
+    """
+    if e.errno is None:
+        return str(e)
+    return '%s [%s]' % (e.strerror or os.strerror(e.errno),
+                        errno.errorcode.get(e.errno, e.errno))
+
+
+def scan_stream(mcap_path):
+    """
+    Count the readable messages of an MCAP file, tolerating a truncated tail.
+
+    Reads the record stream from the start (no summary, no index needed).
+
+    Returns
+    -------
+    tuple
+        ``(counts {topic: n}, last_log_time {topic: ns}, problem or None)``.
+    """
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    counts, last, channels = {}, {}, {}
+    problem = None
+    with open(mcap_path, 'rb') as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    topic = channels.get(rec.channel_id, '?')
+                    counts[topic] = counts.get(topic, 0) + 1
+                    last[topic] = rec.log_time
+        except Exception as e:  # noqa: B902 - any decode error ends the readable part
+            problem = type(e).__name__ + (': %s' % e if str(e) else ' (truncated)')
+    return counts, last, problem
+
+
+def write_error(path):
+    """
+    The write error a writer left in bag directory ``path``, or None.
+    """
+    found = sorted(glob.glob(os.path.join(glob.escape(path), WRITE_ERROR_MARKER + '*')))
+    if not found:
+        return None
+    text = ''
+    with suppress(OSError):
+        with open(found[0], encoding='utf-8', errors='replace') as f:
+            text = f.read().strip()
+    if text:
+        return text
+    name = os.path.basename(found[0])[len(WRITE_ERROR_MARKER) + 1:]
+    code = getattr(errno, name, None) if name.isupper() else None
+    if code is not None:
+        return '%s [%s]' % (os.strerror(code), name)
+    return 'cause not recorded'
 
 
 def _qos(latched):
@@ -60,6 +158,7 @@ class BagWriter:
             raise BagError('bag %s: parent directory %s does not exist' % (path, parent))
         ts = get_typestore(Stores.ROS2_JAZZY)
         self.path = path
+        self.lockstep = [t.name for t in msgs.topics(observers) if t.lockstep]
         self._w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         run = dict(run, format=FORMAT)
@@ -69,8 +168,17 @@ class BagWriter:
             self._w.open()
         except Exception as e:  # noqa: B902 - rosbags raises several types here
             raise BagError('bag %s: cannot be created (%s)' % (path, e))
-        with open(os.path.join(path, RUN_FILE), 'w', encoding='utf-8') as f:
-            f.write(text)
+        try:
+            with open(os.path.join(path, RUN_FILE), 'w', encoding='utf-8') as f:
+                f.write(text)
+        except OSError as e:
+            # Nothing of the run is written yet: leave no half-made bag behind.
+            w, self._w = self._w, None
+            with suppress(Exception):
+                w.abort()
+            shutil.rmtree(path, ignore_errors=True)
+            raise BagWriteError(path, e, 0, 'bag %s: cannot be written (%s); nothing '
+                                'recorded' % (path, describe_os_error(e))) from None
         self.conn = {}
         for t in msgs.topics(observers):
             self.conn[t.name] = self._w.add_connection(
@@ -79,16 +187,54 @@ class BagWriter:
     def write(self, topic, log_time_ns, data):
         """
         Append one serialised message.
+
+        Raises
+        ------
+        BagWriteError
+            When the file cannot be written (full disk, I/O error); the bag
+            is then given up, unclosed, with everything written before it.
         """
-        self._w.write(self.conn[topic], log_time_ns, data)
+        if self._w is None:
+            raise BagError('bag %s: is closed' % self.path)
+        try:
+            self._w.write(self.conn[topic], log_time_ns, data)
+        except OSError as e:
+            raise self._give_up(e) from None
 
     def close(self):
         """
         Write the MCAP summary and metadata.yaml.
+
+        Raises
+        ------
+        BagWriteError
+            When they cannot be written; the bag is then left unclosed.
         """
         if self._w is not None:
-            self._w.close()
+            try:
+                self._w.close()
+            except OSError as e:
+                raise self._give_up(e) from None
             self._w = None
+
+    def _give_up(self, cause):
+        w, self._w = self._w, None
+        # Close the file without its summary: what reached the disk stays a readable
+        # MCAP stream (rosmotor bag info scans it).
+        with suppress(Exception):
+            w.abort()
+        name = WRITE_ERROR_MARKER
+        if cause.errno in errno.errorcode:
+            name += '.' + errno.errorcode[cause.errno]
+        with suppress(OSError):
+            with open(os.path.join(self.path, name), 'w', encoding='utf-8') as f:
+                f.write(describe_os_error(cause) + '\n')
+        readable = 0
+        files = sorted(glob.glob(os.path.join(glob.escape(self.path), '*.mcap')))
+        if files:
+            counts = scan_stream(files[0])[0]
+            readable = min((counts.get(t, 0) for t in self.lockstep), default=0)
+        return BagWriteError(self.path, cause, readable)
 
     def __enter__(self):
         return self
@@ -105,14 +251,17 @@ def _reader(path):
         raise BagError('bag %s: not a rosbag2 directory (expected metadata.yaml and .mcap)'
                        % path)
     if not os.path.isfile(os.path.join(path, 'metadata.yaml')):
-        raise BagError('bag %s: no metadata.yaml (not a rosbag2 bag, or a recorder that was '
-                       'killed before closing it: `rosmotor bag info` shows what is readable)'
-                       % path)
+        raise BagError('bag %s: no metadata.yaml (not a rosbag2 bag, or a bag that was not '
+                       'closed: recorder killed or stopped by a write error; `rosmotor bag '
+                       'info` shows what is readable)' % path)
     try:
         r = Reader(path)
         r.open()
     except Exception as e:  # noqa: B902 - rosbags raises many types for broken bags
-        raise BagError('bag %s: unreadable (%s)' % (path, e))
+        err = BagError('bag %s: unreadable (%s; `rosmotor bag info` shows what is readable)'
+                       % (path, e))
+        err.reason = str(e)
+        raise err
     return r
 
 

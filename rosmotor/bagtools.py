@@ -1,8 +1,9 @@
 """
 ``rosmotor bag info`` and ``rosmotor replay``.
 
-``bag info`` describes any rosmotor bag, including one whose recorder was
-killed (no metadata.yaml, no MCAP summary): it then scans the MCAP stream and
+``bag info`` describes any rosmotor bag, including one that was not closed
+(recorder killed or stopped by a write error: no metadata.yaml, no MCAP
+summary) or whose MCAP file is truncated: it then scans the MCAP stream and
 reports what is readable. ``replay`` publishes a bag's topics on the sim
 clock; with ``--observer`` it drives a fresh observer node in lockstep with
 the recorded measurement and torque and records what it estimates.
@@ -13,7 +14,7 @@ import sys
 
 
 from rosmotor import msgs
-from rosmotor.bag import BagError, read_raw, run_info
+from rosmotor.bag import BagError, read_raw, run_info, scan_stream, write_error
 from rosmotor.config import dump_yaml
 
 
@@ -23,22 +24,7 @@ def scan_mcap(path):
 
     Returns ``(counts {topic: n}, last_log_time {topic: ns}, problem or None)``.
     """
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-    counts, last, channels = {}, {}, {}
-    problem = None
-    with open(path, 'rb') as f:
-        try:
-            for rec in StreamReader(f).records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    topic = channels.get(rec.channel_id, '?')
-                    counts[topic] = counts.get(topic, 0) + 1
-                    last[topic] = rec.log_time
-        except Exception as e:  # noqa: B902 - any decode error ends the readable part
-            problem = '%s: %s' % (type(e).__name__, e)
-    return counts, last, problem
+    return scan_stream(path)
 
 
 def _mcap_file(path):
@@ -102,8 +88,15 @@ def bag_info(path, stream=sys.stdout):
             w('   %s: %s' % (key, run[key]))
     w('\n')
     code = 0
+    raw = damage = None
     if os.path.isfile(os.path.join(path, 'metadata.yaml')):
-        raw = read_raw(path)
+        try:
+            raw = read_raw(path)
+        except BagError as e:
+            # The index or summary is broken (e.g. a truncated file): the stream may still
+            # hold complete ticks, so scan it as for a bag that was not closed.
+            damage = getattr(e, 'reason', str(e))
+    if raw is not None:
         n, problems, ended = integrity(raw, dt_ns, lockstep)
         w('state:    complete (metadata.yaml and indexed MCAP)\n')
         w('sim time: %.6g .. %.6g s, %d ticks of dt = %g s (%d planned)\n'
@@ -125,8 +118,18 @@ def bag_info(path, stream=sys.stdout):
         code = 1
         counts, last, problem = scan_mcap(_mcap_file(path))
         n = min((counts.get(t, 0) for t in lockstep), default=0)
-        w('state:    NOT CLOSED (no metadata.yaml: the recorder was killed); readable part '
-          'scanned from the MCAP stream\n')
+        failed = write_error(path)
+        if damage is not None:
+            w('state:    DAMAGED (metadata.yaml present, but the MCAP file cannot be read '
+              'through its index: %s); readable part scanned from the MCAP stream\n' % damage)
+        elif failed is not None:
+            w('state:    NOT CLOSED (the writer stopped on a write error: %s); readable part '
+              'scanned from the MCAP stream\n' % failed)
+        else:
+            # Without a marker the cause is unknown: a kill, or an error that left none.
+            w('state:    NOT CLOSED (no metadata.yaml: the recorder was killed or stopped by '
+              'an error before closing the bag); readable part scanned from the MCAP '
+              'stream\n')
         w('readable: %d complete ticks (sim time 0 .. %.6g s)%s\n'
           % (n, (n - 1) * dt if n else 0.0, '; stream ends with %s' % problem
              if problem else ''))

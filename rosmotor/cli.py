@@ -79,12 +79,21 @@ def cmd_reference(args):
     """
     ``rosmotor reference``: the in-process reference loop, recorded to a bag.
     """
+    from rosmotor.bag import BagWriteError, EXIT_DISK
     from rosmotor.reference_loop import Progress, run_to_bag
     cfg = run_config(args)
     bag = args.bag or default_bag('reference', cfg)
     t0 = time.monotonic()
     prog = Progress(sys.stderr, cfg['sim_clock']['dt'], 'reference') if not args.quiet else None
-    n = run_to_bag(cfg, bag, progress=prog)
+    try:
+        n = run_to_bag(cfg, bag, progress=prog)
+    except BagWriteError as e:
+        # The bag names the path, the cause and what stays readable; a full disk has a
+        # code of its own (as the recorder's).
+        if prog is not None:
+            sys.stderr.write('\n')
+        print('rosmotor: reference: %s' % e, file=sys.stderr)
+        return EXIT_DISK if e.disk_full else 2
     print('reference: %d ticks in %.1f s wall -> %s' % (n, time.monotonic() - t0, bag))
     return 0
 

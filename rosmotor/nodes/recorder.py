@@ -6,16 +6,33 @@ tick, complete, in canonical topic order with log time = header stamp. It
 reports its progress on /recorder/progress (the clock lets it lag a bounded
 number of ticks) and ends when it holds every message of the last tick. On
 Ctrl-C or SIGTERM it closes the bag with every complete tick.
+
+If the bag cannot be written (a full disk), it prints one line naming the bag
+and the cause, leaves the bag unclosed with what reached the disk (readable
+with ``rosmotor bag info``, which reports the write error) and exits with
+:data:`EXIT_DISK` (other write errors: 2).
 """
 from collections import deque
+from contextlib import suppress
 import os
 import sys
 
 import yaml
 
+from rosmotor import bag as bag_mod
 from rosmotor import msgs
-from rosmotor.bag import BagError, BagWriter
+from rosmotor.bag import BagError, BagWriteError, BagWriter
 from rosmotor.nodes.base import LATCHED_QOS, PROGRESS_TOPIC, RosmotorNode, run_node
+
+#: Exit code of a recorder stopped because the disk of its bag is full (ENOSPC,
+#: EDQUOT), so that the launcher can say so; any other write error exits 2.
+EXIT_DISK = bag_mod.EXIT_DISK
+#: Exit code of a recorder stopped by any other write error.
+EXIT_WRITE = 2
+
+# The exit code of a write error met while opening or closing the bag, where
+# run_node does not take it from the node; main() returns it.
+_write_failure = [0]
 
 
 class RecorderNode(RosmotorNode):
@@ -37,7 +54,12 @@ class RecorderNode(RosmotorNode):
         self.topics = msgs.topics(cfg['observers'])
         self.lockstep = [t.name for t in self.topics if t.lockstep]
         self.i_torque = self.lockstep.index('/controller/torque')
-        self.writer = BagWriter(cfg['bag'], cfg['observers'], run)
+        try:
+            self.writer = BagWriter(cfg['bag'], cfg['observers'], run)
+        except BagWriteError as e:
+            _write_failure[0] = EXIT_DISK if e.disk_full else EXIT_WRITE
+            raise
+        self.write_failed = None
         self.buf = {}
         self.strings = deque()
         self.next = 0
@@ -79,6 +101,26 @@ class RecorderNode(RosmotorNode):
         self._flush()
 
     def _flush(self):
+        try:
+            self._write_ready()
+        except BagWriteError as e:
+            self._write_failed(e)
+
+    def _write_failed(self, err):
+        # One line, no traceback: the bag and the cause; what was written stays readable.
+        self.write_failed = err
+        print('recorder: %s' % err, file=sys.stderr, flush=True)
+        code = EXIT_DISK if err.disk_full else EXIT_WRITE
+        self.exit_code = code
+        self.done = True
+        RosmotorNode.failed = True
+        # What the bag really holds, not the ticks handed to the writer.
+        self.next = err.readable
+        with suppress(OSError):
+            self._report()
+        return code
+
+    def _write_ready(self):
         write, names = self.writer.write, self.lockstep
         while not self.done:
             row = self.buf.get(self.next)
@@ -114,7 +156,13 @@ class RecorderNode(RosmotorNode):
             os.replace(tmp, self.progress_file)
 
     def close(self):
-        self.writer.close()
+        if self.write_failed is not None:
+            return
+        try:
+            self.writer.close()
+        except BagWriteError as e:
+            _write_failure[0] = self._write_failed(e)
+            return
         self._report()
 
 
@@ -122,7 +170,8 @@ def main(args=None):
     """
     Run the recorder node.
     """
-    return run_node(RecorderNode, 'recorder', __doc__, args)
+    code = run_node(RecorderNode, 'recorder', __doc__, args)
+    return _write_failure[0] or code
 
 
 if __name__ == '__main__':
