@@ -298,3 +298,162 @@ def test_fast_decoding_equals_the_bag_reader(bags):
     # Messages of different layouts are left to the bag reader.
     mixed = [(0, msgs.torque(0, 1.0, 'ii_observer')), (1, msgs.torque(1, 2.0, 'other'))]
     assert fast_series(mixed) is None
+
+
+def _compare(rosmotor_bin, args, timeout=110):
+    p = subprocess.run([rosmotor_bin, 'compare'] + args, capture_output=True, text=True,
+                       timeout=timeout)
+    return p
+
+
+def _one_line_refusal(p, *words):
+    assert p.returncode != 0
+    assert 'Traceback' not in p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    for w in words:
+        assert w in lines[0], p.stderr
+
+
+@pytest.fixture(scope='module')
+def short_bags(tmp_path_factory):
+    """
+    Two 1 s reference bags (I&I and SM), quick to compare.
+    """
+    root = tmp_path_factory.mktemp('short')
+    out = {}
+    for obs in ('ii_observer', 'sm_observer'):
+        out[obs] = str(root / obs)
+        run_to_bag(config.load(None, [('sim_clock.duration', 1.0),
+                                      ('controller.active_observer', obs)]), out[obs])
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_out_naming_a_file_is_refused(short_bags, rosmotor_bin, tmp_path):
+    """--out naming an existing file (or below one) is one line; the file stays as it was."""
+    target = tmp_path / 'notes.txt'
+    target.write_text('mine\n')
+    p = _compare(rosmotor_bin, [short_bags['ii_observer'], '--out', str(target)])
+    _one_line_refusal(p, str(target), 'is a file')
+    assert target.read_text() == 'mine\n'
+    below = target / 'report'
+    p = _compare(rosmotor_bin, [short_bags['ii_observer'], '--out', str(below)])
+    _one_line_refusal(p, str(below), 'cannot be created')
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('window', ['nan', '-5', 'inf'])
+def test_bad_window_is_refused(short_bags, rosmotor_bin, tmp_path, window):
+    """--window must be a finite number >= 0: one line, nothing written."""
+    out = tmp_path / 'out'
+    p = _compare(rosmotor_bin, [short_bags['ii_observer'], '--out', str(out),
+                                '--window', window])
+    _one_line_refusal(p, '--window', 'finite number >= 0')
+    assert not out.exists()
+
+
+@pytest.mark.timeout(200)
+def test_rerun_into_a_report_directory_replaces_only_what_compare_wrote(short_bags, tmp_path):
+    """A second compare into the same --out clears the first one's files, and no others."""
+    from rosmotor.analysis.report import compare, MANIFEST
+    from rosmotor.cli import UsageError
+    out = tmp_path / 'out'
+    first = compare([short_bags['ii_observer'], short_bags['sm_observer']], str(out))
+    assert len(first['figures']) == 2 * 4 + 4
+    (out / 'notes.txt').write_text('mine\n')
+    (out / 'figures' / 'mine.png').write_bytes(PNG)
+    second = compare([short_bags['sm_observer']], str(out))
+    figs = sorted(os.listdir(out / 'figures'))
+    assert figs == sorted([os.path.basename(p) for p in second['figures']] + ['mine.png'])
+    assert (out / 'notes.txt').read_text() == 'mine\n'
+    assert len(json.loads((out / 'metrics.json').read_text())) == 1
+    listed = (out / MANIFEST).read_text().split()
+    assert 'notes.txt' not in listed and 'figures/mine.png' not in listed
+    assert 'metrics.json' in listed and 'report.md' in listed
+    # A report that compare did not list as its own is not touched.
+    other = tmp_path / 'other'
+    os.makedirs(other)
+    (other / 'report.md').write_text('my report\n')
+    with pytest.raises(UsageError, match='choose a new directory'):
+        compare([short_bags['sm_observer']], str(other))
+    assert (other / 'report.md').read_text() == 'my report\n'
+    assert sorted(os.listdir(other)) == ['report.md']
+
+
+def _reestimation_bag(source, observer, out):
+    """
+    The bag `rosmotor replay SOURCE --observer OBSERVER --bag OUT` writes with the recorded
+    gains: the source's own estimates of that observer are what the fresh one reproduces
+    (test_bags.py checks this bit for bit through the graph).
+    """
+    from rosmotor import msgs
+    from rosmotor.bag import read_raw, run_info
+    run = run_info(source)
+    raw = read_raw(source)
+    info = {'source': 'replay', 'observer': observer, 'ticks': run['ticks'],
+            'replay_of': os.path.abspath(source), 'params': [], 'config': run['config']}
+    keep = [t.name for t in msgs.topics([observer])]
+    rows = sorted((t, keep.index(topic), topic, d) for topic in keep
+                  for t, d in raw.get(topic, []))
+    with BagWriter(out, [observer], info) as w:
+        for t, _, topic, data in rows:
+            w.write(topic, t, data)
+    return out
+
+
+@pytest.mark.timeout(200)
+def test_reestimation_bag_is_compared_open_loop(bags, tmp_path):
+    """SM re-estimated on an I&I run: SM's errors against the truth, I&I's loop labelled."""
+    from rosmotor.analysis.report import compare
+    src = bags['ii-noisy']
+    re_sm = _reestimation_bag(src, 'sm_observer', str(tmp_path / 're-sm'))
+    out = tmp_path / 'out'
+    res = compare([src, re_sm], str(out))
+    orig, re = res['metrics']
+    assert re['open_loop'] and not orig['open_loop']
+    assert re['observer'] == 'sm_observer' and re['loop_observer'] == 'ii_observer'
+    assert re['replay_of'] == os.path.abspath(src)
+    # The open-loop metrics are SM's on this data; the loop's are the recorded run's.
+    assert re['rms_velocity_error'] == orig['per_observer']['sm_observer']['rms_velocity_error']
+    assert re['theta_error_final'] == orig['per_observer']['sm_observer']['theta_error_final']
+    assert re['rms_velocity_error'] != orig['rms_velocity_error']
+    for key in ('rms_tracking_error', 'rms_torque_error', 'chattering'):
+        assert re[key] == orig[key], key
+    ind = _independent(src)
+    run = Run(re_sm)
+    xh2 = run.series('/sm_observer/estimate')['velocity'][:, 0]
+    x2 = run.series('/plant/state')['velocity'][:, 0]
+    t = run.series('/plant/state')['t']
+    w = t >= 10.0
+    np.testing.assert_allclose(re['rms_velocity_error'],
+                               np.sqrt(np.mean((x2 - xh2)[w] ** 2)), rtol=1e-12)
+    assert ind['rms_tracking_error'] == pytest.approx(re['rms_tracking_error'], rel=1e-12)
+    text = (out / 'report.md').read_text()
+    assert '## Open-loop re-estimations' in text
+    assert 'SM, re-estimated open loop (loop: I&I)' in text
+    assert 'SM re-estimated on the I&I loop of `%s`' % os.path.abspath(src) in text
+    row = [line for line in text.splitlines() if line.startswith('| re-sm |')][0]
+    assert row.count('(loop)') == 4     # tracking, torque, TV(u), the step at 0 s
+    # Not a closed-loop SM run: no I&I vs SM overlay from it.
+    assert not [f for f in os.listdir(out / 'figures') if f.startswith('overlay')]
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(240)
+def test_compare_reads_a_real_replay_bag(tmp_path, ros_env, rosmotor_bin):
+    """`replay --observer sm_observer` of an I&I run compares as an open-loop re-estimation."""
+    src = str(tmp_path / 'ii')
+    run_to_bag(config.load(None, [('sim_clock.duration', 0.5)]), src)
+    re_sm = str(tmp_path / 're-sm')
+    p = subprocess.run([rosmotor_bin, 'replay', src, '--observer', 'sm_observer', '--bag',
+                        re_sm, '--quiet'], env=ros_env, capture_output=True, text=True,
+                       timeout=200)
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / 'out'
+    p = _compare(rosmotor_bin, [src, re_sm, '--out', str(out)])
+    assert p.returncode == 0, p.stderr
+    orig, re = json.loads((out / 'metrics.json').read_text())
+    assert re['open_loop'] and re['loop_observer'] == 'ii_observer'
+    assert re['rms_velocity_error'] == orig['per_observer']['sm_observer']['rms_velocity_error']
+    assert re['rms_tracking_error'] == orig['rms_tracking_error']

@@ -48,9 +48,13 @@ def key_runs(metrics):
     -------
     dict
         ``{(observer, noisy): metrics}``; the last run wins on duplicates.
+        Open-loop re-estimations (replay bags) are left out: their tracking
+        belongs to another observer's closed loop.
     """
     out = {}
     for m in metrics:
+        if m.get('open_loop'):
+            continue
         out[(m['observer'], m['noise'] > 0.0)] = m
     return out
 

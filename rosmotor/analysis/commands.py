@@ -17,7 +17,8 @@ def cmd_compare(args):
     """
     ``rosmotor compare BAG... --out DIR``.
     """
-    from rosmotor.analysis.report import compare
+    from rosmotor.analysis.report import check_window, compare
+    check_window(args.window)
     out = compare(args.bags, args.out, window_start=args.window,
                   jobs=args.jobs or os.cpu_count() or 1)
     print('compare: %d run(s) -> %s (%d figures), %s'

@@ -75,7 +75,15 @@ def _two(plt):
 
 
 def _obs_name(run):
-    return ' / '.join(NAMES.get(n, n) for _, n in run.segments())
+    loop = ' / '.join(NAMES.get(n, n) for _, n in run.segments())
+    if getattr(run, 'open_loop', False):
+        return '%s re-estimated on the recorded %s loop' % (
+            NAMES.get(run.estimator, run.estimator), loop)
+    return loop
+
+
+def _colour(run):
+    return COLOURS.get(getattr(run, 'estimator', None) or run.active[0], 'k')
 
 
 def run_figures(run, out_dir, stem):
@@ -100,7 +108,7 @@ def run_figures(run, out_dir, stem):
     plt = use_agg()
     t = run.t
     name = _obs_name(run)
-    colour = COLOURS.get(run.active[0], 'k')
+    colour = _colour(run)
     title = '%s: %s, noise a = %g' % (run.label, name, run.noise)
     xh2 = run.active_estimate('xh2')
     paths = []
@@ -186,7 +194,7 @@ def overlay_figures(runs, out_dir, stem, noise):
                           label='x2 (%s run)' % _obs_name(r))
         for r in runs:
             va, vb = get(r)
-            c = COLOURS.get(r.active[0], None)
+            c = _colour(r)
             n = _obs_name(r)
             _plot(a, r.t, va, color=c, label=n, alpha=0.85)
             _plot(b, r.t, vb, color=c, label=n, alpha=0.85)

@@ -5,6 +5,12 @@ Every lockstep topic is aligned on the ticks of ``/plant/state`` by header
 stamp; a tick missing from a topic is NaN there. The ideal torque u* is
 computed offline with :func:`rosmotor.core.models.control` from the ground
 truth, the recorded reference and the r'' of the configured profile.
+
+A replay bag (``rosmotor replay --observer``) holds an open-loop
+re-estimation: the observer it names was driven with the measurement and
+torque of a recorded closed loop, which may have used another observer. Its
+estimates are then compared with the recorded ground truth, while tracking and
+torque belong to the recorded loop (:attr:`RunData.open_loop`).
 """
 import math
 import os
@@ -157,6 +163,12 @@ class RunData:
         ``{observer: {'xh1', 'xh2', 'th1', 'th2': array}}`` for each recorded observer.
     theta : tuple of float
         The plant's true (theta1, theta2).
+    open_loop : bool
+        A replay bag: ``estimator`` was re-run open loop on the recorded data
+        of a closed loop that ``active`` describes.
+    estimator : str
+        The observer whose estimates the metrics judge: the re-estimated one
+        of a replay bag, else the active one (None then; see ``active``).
     """
 
     def __init__(self, path):
@@ -200,6 +212,7 @@ class RunData:
         self.path, self.label = label, label
         self.info = {'source': 'reference', 'observer': cfg['controller']['active_observer'],
                      'config': cfg}
+        self.open_loop, self.estimator = False, None
         self.config = cfg
         a = np.array(rows, dtype=float)
         dt = float(cfg['sim_clock']['dt'])
@@ -216,6 +229,8 @@ class RunData:
     def _load(self, run):
         self.info = run.info
         self.config = run.config
+        self.open_loop = 'replay_of' in self.info
+        self.estimator = self.info['observer'] if self.open_loop else None
         state = _series(run, '/plant/state')
         if not len(state['t']):
             raise BagError('bag %s: has no messages on /plant/state (empty run)' % self.path)
@@ -283,7 +298,13 @@ class RunData:
                 timeline[stamps >= t_ns] = name
             names = np.where(names == '', timeline, names)
         unknown = set(names) - set(self.observers)
-        if unknown:
+        if self.open_loop:
+            # The recorded loop's observer need not be in a re-estimation bag; the
+            # re-estimated one must.
+            if self.estimator not in self.observers:
+                raise BagError('bag %s: a re-estimation of %s without its estimates'
+                               % (self.path, self.estimator))
+        elif unknown:
             raise BagError('bag %s: the torque names observer(s) %s that the bag does not '
                            'record' % (self.path, ', '.join(sorted(unknown))))
         return names
@@ -292,6 +313,8 @@ class RunData:
         """
         The active observer's ``field`` (xh1, xh2, th1, th2) at every tick.
         """
+        if self.open_loop:
+            return self.est[self.estimator][field]
         out = np.full(len(self.t), np.nan)
         for o in self.observers:
             m = self.active == o
@@ -310,7 +333,14 @@ class RunData:
     @property
     def observer(self):
         """
-        The active observer, or ``a->b`` names joined when it changed during the run.
+        The observer judged: the re-estimated one of a replay bag, else :attr:`loop_observer`.
+        """
+        return self.estimator if self.open_loop else self.loop_observer
+
+    @property
+    def loop_observer(self):
+        """
+        The closed loop's observer, or ``a->b`` names joined when it changed during the run.
         """
         return '->'.join(name for _, name in self.segments())
 
@@ -394,7 +424,9 @@ def run_metrics(run, window_start=WINDOW_START):
         ``rms_velocity`` and ``rms_ideal_torque`` (rms of x2 and u*, the scales),
         ``chattering`` (total variation of u per second), ``max_velocity_error``;
         ``theta_error_final`` ([th1 - theta1, th2 - theta2] at the last tick),
-        ``theta_true``,
+        ``theta_true``, ``open_loop``, ``loop_observer`` and ``replay_of``
+        (for a replay bag, the velocity and parameter errors are the
+        re-estimated observer's, the rest is the recorded closed loop's),
         ``steps`` (:func:`step_metrics`) and ``per_observer`` (velocity and
         parameter errors of every recorded observer, active or not).
     """
@@ -422,6 +454,9 @@ def run_metrics(run, window_start=WINDOW_START):
         'label': run.label,
         'source': run.info.get('source'),
         'observer': run.observer,
+        'open_loop': run.open_loop,
+        'loop_observer': run.loop_observer,
+        'replay_of': run.info.get('replay_of'),
         'observer_segments': [[t, n] for t, n in run.segments()],
         'noise': run.noise,
         'noise_model': p['noise_model'],

@@ -36,9 +36,100 @@ def _obs(name):
     return '->'.join(OBS_NAMES.get(n, n) for n in name.split('->'))
 
 
+#: Lists, one path a line, the files a compare wrote into its output directory; the
+#: next compare into the same directory removes exactly these first.
+MANIFEST = 'compare-files.txt'
+#: Marks the cells of a replay bag's row that belong to the recorded closed loop.
+LOOP_MARK = ' (loop)'
+
+
+def _usage(text):
+    from rosmotor.cli import UsageError
+    return UsageError(text)
+
+
+def check_window(window_start):
+    """
+    Refuse a metrics window start that is not a finite number >= 0.
+    """
+    try:
+        w = float(window_start)
+    except (TypeError, ValueError):
+        w = math.nan
+    if not (math.isfinite(w) and w >= 0.0):
+        raise _usage('--window %s: must be a finite number >= 0 (the start of the metrics '
+                     'window [s])' % window_start)
+    return w
+
+
+def _listing(out_dir):
+    # The files compare may have written: the top level and figures/.
+    found = set()
+    for sub in ('', 'figures'):
+        d = os.path.join(out_dir, sub)
+        if os.path.isdir(d):
+            found.update(os.path.join(sub, n) for n in os.listdir(d)
+                         if os.path.isfile(os.path.join(d, n)))
+    return found
+
+
+def prepare_out(out_dir):
+    """
+    Make ``out_dir`` ready for a report; returns the files already in it (not ours).
+
+    A directory holding an earlier compare's report loses exactly the files
+    that compare listed in :data:`MANIFEST`; anything else in it is kept. A
+    report without that list, a file, or a path that cannot be created is
+    refused with one line.
+    """
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise _usage('--out %s: is a file, not a directory' % out_dir)
+    manifest = os.path.join(out_dir, MANIFEST)
+    if os.path.isfile(manifest):
+        with open(manifest, encoding='utf-8') as f:
+            ours = [line.strip() for line in f if line.strip()]
+        root = os.path.realpath(out_dir)
+        for rel in ours:
+            path = os.path.realpath(os.path.join(out_dir, rel))
+            if os.path.dirname(path) in (root, os.path.join(root, 'figures')) and \
+                    os.path.isfile(path):
+                os.remove(path)
+        if os.path.isfile(manifest):
+            os.remove(manifest)
+    elif os.path.isdir(out_dir):
+        theirs = [n for n in ('metrics.json', 'report.md') if
+                  os.path.exists(os.path.join(out_dir, n))]
+        fig_dir = os.path.join(out_dir, 'figures')
+        if os.path.isdir(fig_dir) and os.listdir(fig_dir):
+            theirs.append('figures/')
+        if theirs:
+            raise _usage('--out %s: already holds %s that compare did not list as its own; '
+                         'choose a new directory or remove them' % (out_dir, ', '.join(theirs)))
+    try:
+        os.makedirs(os.path.join(out_dir, 'figures'), exist_ok=True)
+    except OSError as e:
+        raise _usage('--out %s: cannot be created (%s)' % (out_dir, e.strerror or e))
+    return _listing(out_dir)
+
+
+def _loop(m, text):
+    return text + LOOP_MARK if m.get('open_loop') and text != '-' else text
+
+
+def _observer_cell(m):
+    if m.get('open_loop'):
+        return '%s, re-estimated open loop (loop: %s)' % (
+            _obs(m['observer']), _obs(m['loop_observer']))
+    return _obs(m['observer'])
+
+
 def metrics_table(metrics):
     """
     The metrics of the runs as a markdown table (one row per run).
+
+    For a replay bag the velocity and parameter errors are the re-estimated
+    observer's; the cells that belong to the recorded closed loop (tracking,
+    torque, TV(u), steps) carry :data:`LOOP_MARK`.
     """
     lines = ['| run | observer | noise a | rms r-x1 | rms x2-xh2 | rms u-u* | TV(u) [1/s] '
              '| th1-theta1 (end) | th2-theta2 (end) | step 0 s: overshoot, 2 % settling '
@@ -54,13 +145,14 @@ def metrics_table(metrics):
             else:
                 settle = ('%.2f s' % s['settling_time'] if s['settling_time'] is not None
                           else 'not settled by %g s' % s['segment_end'])
-                cells.append('%s %%, %s' % (_fmt(s['overshoot_pct'], '%.2f'), settle))
+                cells.append(_loop(m, '%s %%, %s' % (_fmt(s['overshoot_pct'], '%.2f'),
+                                                     settle)))
         th = m['theta_error_final']
         lines.append('| %s | %s | %g | %s | %s | %s | %s | %s | %s | %s | %s |' % (
-            m['label'], _obs(m['observer']), m['noise'], _fmt(m['rms_tracking_error']),
-            _fmt(m['rms_velocity_error']), _fmt(m['rms_torque_error']),
-            _fmt(m['chattering']), _fmt(th[0], '%+.3g'), _fmt(th[1], '%+.3g'),
-            cells[0], cells[1]))
+            m['label'], _observer_cell(m), m['noise'],
+            _loop(m, _fmt(m['rms_tracking_error'])), _fmt(m['rms_velocity_error']),
+            _loop(m, _fmt(m['rms_torque_error'])), _loop(m, _fmt(m['chattering'])),
+            _fmt(th[0], '%+.3g'), _fmt(th[1], '%+.3g'), cells[0], cells[1]))
     return '\n'.join(lines)
 
 
@@ -70,6 +162,8 @@ def _pairs(runs):
     """
     by = {}
     for r in runs:
+        if getattr(r, 'open_loop', False):
+            continue  # a re-estimation has no closed loop of its own to overlay
         name = r.observer
         if name in OBS_NAMES:
             by.setdefault(r.noise, {}).setdefault(name, r)
@@ -110,10 +204,11 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
     rosmotor.bag.BagError
         Naming the first bag that is not a readable rosmotor run.
     """
+    window_start = check_window(window_start)
     if runs is None:
         runs = load_runs(bags, jobs)
+    before = prepare_out(out_dir)
     fig_dir = os.path.join(out_dir, 'figures')
-    os.makedirs(fig_dir, exist_ok=True)
     from rosmotor.analysis import figures
     metrics = [run_metrics(r, window_start) for r in runs]
     per_run = []
@@ -137,6 +232,19 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
           'overshoot in %% of the step, settling into 2 %% of it until the next change of r.'
           % (len(runs), ', '.join('%g' % x for x in w)), '', '## Metrics', '',
           metrics_table(metrics), '']
+    replays = [(r, m) for r, m in zip(runs, metrics) if m['open_loop']]
+    if replays:
+        md += ['## Open-loop re-estimations', '',
+               'These bags come from `rosmotor replay --observer`: the observer was driven '
+               'with the measurement and torque of a recorded closed loop and did not act on '
+               'the plant. rms x2-xh2 and the parameter errors compare its estimates with the '
+               'recorded ground truth. rms r-x1, rms u-u*, TV(u) and the steps, marked '
+               '"%s", are those of the recorded closed loop and its observer.'
+               % LOOP_MARK.strip(), '']
+        md += ['- %s: %s re-estimated on the %s loop of `%s`.'
+               % (r.label, _obs(m['observer']), _obs(m['loop_observer']), m['replay_of'])
+               for r, m in replays]
+        md.append('')
     if sections is not None:
         md += sections(metrics, runs, fig_dir)
     if overlays:
@@ -154,7 +262,7 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
     for r, m, paths in zip(runs, metrics, per_run):
         md += ['### %s' % r.label, '',
                '`%s`: %s, noise a = %g (%s, seed %s), reference %s, %g s, source %s.'
-               % (r.path, _obs(m['observer']), m['noise'], m['noise_model'], m['seed'],
+               % (r.path, _observer_cell(m), m['noise'], m['noise_model'], m['seed'],
                   m['reference'], m['duration'], m['source']), '']
         md += ['![%s](%s)' % (os.path.basename(p), os.path.relpath(p, out_dir))
                for p in paths]
@@ -162,6 +270,10 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
     rpath = os.path.join(out_dir, 'report.md')
     with open(rpath, 'w', encoding='utf-8') as f:
         f.write('\n'.join(md))
+    # Everything new in the directory is this compare's (its sections' files too).
+    written = sorted(_listing(out_dir) - before - {MANIFEST})
+    with open(os.path.join(out_dir, MANIFEST), 'w', encoding='utf-8') as f:
+        f.write(''.join('%s\n' % p for p in written))
     figs = [p for ps in per_run for p in ps] + [p for _, _, ps in overlays for p in ps]
     return {'metrics': metrics, 'metrics_path': mpath, 'report': rpath, 'figures': figs}
 
