@@ -4,7 +4,13 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'rosmotor'
-NODES = ('sim_clock', 'plant', 'ii_observer', 'sm_observer', 'controller', 'recorder')
+NODES = ('sim_clock', 'plant', 'controller', 'recorder')
+# rosmotor's own observers (group rosmotor.observers); any package can register more.
+OBSERVERS = {
+    'ii_observer': 'rosmotor.observers.ii:IIObserver',
+    'sm_observer': 'rosmotor.observers.sm:SMObserver',
+    'ekf_observer': 'rosmotor.observers.ekf:EKFObserver',
+}
 
 setup(
     name=PACKAGE,
@@ -26,6 +32,9 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': ['rosmotor = rosmotor.cli:main']
-        + ['{0} = rosmotor.nodes.{0}:main'.format(n) for n in NODES],
+        + ['{0} = rosmotor.nodes.{0}:main'.format(n) for n in NODES]
+        + ['observer = rosmotor.nodes.observer:main']
+        + ['%s = rosmotor.nodes.observer:main' % n for n in OBSERVERS],
+        'rosmotor.observers': ['%s = %s' % item for item in OBSERVERS.items()],
     },
 )

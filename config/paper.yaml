@@ -43,6 +43,14 @@ sm_observer:
     theta_hat_0: [-0.5, -9.306852821501208]   # the I&I values at xh2 = 0.1
     velocity_sign_source: true_state          # true_state (paper, C1) or estimate
 
+ekf_observer:                 # not in the paper: the design most practitioners try first
+  ros__parameters:
+    q: [0.0, 1.0e-4, 1.0e-3, 1.0e-3]   # process noise per second for (x1, x2, theta1, theta2)
+    r: 3.0e-8                 # measurement variance: (3e-4)^2/3, the paper noise at x1 = 1
+    p0: [1.0e-6, 1.0, 1.0, 1.0]        # diagonal of P(0)
+    xh2_0: 0.0
+    theta_hat_0: [0.0, 0.0]
+
 controller:
   ros__parameters:
     alpha1: 0.49

@@ -13,6 +13,7 @@ import os
 import sys
 
 
+from rosmotor import config as config_mod
 from rosmotor import msgs
 from rosmotor.bag import BagError, read_raw, run_info, scan_stream, write_error
 from rosmotor.config import dump_yaml
@@ -186,7 +187,7 @@ def register(sub):
                    'possible, where a slow subscriber may miss messages, as with ros2 bag play)')
     r.add_argument('--wait', type=float, default=2.0, metavar='SEC',
                    help='wait up to SEC for subscribers before publishing (default 2)')
-    r.add_argument('--observer', choices=('ii_observer', 'sm_observer'),
+    r.add_argument('--observer', choices=config_mod.OBSERVERS,
                    help='drive a fresh observer node with the recorded inputs')
     r.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='observer parameter for the re-estimation (repeatable)')

@@ -35,7 +35,8 @@ def add_run_flags(p):
     p.add_argument('--config', metavar='FILE',
                    help='ROS 2 parameters file (default: the packaged config/paper.yaml)')
     p.add_argument('--observer', choices=config_mod.OBSERVERS,
-                   help='observer the controller starts with')
+                   help='observer the controller starts with (added to controller.observers '
+                   'if it is not among them)')
     p.add_argument('--noise', type=float, metavar='A', help='noise amplitude a')
     p.add_argument('--seed', type=int, metavar='S', help='noise seed')
     p.add_argument('--duration', type=float, metavar='S', help='simulated seconds')
@@ -49,14 +50,14 @@ def run_config(args, base=None):
     The validated configuration asked for by the run flags.
     """
     overrides = [config_mod.parse_override(p) for p in args.param]
-    if args.observer is not None:
-        overrides.append(('controller.active_observer', args.observer))
     if args.noise is not None:
         overrides.append(('plant.noise', args.noise))
     if args.seed is not None:
         overrides.append(('plant.seed', args.seed))
     if args.duration is not None:
         overrides.append(('sim_clock.duration', args.duration))
+    if args.observer is not None:
+        overrides = config_mod.with_observer(args.config, overrides, args.observer, base=base)
     return config_mod.load(args.config, overrides, base=base)
 
 
@@ -80,7 +81,7 @@ def cmd_reference(args):
     ``rosmotor reference``: the in-process reference loop, recorded to a bag.
     """
     from rosmotor.bag import BagWriteError, EXIT_DISK
-    from rosmotor.reference_loop import Progress, run_to_bag
+    from rosmotor.sim.reference import Progress, run_to_bag
     cfg = run_config(args)
     bag = args.bag or default_bag('reference', cfg)
     t0 = time.monotonic()
@@ -139,6 +140,10 @@ def main(argv=None):
     except KeyboardInterrupt:
         print('rosmotor: interrupted', file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of our output went away (``| head``): stop quietly, as cat does.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == '__main__':

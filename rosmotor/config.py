@@ -13,8 +13,11 @@ from typing import Any, Callable, NamedTuple, Optional
 
 import yaml
 
-OBSERVERS = ('ii_observer', 'sm_observer')
-NODES = ('sim_clock', 'plant', 'ii_observer', 'sm_observer', 'controller', 'recorder')
+from rosmotor.observers import registry
+
+#: Every registered observer (entry-point group ``rosmotor.observers``), rosmotor's own first.
+OBSERVERS = registry.names()
+NODES = ('sim_clock', 'plant') + OBSERVERS + ('controller', 'recorder')
 WILDCARD = '/**'
 
 
@@ -37,6 +40,8 @@ class Param(NamedTuple):
     check: Optional[Callable[[Any], Optional[str]]] = None
     lo: Optional[float] = None
     hi: Optional[float] = None
+    runtime: bool = False   # may change while the graph runs
+    default: Any = None     # used where the parameters file does not set it (observers)
 
 
 def _finite(v):
@@ -151,7 +156,7 @@ SCHEMA = {
     'sim_clock': _node(
         ('dt', 'duration', 'observers'),
         real_time_factor=Param('float', 'pace: simulated/wall seconds; 0 = as fast as possible',
-                               _nonneg, 0.0, _INF),
+                               _nonneg, 0.0, _INF, runtime=True),
         recorder_window=Param('int', 'ticks the recorder may lag; 0 = do not wait for it',
                               _int_min(0), 0, 1000000)),
     'plant': _node(
@@ -164,29 +169,12 @@ SCHEMA = {
                           _choice('paper', 'gaussian')),
         noise=Param('float', 'noise amplitude a (0: noise-free)', _nonneg, 0.0, _INF),
         seed=Param('int', 'seed of the noise generator', _int_min(0), 0, 2 ** 31 - 1)),
-    'ii_observer': _node(
-        ('dt', 'substeps', 'vartheta'),
-        k1=Param('float', 'I&I observer gain k1', _positive, 0.0, _INF),
-        x2I_0=Param('float', 'initial x2I', _finite),
-        theta1I_0=Param('float', 'initial theta1I', _finite),
-        theta2I_0=Param('float', 'initial theta2I', _finite)),
-    'sm_observer': _node(
-        ('dt', 'substeps', 'vartheta'),
-        c1=Param('float', 'SM gain c1', _positive, 0.0, _INF),
-        c2=Param('float', 'SM gain c2', _positive, 0.0, _INF),
-        theta_bar=Param('float[]', 'nominal parameters [theta1, theta2]', _vector(2, _finite)),
-        gamma_0=Param('float[]', 'diagonal of Gamma(0)', _vector(2, _positive)),
-        xh1_0=Param('float', 'initial position estimate', _finite),
-        xh2_0=Param('float', 'initial velocity estimate', _finite),
-        theta_hat_0=Param('float[]', 'initial parameter estimates', _vector(2, _finite)),
-        velocity_sign_source=Param('str', 'velocity in the regressor: true_state or estimate',
-                                   _choice('true_state', 'estimate'))),
     'controller': _node(
         ('dt', 'vartheta', 'observers'),
         alpha1=Param('float', 'position gain alpha1', _positive, 0.0, _INF),
         alpha2=Param('float', 'velocity gain alpha2', _positive, 0.0, _INF),
         active_observer=Param('str', 'observer whose estimate the controller uses',
-                              _choice(*OBSERVERS)),
+                              _choice(*OBSERVERS), runtime=True),
         swap_schedule=Param('str', "scheduled swaps 'TIME:OBSERVER, ...'", _schedule),
         reference=Param('str', 'reference profile: paper, constant or sines',
                         _choice('paper', 'constant', 'sines')),
@@ -200,6 +188,20 @@ SCHEMA = {
                        'writes it)', None),
         progress_file=Param('str', 'file the recorder keeps the last recorded tick in', None)),
 }
+
+
+def _observer_param(op):
+    """
+    The schema entry of a parameter an observer plugin declares.
+    """
+    lo = op.lo if op.kind in ('float', 'int') and op.lo is not None else None
+    hi = op.hi if op.hi is not None else (_INF if lo is not None else None)
+    return Param(op.kind, op.description, op.check, lo, hi, op.runtime, op.default)
+
+
+for _name in OBSERVERS:
+    SCHEMA[_name] = _node(('dt', 'substeps', 'vartheta'), **{
+        k: _observer_param(v) for k, v in registry.get(_name).parameters.items()})
 
 
 def coerce(node, name, value):
@@ -356,6 +358,7 @@ def load(path=None, overrides=(), base=None):
         files = [default_config_path()]
     else:
         base = {n: dict(v) for n, v in base.items()}
+        base.update({n: {} for n in SCHEMA if n not in base})
         files = []
     if path is not None:
         files.append(path)
@@ -377,6 +380,7 @@ def load(path=None, overrides=(), base=None):
                     raise ConfigError('config file %s: unknown parameter %s.%s (%s has: %s)'
                                       % (f, node, key, node, ', '.join(spec)))
                 cfg[node][key] = coerce(node, key, value)
+    _fill_defaults(cfg)
     for item, value in overrides:
         node, _, name = item.partition('.')
         node = node.lstrip('/')
@@ -394,6 +398,39 @@ def load(path=None, overrides=(), base=None):
                     cfg[other][name] = copy.deepcopy(cfg[node][name])
     validate(cfg)
     return cfg
+
+
+def _fill_defaults(cfg):
+    """
+    Give an observer the values its plugin declares where no file set them.
+
+    A parameters file (or a bag recorded before a plugin was installed) need not
+    have a section for every registered observer.
+    """
+    for node in OBSERVERS:
+        section = cfg[node]
+        for name, spec in SCHEMA[node].items():
+            if name in section:
+                continue
+            if name in SHARED:
+                owner = next(n for n in ('plant', 'sim_clock') if name in cfg[n])
+                section[name] = copy.deepcopy(cfg[owner][name])
+            elif spec.default is not None:
+                section[name] = copy.deepcopy(spec.default)
+
+
+def with_observer(path, overrides, observer, base=None):
+    """
+    ``overrides`` plus what makes ``observer`` the active one.
+
+    It is added to ``controller.observers`` (after those already running) when
+    the configuration does not run it yet.
+    """
+    overrides = list(overrides)
+    running = list(load(path, overrides, base=base)['controller']['observers'])
+    if observer not in running:
+        overrides.append(('controller.observers', running + [observer]))
+    return overrides + [('controller.active_observer', observer)]
 
 
 def validate(cfg):

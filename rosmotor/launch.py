@@ -35,38 +35,52 @@ class LaunchError(RuntimeError):
     """
 
 
-def _ros2_knows_rosmotor():
+def _ros2_prefix():
+    """
+    The install prefix of rosmotor as ``ros2`` knows it, or None without a ROS 2 install.
+    """
     ros2 = shutil.which('ros2')
     if not ros2:
-        return False
+        return None
     try:
         r = subprocess.run([ros2, 'pkg', 'prefix', 'rosmotor'], capture_output=True,
-                           timeout=30)
+                           text=True, timeout=30)
     except (OSError, subprocess.TimeoutExpired):
-        return False
-    return r.returncode == 0
+        return None
+    return r.stdout.strip() if r.returncode == 0 and r.stdout.strip() else None
 
 
-def executable(node, ros2=None):
+def executable(node, ros2_prefix=False):
     """
     The command that starts ``node``: ``ros2 run`` or the installed executable.
 
-    ``ros2`` says whether a ROS 2 install knows rosmotor (asked when None).
+    ``ros2_prefix`` is rosmotor's prefix as ``ros2`` knows it (False: ask
+    ``ros2``; None: no ROS 2 install). An observer plugin without an
+    executable of its own runs in the generic ``observer`` executable, renamed.
     """
-    if ros2 is None:
-        ros2 = _ros2_knows_rosmotor()
-    if ros2:
-        return ['ros2', 'run', 'rosmotor', node]
+    from rosmotor.config import OBSERVERS
+    if ros2_prefix is False:
+        ros2_prefix = _ros2_prefix()
+    generic = ['--ros-args', '-r', '__node:=' + node] if node in OBSERVERS else None
+    if ros2_prefix:
+        lib = os.path.join(ros2_prefix, 'lib', 'rosmotor')
+        if os.path.isfile(os.path.join(lib, node)):
+            return ['ros2', 'run', 'rosmotor', node]
+        if generic and os.path.isfile(os.path.join(lib, 'observer')):
+            return ['ros2', 'run', 'rosmotor', 'observer'] + generic
     # Beside the running rosmotor first (a colcon install's lib/rosmotor), then the
     # ament prefixes, then this environment's.
     dirs = [os.path.dirname(os.path.abspath(sys.argv[0]))] if sys.argv and sys.argv[0] else []
     dirs += [os.path.join(p, 'lib', 'rosmotor')
              for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
     dirs += [os.path.join(sys.prefix, 'lib', 'rosmotor'), os.path.dirname(sys.executable)]
-    for d in dirs:
-        candidate = os.path.join(d, node)
-        if os.path.isfile(candidate) and os.access(candidate, os.X_OK):
-            return [candidate]
+    for name, extra in ((node, []), ('observer', generic)):
+        if extra is None:
+            continue
+        for d in dirs:
+            candidate = os.path.join(d, name)
+            if os.path.isfile(candidate) and os.access(candidate, os.X_OK):
+                return [candidate] + extra
     raise LaunchError('node %s: no executable found (is rosmotor installed? looked in %s)'
                       % (node, ', '.join(dirs)))
 
@@ -128,19 +142,19 @@ class Graph:
         All nodes in one process instead of one process per node.
     commands : dict, optional
         ``{node: argv}`` to start a node differently (tests of failure paths).
-    stream : file
-        Where progress and warnings go.
+    stream : file, optional
+        Where progress and warnings go (default: stderr).
     run_extra : dict, optional
         Further entries of the run description stored in the bag.
     domain : int, optional
         ROS_DOMAIN_ID of the run (default: the environment's, else a leased one).
     """
 
-    def __init__(self, cfg, bag, composed=False, commands=None, stream=sys.stderr,
+    def __init__(self, cfg, bag, composed=False, commands=None, stream=None,
                  run_extra=None, domain=None):
         self.cfg, self.bag, self.composed = cfg, os.path.abspath(bag), composed
         self.commands = commands or {}
-        self.stream = stream
+        self.stream = stream if stream is not None else sys.stderr
         self.run_extra = run_extra or {}
         self.domain = domain
         self.procs = {}
@@ -160,7 +174,7 @@ class Graph:
         self.ticks_recorded = 0
         self.wall = 0.0
         self._ros = None
-        self._ros2 = None
+        self._ros2 = False
 
     # -- set-up -------------------------------------------------------------
     def _prepare(self):
@@ -210,12 +224,13 @@ class Graph:
             return list(self.commands[node])
         if node == 'composed':
             return [sys.executable, '-m', 'rosmotor.nodes.composed']
-        if self._ros2 is None:
-            self._ros2 = _ros2_knows_rosmotor()
+        if self._ros2 is False:
+            self._ros2 = _ros2_prefix()
         return executable(node, self._ros2)
 
     def _start(self, node):
-        cmd = self._command(node) + ['--ros-args', '--params-file', self.params]
+        cmd = self._command(node)
+        cmd += ([] if '--ros-args' in cmd else ['--ros-args']) + ['--params-file', self.params]
         try:
             self.procs[node] = processes.start(node, cmd, self.env,
                                                log=os.path.join(self.workdir, node + '.log'))

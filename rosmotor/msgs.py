@@ -9,6 +9,8 @@ tested against rosbags' and rclpy's own serialisers.
 import struct
 from typing import NamedTuple
 
+from rosmotor.observers import registry
+
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 STRING = 'std_msgs/msg/String'
@@ -266,6 +268,19 @@ def encode_string(text):
     return b''.join(parts)
 
 
+def unpadded_string(data):
+    """
+    A std_msgs/msg/String's CDR bytes without the padding DDS may add on the wire.
+
+    Between processes Fast DDS pads a payload to a multiple of 4 bytes; in one
+    process it does not. The recorder keeps the exact serialisation, so a bag's
+    bytes do not depend on the path a message took.
+    """
+    if len(data) < 8:
+        return data
+    return bytes(data[:8 + struct.unpack_from('<I', data, 4)[0]])
+
+
 def decode_string(data):
     """
     Parse CDR bytes of a std_msgs/msg/String.
@@ -325,7 +340,7 @@ def reference(stamp_ns, r, dr):
 # Layouts the nodes exchange, tried first when decoding (a miss falls back to the
 # general parser, so messages from any publisher are understood).
 _KNOWN = [Shape(1), Shape(1, 1), Shape(2, names=THETA_NAMES)] + [
-    Shape(0, 0, 1, frame_id=f) for f in ('', 'ii_observer', 'sm_observer')]
+    Shape(0, 0, 1, frame_id=f) for f in ('',) + registry.names()]
 _BY_SIZE = {}
 for _s in _KNOWN:
     _BY_SIZE.setdefault(_s.struct.size, []).append(_s)

@@ -238,9 +238,12 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
 
     with _Session() as s:
         try:
-            proc = processes.start(observer, executable(observer) + [
-                '--ros-args', '--params-file', params_file], domains.child_env(s.domain),
-                log=os.path.join(workdir, observer + '.log'))
+            cmd = executable(observer)
+            if '--ros-args' not in cmd:
+                cmd.append('--ros-args')
+            cmd += ['--params-file', params_file]
+            proc = processes.start(observer, cmd, domains.child_env(s.domain),
+                                   log=os.path.join(workdir, observer + '.log'))
         except OSError as e:
             shutil.rmtree(workdir, ignore_errors=True)
             raise BagError('replay: %s failed to start: %s' % (observer, e))

@@ -51,7 +51,7 @@ def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
 def test_scalar_baseline_is_the_reference_loop():
     """The batch's baseline computes the paper scenario as the reference loop does."""
     from rosmotor.bench import compute
-    from rosmotor.reference_loop import simulate
+    from rosmotor.sim.reference import simulate
     last = {}
     simulate(compute.paper_config(0.5), lambda k, v: last.update(v))
     x1, x2, u = compute.scalar_loop(0.5)['final']

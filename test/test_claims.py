@@ -182,5 +182,5 @@ def test_report_verdicts_are_these(paper):
     """The report's claim table says the same as these tests: which claims differ."""
     _, checks = paper
     differs = sorted(k for k, c in checks.items() if not c['holds'])
-    assert differs == ['ii_observer_noise', 'sm_observer_noise', 'sm_observer_perfect',
+    assert differs == ['ii_noise', 'sm_noise', 'sm_perfect',
                        'sm_tracking_noise', 'sm_u_oscillates']

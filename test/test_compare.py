@@ -9,7 +9,7 @@ import pytest
 
 from rosmotor import config
 from rosmotor.bag import BagError, BagWriter, Run
-from rosmotor.reference_loop import run_to_bag
+from rosmotor.sim.reference import run_to_bag
 
 PNG = b'\x89PNG\r\n\x1a\n'
 # name: (duration, observer, noise, extra settings)
@@ -249,7 +249,7 @@ def test_bad_bags_raise_bag_error(bad_bags, kind):
 
 @pytest.mark.timeout(300)
 def test_paper_report_with_reference_bags(tmp_path):
-    """The paper report records the four runs with the reference loop and checks the claims."""
+    """The paper report records the six runs with the reference loop and checks the claims."""
     from rosmotor.analysis.report import paper_report
     out = tmp_path / 'paper'
     path = paper_report(None, str(out), reference=True,
@@ -257,19 +257,20 @@ def test_paper_report_with_reference_bags(tmp_path):
     assert path == str(out / 'report.md')
     text = (out / 'report.md').read_text()
     assert "## The paper's claims (section 3.4)" in text
-    assert '## Beyond the paper' in text and '## I&I vs SM' in text
+    assert '## Beyond the paper' in text and '## I&I vs SM vs EKF' in text
+    assert '## The EKF against I&I and SM' in text
     assert sorted(os.listdir(out / 'bags')) == [
-        'ii_observer-noise0', 'ii_observer-noise0.0003', 'sm_observer-noise0',
-        'sm_observer-noise0.0003']
+        'ekf_observer-noise0', 'ekf_observer-noise0.0003', 'ii_observer-noise0',
+        'ii_observer-noise0.0003', 'sm_observer-noise0', 'sm_observer-noise0.0003']
     figs = os.listdir(out / 'figures')
     assert len([f for f in figs if f.startswith('mc-')]) == 8
-    assert len(figs) == 4 * 4 + 2 * 4 + 8
+    assert len(figs) == 6 * 4 + 2 * 4 + 8
     for f in figs:
         assert '(figures/%s)' % f in text
     beyond = json.loads((out / 'beyond.json').read_text())
-    assert [r['runs'] for r in beyond['rows']] == [1, 2] * 4
+    assert [r['runs'] for r in beyond['rows']] == [1, 2] * 6
     metrics = json.loads((out / 'metrics.json').read_text())
-    assert len(metrics) == 4
+    assert len(metrics) == 6
 
 
 @pytest.mark.timeout(120)

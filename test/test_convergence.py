@@ -14,7 +14,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from rosmotor import config
-from rosmotor.reference_loop import simulate
+from rosmotor.sim.reference import simulate
 
 DTS = (4e-3, 2e-3, 1e-3, 5e-4)
 HORIZON = 2.0

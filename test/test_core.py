@@ -15,11 +15,12 @@ from scipy.integrate import solve_ivp
 from rosmotor import config
 from rosmotor.core import ops, reference
 from rosmotor.core.integrate import rk4
-from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant, SMObserver
+from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
 from rosmotor.core.models import (
     control, ControlParams, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
 from rosmotor.core.noise import Noise
-from rosmotor.reference_loop import simulate
+from rosmotor.observers import registry
+from rosmotor.sim.reference import simulate
 
 LOG2 = math.log(2.0)
 
@@ -165,7 +166,7 @@ def test_sm_gamma_stays_symmetric_positive_definite(noise):
     cfg = config.load(overrides=[('plant.noise', noise), ('sim_clock.duration', 3.0),
                                  ('controller.active_observer', 'sm_observer')])
     plant = Plant(cfg['plant'])
-    sm = SMObserver(cfg['sm_observer'])
+    sm = registry.make('sm_observer', cfg['sm_observer'])
     ctl = Controller(cfg['controller'])
     g0 = max(cfg['sm_observer']['gamma_0'])
     u = y_prev = x2_prev = None

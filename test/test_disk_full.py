@@ -16,7 +16,7 @@ from rosmotor import bag as bag_mod
 from rosmotor import cli, config
 from rosmotor.bag import BagWriteError, EXIT_DISK, scan_stream
 from rosmotor.bagtools import bag_info
-from rosmotor.reference_loop import run_to_bag
+from rosmotor.sim.reference import run_to_bag
 
 LOCKSTEP = ['/clock', '/plant/measurement', '/plant/state', '/controller/torque']
 
@@ -186,7 +186,7 @@ def test_recorder_on_a_full_disk_stops_with_one_line_and_exit_4(tmp_path, capsys
     from rosmotor.core.loop import Clock
     from rosmotor.nodes import recorder as recorder_mod
     from rosmotor.nodes.base import RosmotorNode
-    from rosmotor.reference_loop import simulate, tick_messages
+    from rosmotor.sim.reference import simulate, tick_messages
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     monkeypatch.setattr(RosmotorNode, 'failed', False)
     monkeypatch.setattr(recorder_mod, '_write_failure', [0])

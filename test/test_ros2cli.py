@@ -289,9 +289,12 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
         return ros2('param', verb, '--no-daemon', '--spin-time', '3', *args)
     try:
         wait_for_ticks(p, 200)
-        names = ros2('node', 'list', '--no-daemon', '--spin-time', '2').stdout.split()
+        # Discovery without the daemon takes its time on a loaded machine: ask until all show.
+        deadline, names = time.monotonic() + 60.0, []
+        while sorted(names) != sorted('/' + n for n in NODES) and time.monotonic() < deadline:
+            names = ros2('node', 'list', '--no-daemon', '--spin-time', '3').stdout.split()
         assert sorted(names) == sorted('/' + n for n in NODES), names
-        echo = ros2('topic', 'echo', '--once', '/controller/active_observer')
+        echo = ros2('topic', 'echo', '--once', '--no-daemon', '/controller/active_observer')
         assert 'ii_observer' in echo.stdout, echo.stdout + echo.stderr
         desc = param('describe', '/ii_observer', 'k1')
         assert 'Min value' in desc.stdout and 'Max value' in desc.stdout, desc.stdout

@@ -8,9 +8,9 @@ import pytest
 
 from rosmotor import config
 from rosmotor.analysis import sweep
-from rosmotor.core.batch import BatchError, simulate_batch
 from rosmotor.core.loop import DivergenceError
-from rosmotor.reference_loop import simulate
+from rosmotor.sim.batch import BatchError, simulate_batch
+from rosmotor.sim.reference import simulate
 
 
 def _cfg(duration, *over):

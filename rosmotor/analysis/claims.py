@@ -20,13 +20,16 @@ whether it holds; the report prints it and ``test/test_claims.py`` asserts it.
 """
 import math
 
+from rosmotor.observers import registry
+
 BARELY = 1.25
 SEVERAL = 3.0
 ALMOST_PERFECT = 0.05
 CONVERGED = 0.05
 SMALL = 0.10
 
-II, SM = 'ii_observer', 'sm_observer'
+# The paper's two observers, found by their labels.
+II, SM = registry.by_label('I&I'), registry.by_label('SM')
 
 
 def _ratio(a, b):
@@ -121,10 +124,10 @@ def evaluate(metrics):
 
     change('ii_tracking_noise', 'I&I: regardless of noise, x1 tracks r', ii0, ii1,
            'rms_tracking_error', 'rms(r - x1)')
-    change('ii_observer_noise', 'I&I: regardless of noise, xh2 tracks x2', ii0, ii1,
+    change('ii_noise', 'I&I: regardless of noise, xh2 tracks x2', ii0, ii1,
            'rms_velocity_error', 'rms(x2 - xh2)')
-    perfect('ii_observer_perfect', 'I&I: xh2 tracks x2 almost perfectly (noise-free)', ii0)
-    perfect('ii_observer_perfect_noisy', 'I&I: xh2 tracks x2 almost perfectly (noisy)', ii1)
+    perfect('ii_perfect', 'I&I: xh2 tracks x2 almost perfectly (noise-free)', ii0)
+    perfect('ii_perfect_noisy', 'I&I: xh2 tracks x2 almost perfectly (noisy)', ii1)
     r = _ratio(ii1['rms_torque_error'], ii1['rms_ideal_torque'])
     add('ii_torque_noise', 'I&I: u is not very sensitive to noise, except at the beginning '
         'of the transient', 'rms(u - u*) <= %g rms(u*) with noise, t >= %g s'
@@ -138,10 +141,10 @@ def evaluate(metrics):
                   m, 0, False)
         converged('ii_theta2_%s' % case, 'I&I: th2 converges to theta2 (%s; implied: only '
                   'th1 is singled out)' % case, m, 1, True)
-    perfect('sm_observer_perfect', 'SM: without noise, xh2 tracks x2 almost perfectly', sm0)
+    perfect('sm_perfect', 'SM: without noise, xh2 tracks x2 almost perfectly', sm0)
     grows('sm_tracking_noise', 'SM: noise makes x1 diverge from r (tracking degrades)', sm0,
           sm1, 'rms_tracking_error', 'rms(r - x1)')
-    grows('sm_observer_noise', 'SM: with noise, xh2 fails to converge (observer error '
+    grows('sm_noise', 'SM: with noise, xh2 fails to converge (observer error '
           'grows)', sm0, sm1, 'rms_velocity_error', 'rms(x2 - xh2)')
     r = _ratio(sm0['chattering'], ii0['chattering'])
     add('sm_u_oscillates', 'SM: even without noise, u oscillates', 'total variation of u per '

@@ -7,6 +7,8 @@ import os
 import sys
 import time
 
+from rosmotor import config as config_mod
+
 
 def _usage_error(text):
     from rosmotor.cli import UsageError
@@ -36,7 +38,7 @@ def cmd_sweep(args):
     ``rosmotor sweep --param NODE.NAME --values V1,V2,... --out DIR``.
     """
     from rosmotor.analysis import sweep
-    from rosmotor.core.batch import BatchError
+    from rosmotor.sim.batch import BatchError
     try:
         values = sweep.parse_values(args.values)
         sweep.check_param(args.param)
@@ -129,7 +131,7 @@ def register(sub):
                        'every value and noise seed; writes DIR/sweep.json, sweep.md and '
                        'sweep.png (observer error and divergence against the parameter).')
     p.add_argument('--param', required=True, metavar='NODE.NAME',
-                   help='numeric parameter to sweep, e.g. ii_observer.k1')
+                   help='numeric parameter to sweep, e.g. %s.k1' % config_mod.OBSERVERS[0])
     p.add_argument('--values', required=True, metavar='V1,V2,...',
                    help='values (items may be LO:HI:N for N evenly spaced values)')
     p.add_argument('--noise', type=float, metavar='A', help='noise amplitude a')
@@ -137,7 +139,7 @@ def register(sub):
                    help='noise seeds per value (seed, seed+1, ...; default 1)')
     p.add_argument('--duration', type=float, metavar='S', help='simulated seconds')
     p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file')
-    p.add_argument('--observer', choices=('ii_observer', 'sm_observer'),
+    p.add_argument('--observer', choices=config_mod.OBSERVERS,
                    help='active observer (default: the swept one, else the config\'s)')
     p.add_argument('--set', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='fixed setting for every run, e.g. sim_clock.dt=1e-4 (repeatable)')

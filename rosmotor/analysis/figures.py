@@ -1,5 +1,5 @@
 """
-The paper's figures F1-F4 of a run, I&I vs SM overlays, Monte-Carlo bands, sweeps.
+The paper's figures F1-F4 of a run, overlays of observers, Monte-Carlo bands, sweeps.
 
 Call :func:`use_agg` (or import this module inside a command handler only):
 matplotlib is imported lazily and always with the Agg backend. Long series
@@ -11,10 +11,12 @@ import warnings
 
 import numpy as np
 
-#: Colours per observer, consistent across every figure.
-COLOURS = {'ii_observer': '#1f77b4', 'sm_observer': '#d62728', 'r': '#2ca02c',
-           'truth': '#333333'}
-NAMES = {'ii_observer': 'I&I', 'sm_observer': 'SM'}
+from rosmotor.observers import registry
+
+#: Colours of the reference and the ground truth; observers have theirs (registry.colour).
+COLOURS = {'r': '#2ca02c', 'truth': '#333333'}
+#: Colours of the sweep figure: the band of the observer error, the diverged share.
+BAND, DIVERGED = '#1f77b4', '#d62728'
 #: Envelope buckets of a drawn series.
 POINTS = 2500
 
@@ -75,15 +77,15 @@ def _two(plt):
 
 
 def _obs_name(run):
-    loop = ' / '.join(NAMES.get(n, n) for _, n in run.segments())
+    loop = ' / '.join(registry.label(n) for _, n in run.segments())
     if getattr(run, 'open_loop', False):
         return '%s re-estimated on the recorded %s loop' % (
-            NAMES.get(run.estimator, run.estimator), loop)
+            registry.label(run.estimator), loop)
     return loop
 
 
 def _colour(run):
-    return COLOURS.get(getattr(run, 'estimator', None) or run.active[0], 'k')
+    return registry.colour(getattr(run, 'estimator', None) or run.active[0])
 
 
 def run_figures(run, out_dir, stem):
@@ -266,19 +268,19 @@ def sweep_figure(table, param, path, title):
     lo = np.array([_nan(r['rms_velocity_error_min']) for r in table])
     hi = np.array([_nan(r['rms_velocity_error_max']) for r in table])
     frac = np.array([r['diverged_fraction'] for r in table])
-    a.fill_between(x, lo, hi, color=COLOURS['ii_observer'], alpha=0.25, linewidth=0,
+    a.fill_between(x, lo, hi, color=BAND, alpha=0.25, linewidth=0,
                    label='min-max over seeds')
-    a.plot(x, med, 'o-', color=COLOURS['ii_observer'], markersize=3, label='median')
+    a.plot(x, med, 'o-', color=BAND, markersize=3, label='median')
     bad = frac > 0
     if bad.any():
         top = np.nanmax(hi[np.isfinite(hi)]) if np.isfinite(hi).any() else 1.0
-        a.plot(x[bad], np.full(bad.sum(), top), 'x', color=COLOURS['sm_observer'],
+        a.plot(x[bad], np.full(bad.sum(), top), 'x', color=DIVERGED,
                label='some runs diverged')
     a.set_yscale('log')
     a.set_ylabel('rms x2 - xh2 (t >= window)')
     a.set_xlabel(param)
     a.set_title('(a) observer error', fontsize=9)
-    b.plot(x, frac * 100.0, 's-', color=COLOURS['sm_observer'], markersize=3)
+    b.plot(x, frac * 100.0, 's-', color=DIVERGED, markersize=3)
     b.set_ylim(-5, 105)
     b.set_ylabel('diverged runs [%]')
     b.set_xlabel(param)

@@ -23,12 +23,12 @@ from rosmotor.core import reference as reference_mod
 from rosmotor.core.models import control, ControlParams
 from rosmotor.core.ops import ARRAY
 from rosmotor.msgs import DecodeError
+from rosmotor.observers import registry
 
 #: Start [s] of the window of the error metrics (the paper's transient is over by then).
 WINDOW_START = 10.0
 #: Settling band of the step metrics, relative to the size of the step.
 SETTLING_BAND = 0.02
-OBSERVERS = ('ii_observer', 'sm_observer')
 
 
 def _marker(i):
@@ -197,7 +197,7 @@ class RunData:
         RunData
             The same series a bag of the run would give.
         """
-        from rosmotor.reference_loop import simulate
+        from rosmotor.sim.reference import simulate
         observers = list(cfg['controller']['observers'])
         rows, est, active = [], [], []
 
@@ -257,7 +257,11 @@ class RunData:
         self.r = aligned('/controller/reference', 'position', 0)
         self.dr = aligned('/controller/reference', 'velocity', 0)
         self.u = aligned('/controller/torque', 'effort', 0)
-        self.observers = [o for o in OBSERVERS if '/%s/estimate' % o in run.raw]
+        # Every observer the bag records, installed here or not (registry order first).
+        order = {n: i for i, n in enumerate(registry.names())}
+        self.observers = sorted({t.split('/')[1] for t in run.raw if t.endswith('/estimate')
+                                 and t.count('/') == 2},
+                                key=lambda o: (order.get(o, len(order)), o))
         self.est = {}
         for o in self.observers:
             self.est[o] = {'xh1': aligned('/%s/estimate' % o, 'position', 0),

@@ -17,9 +17,9 @@ import numpy as np
 from rosmotor import config as config_mod
 from rosmotor.analysis import claims as claims_mod
 from rosmotor.analysis.metrics import load_runs, run_metrics, WINDOW_START
+from rosmotor.observers import registry
 
 PAPER_NOISE = 3e-4
-OBS_NAMES = {'ii_observer': 'I&I', 'sm_observer': 'SM'}
 
 
 def _safe(text):
@@ -33,7 +33,7 @@ def _fmt(v, spec='%.3g'):
 
 
 def _obs(name):
-    return '->'.join(OBS_NAMES.get(n, n) for n in name.split('->'))
+    return '->'.join(registry.label(n) for n in name.split('->'))
 
 
 #: Lists, one path a line, the files a compare wrote into its output directory; the
@@ -156,19 +156,19 @@ def metrics_table(metrics):
     return '\n'.join(lines)
 
 
-def _pairs(runs):
+def _groups(runs):
     """
-    ``{noise: [ii_run, sm_run]}`` for noise levels where both observers ran alone.
+    ``{noise: [run, ...]}``: one run per observer (registry order) where two or more ran.
     """
     by = {}
     for r in runs:
         if getattr(r, 'open_loop', False):
             continue  # a re-estimation has no closed loop of its own to overlay
-        name = r.observer
-        if name in OBS_NAMES:
-            by.setdefault(r.noise, {}).setdefault(name, r)
-    return {n: [d['ii_observer'], d['sm_observer']] for n, d in sorted(by.items())
-            if 'ii_observer' in d and 'sm_observer' in d}
+        if '->' not in r.observer:
+            by.setdefault(r.noise, {}).setdefault(r.observer, r)
+    order = {n: i for i, n in enumerate(registry.names())}
+    return {n: [d[o] for o in sorted(d, key=lambda o: (order.get(o, len(order)), o))]
+            for n, d in sorted(by.items()) if len(d) >= 2}
 
 
 def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison',
@@ -216,7 +216,7 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
         stem = '%02d-%s' % (i + 1, _safe(r.label))
         per_run.append(figures.run_figures(r, fig_dir, stem))
     overlays = []
-    for noise, pair in _pairs(runs).items():
+    for noise, pair in _groups(runs).items():
         stem = 'overlay-noise%g' % noise
         overlays.append((noise, pair, figures.overlay_figures(pair, fig_dir, stem, noise)))
     for m, paths in zip(metrics, per_run):
@@ -248,8 +248,8 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
     if sections is not None:
         md += sections(metrics, runs, fig_dir)
     if overlays:
-        md += ['## I&I vs SM', '',
-               'The same figures with both observers on the same axes, one set per noise '
+        md += ['## %s' % ' vs '.join(registry.label(r.observer) for r in overlays[0][1]), '',
+               'The same figures with every observer on the same axes, one set per noise '
                'level.', '']
         for noise, pair, paths in overlays:
             md += ['### noise a = %g (%s)' % (noise, ', '.join(r.label for r in pair)), '']
@@ -294,13 +294,13 @@ def paper_configs(config=None, overrides=(), noise=PAPER_NOISE):
     Returns
     -------
     list of tuple
-        Names like ``ii_observer-noise0.0003`` and their configurations.
+        Names like ``<observer>-noise0.0003`` and their configurations.
     """
     out = []
-    for obs in ('ii_observer', 'sm_observer'):
+    for obs in registry.in_paper():
         for a in (0.0, noise):
-            cfg = config_mod.load(config, list(overrides) + [
-                ('controller.active_observer', obs), ('plant.noise', a)])
+            over = config_mod.with_observer(config, overrides, obs)
+            cfg = config_mod.load(config, over + [('plant.noise', a)])
             out.append(('%s-noise%g' % (obs, a), cfg))
     return out
 
@@ -309,7 +309,7 @@ def reference_bags(out_dir, config=None, overrides=(), progress=None):
     """
     Record the four paper runs with the in-process reference loop; returns the bag paths.
     """
-    from rosmotor.reference_loop import run_to_bag
+    from rosmotor.sim.reference import run_to_bag
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for name, cfg in paper_configs(config, overrides):
@@ -345,6 +345,60 @@ def claims_section(metrics):
     return md
 
 
+def _ratio_text(name, mine, others):
+    parts = []
+    for label, v in others:
+        if mine is not None and v:
+            parts.append('%s %.3g (x%.2g)' % (label, v, mine / v))
+        else:
+            parts.append('%s %s' % (label, _fmt(v)))
+    return '%s %s; %s' % (name, _fmt(mine), ', '.join(parts))
+
+
+def three_way_section(metrics):
+    """
+    Markdown: what the EKF does better or worse than I&I and SM, with the numbers.
+
+    Every sentence is a comparison of the runs' metrics (ratios EKF / other,
+    below 1 means the EKF's error is smaller); nothing is said that no run shows.
+    """
+    ekf, ii, sm = (registry.by_label(x) for x in ('EKF', 'I&I', 'SM'))
+    closed = [m for m in metrics if not m['open_loop'] and '->' not in m['observer']]
+    by = {(m['observer'], m['noise'] > 0): m for m in closed}
+    if not all((o, n) in by for o in (ekf, ii, sm) for n in (False, True)):
+        return []
+    md = ['## The EKF against I&I and SM', '',
+          'The EKF (SPEC section 1, one tuning for every case) on the same scenario. Ratios '
+          'are EKF / other: below 1 the EKF does better. Over t >= %g s; parameter errors at '
+          'the end; "converged" = within %g %% of the true value.'
+          % (closed[0]['window_start'], 100 * claims_mod.CONVERGED), '']
+    for noisy in (False, True):
+        e, i, s = by[(ekf, noisy)], by[(ii, noisy)], by[(sm, noisy)]
+        others = (('I&I', i), ('SM', s))
+        md.append('**%s**' % ('noise a = %g' % e['noise'] if noisy else 'noise-free'))
+        md.append('')
+        for key, name in (('rms_tracking_error', 'rms(r - x1)'),
+                          ('rms_velocity_error', 'rms(x2 - xh2)'),
+                          ('rms_torque_error', 'rms(u - u*)'),
+                          ('chattering', 'TV(u) per s')):
+            md.append('- %s.' % _ratio_text(name + ': EKF', e[key],
+                                            [(lab, m[key]) for lab, m in others]))
+        for j, th in enumerate(('theta1', 'theta2')):
+            true = e['theta_true'][j]
+            words = []
+            for lab, m in (('EKF', e),) + others:
+                err = m['theta_error_final'][j]
+                if err is None:
+                    words.append('%s -' % lab)
+                    continue
+                ok = abs(err) <= claims_mod.CONVERGED * abs(true)
+                verdict = 'converged' if ok else 'not converged'
+                words.append('%s %+.3g (%s)' % (lab, err, verdict))
+            md.append('- final %s error (true %g): %s.' % (th, true, ', '.join(words)))
+        md.append('')
+    return md
+
+
 def beyond_configs(config=None, seeds=8, duration=None, noise=PAPER_NOISE):
     """
     The runs beyond the paper: both observers x (paper, sines reference) x noise seeds.
@@ -359,11 +413,13 @@ def beyond_configs(config=None, seeds=8, duration=None, noise=PAPER_NOISE):
         over.append(('sim_clock.duration', duration))
     out = []
     for ref in ('paper', 'sines'):
-        for obs in ('ii_observer', 'sm_observer'):
+        for obs in registry.in_paper():
             for a, ss in ((0.0, [0]), (noise, list(range(seeds)))):
                 for s in ss:
+                    # One batch: every run runs every observer of the paper report.
                     cfg = config_mod.load(config, over + [
-                        ('controller.reference', ref), ('controller.active_observer', obs),
+                        ('controller.observers', list(registry.in_paper())),
+                        ('controller.active_observer', obs), ('controller.reference', ref),
                         ('plant.noise', a), ('plant.seed', s)])
                     out.append((ref, obs, a, s, cfg))
     return out
@@ -394,7 +450,7 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
         Markdown lines of the section.
     """
     from rosmotor.analysis import figures
-    from rosmotor.core.batch import simulate_parallel
+    from rosmotor.sim.batch import simulate_parallel
     items = beyond_configs(config, seeds, duration)
     cfgs = [c for *_, c in items]
     n = config_mod.ticks(cfgs[0])
@@ -418,7 +474,7 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
 
     rows, figs = [], []
     for ref in ('paper', 'sines'):
-        for obs in ('ii_observer', 'sm_observer'):
+        for obs in registry.in_paper():
             for noisy in (False, True):
                 idx = sel(ref, obs, noisy)
 
@@ -442,10 +498,10 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
                  ('theta2', 'th2 - theta2', lambda i: series['th2'][:, i] - theta[1])]
         for key, ylabel, get in specs:
             groups = []
-            for obs in ('ii_observer', 'sm_observer'):
+            for obs in registry.in_paper():
                 idx = sel(ref, obs, True)
-                groups.append(('%s, noise %g' % (OBS_NAMES[obs], PAPER_NOISE),
-                               figures.COLOURS[obs], get(idx)))
+                groups.append(('%s, noise %g' % (registry.label(obs), PAPER_NOISE),
+                               registry.colour(obs), get(idx)))
             path = os.path.join(fig_dir, 'mc-%s-%s.png' % (ref, key))
             figures.band_figure(t, groups, path, '%s: %s over %d noise seeds' % (
                 label, ylabel, seeds), ylabel)
@@ -474,7 +530,7 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
           '| th1-theta1 | th2-theta2 |', '|---|---|---|---:|---:|---|---|---|---|']
     for r in rows:
         md.append('| %s | %s | %s | %d | %d | %s | %s | %s | %s |' % (
-            r['reference'], OBS_NAMES[r['observer']], '%g' % PAPER_NOISE if r['noisy']
+            r['reference'], registry.label(r['observer']), '%g' % PAPER_NOISE if r['noisy']
             else '0', r['runs'], r['diverged'], cell(r['rms_tracking_error']),
             cell(r['rms_velocity_error']), cell(r['theta1_error_final'], '%+.3g'),
             cell(r['theta2_error_final'], '%+.3g')))
@@ -494,7 +550,8 @@ def _convergence_text(rows, theta):
         ok1 = abs(e1) <= claims_mod.CONVERGED * theta[0]
         ok2 = abs(e2) <= claims_mod.CONVERGED * theta[1]
         out.append('- sines reference, %s, %s: th1 %s (%+.3g), th2 %s (%+.3g).' % (
-            OBS_NAMES[r['observer']], 'noise %g' % PAPER_NOISE if r['noisy'] else 'noise-free',
+            registry.label(r['observer']),
+            'noise %g' % PAPER_NOISE if r['noisy'] else 'noise-free',
             'converges' if ok1 else 'does not converge', e1,
             'converges' if ok2 else 'does not converge', e2))
     if out:
@@ -547,7 +604,7 @@ def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extr
         bags = reference_bags(os.path.join(out_dir, 'bags'), config, overrides, progress=say)
 
     def sections(metrics, runs, fig_dir):
-        md = claims_section(metrics)
+        md = claims_section(metrics) + three_way_section(metrics)
         if extras:
             say('batch runs beyond the paper (%d seeds)' % seeds)
             md += beyond(out_dir, config, seeds, extras_duration, jobs)

@@ -2,7 +2,7 @@
 Parameter sweeps of the reference loop (SPEC section 5), run as vectorised batches.
 
 A sweep is a grid of values of one parameter times a number of noise seeds;
-every run is a column of :func:`rosmotor.core.batch.simulate_batch`. Runs
+every run is a column of :func:`rosmotor.sim.batch.simulate_batch`. Runs
 that differ in a parameter that shapes the loop itself (dt, substeps,
 duration) are run as separate batches.
 """
@@ -14,7 +14,8 @@ import time
 import numpy as np
 
 from rosmotor import config as config_mod
-from rosmotor.core import batch as batch_mod
+from rosmotor.observers import registry
+from rosmotor.sim import batch as batch_mod
 
 #: The paper's claimed window of k1 (Appendix A): stable and performing well for k1 in (0, 88].
 PAPER_K1_WINDOW = 88.0
@@ -126,7 +127,7 @@ def sweep_configs(param, values, noise=None, seeds=1, duration=None, config=None
     if observer is None and node in config_mod.OBSERVERS:
         observer = node
     if observer is not None:
-        over.append(('controller.active_observer', observer))
+        over = config_mod.with_observer(config, over, observer)
     base = config_mod.load(config, over)
     obs = needed_observers(base, node)
     base = config_mod.load(None, [('controller.observers', obs)], base=base)
@@ -159,7 +160,7 @@ def run_configs(cfgs, jobs=1, progress=None, **kw):
     progress : callable, optional
         ``progress(done, total)`` in ticks of the largest batch.
     **kw
-        Passed to :func:`rosmotor.core.batch.simulate_batch`.
+        Passed to :func:`rosmotor.sim.batch.simulate_batch`.
 
     Returns
     -------
@@ -316,7 +317,7 @@ def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, ov
         ``param``, ``values``, ``setup`` (dt, substeps, duration, noise, noise
         model, seeds, observers), ``runs`` (one row per run with its value and
         seed), ``table`` (:func:`summarise`), ``window`` (:func:`window`, with
-        the paper's claim when the parameter is ii_observer.k1) and ``stats``.
+        the paper's claim when the parameter is the I&I gain k1) and ``stats``.
     """
     items = sweep_configs(param, values, noise, seeds, duration, config, overrides, observer)
     cfgs = [c for _, _, c in items]
@@ -334,7 +335,8 @@ def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, ov
              'observers': c['controller']['observers'],
              'reference': c['controller']['reference'],
              'divergence_limit': batch_mod.LIMIT}
-    claimed = PAPER_K1_WINDOW if param.lstrip('/') == 'ii_observer.k1' else None
+    claimed = PAPER_K1_WINDOW if param.lstrip('/') == '%s.k1' % registry.by_label('I&I') \
+        else None
     return {'param': param, 'values': sorted(set(vals)), 'setup': setup, 'runs': rows,
             'table': table, 'window': window(table, claimed), 'stats': stats}
 

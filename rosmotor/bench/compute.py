@@ -10,6 +10,8 @@ import shutil
 import tempfile
 import time
 
+from rosmotor.observers import registry
+
 
 def paper_config(duration, overrides=()):
     """
@@ -21,7 +23,7 @@ def paper_config(duration, overrides=()):
 
 def core_per_tick(ticks=10000):
     """
-    Wall time per tick of plant + both observers + controller (rosmotor.core.loop).
+    Wall time per tick of plant + every observer + controller (rosmotor.core.loop).
 
     Runs the tick of SPEC section 3 with the paper's 10 RK4 substeps, timing
     each component.
@@ -31,14 +33,15 @@ def core_per_tick(ticks=10000):
     dict
         ``ticks``, ``substeps``, ``us_per_tick`` and ``us`` ``{component: us per tick}``.
     """
-    from rosmotor.core.loop import Controller, make_observer, Plant
+    from rosmotor.core.loop import Controller, Plant
+    from rosmotor.observers import registry
     cfg = paper_config(ticks * 1e-3)
     plant = Plant(cfg['plant'])
-    ii = make_observer('ii_observer', cfg['ii_observer'])
-    sm = make_observer('sm_observer', cfg['sm_observer'])
+    names = list(cfg['controller']['observers'])
+    observers = [(name, registry.make(name, cfg[name])) for name in names]
     ctl = Controller(cfg['controller'])
     clock = time.perf_counter
-    spent = {'plant': 0.0, 'ii_observer': 0.0, 'sm_observer': 0.0, 'controller': 0.0}
+    spent = dict.fromkeys(['plant'] + names + ['controller'], 0.0)
     u = y_prev = x2_prev = None
     t_start = clock()
     for k in range(ticks):
@@ -47,22 +50,18 @@ def core_per_tick(ticks=10000):
             plant.advance(u)
         y = plant.measure()
         x2 = plant.x[1]
-        t1 = clock()
-        if k:
-            ii.advance(y_prev, u)
-        e_ii = ii.estimate(y)
-        t2 = clock()
-        if k:
-            sm.advance(y_prev, u, x2_prev)
-        sm.estimate(y)
+        spent['plant'] += clock() - t0
+        est = {}
+        for name, o in observers:
+            t1 = clock()
+            if k:
+                o.advance(y_prev, u, x2_prev)
+            est[name] = o.estimate(y)
+            spent[name] += clock() - t1
         t3 = clock()
         active, _ = ctl.select(k)
-        u = ctl.torque(k, y, e_ii, ctl.reference(k))
-        t4 = clock()
-        spent['plant'] += t1 - t0
-        spent['ii_observer'] += t2 - t1
-        spent['sm_observer'] += t3 - t2
-        spent['controller'] += t4 - t3
+        u = ctl.torque(k, y, est[active], ctl.reference(k))
+        spent['controller'] += clock() - t3
         y_prev, x2_prev = y, x2
     total = clock() - t_start
     return {'ticks': ticks, 'substeps': cfg['plant']['substeps'],
@@ -72,7 +71,7 @@ def core_per_tick(ticks=10000):
 
 def reference_loop(duration):
     """
-    ``rosmotor reference``'s loop (rosmotor.reference_loop.run_to_bag), bag included.
+    ``rosmotor reference``'s loop (rosmotor.sim.reference.run_to_bag), bag included.
 
     Returns
     -------
@@ -80,7 +79,7 @@ def reference_loop(duration):
         ``ticks``, ``wall``, ``ticks_per_s``, ``wall_150s`` (extrapolated to the
         paper's 150 s run).
     """
-    from rosmotor.reference_loop import run_to_bag
+    from rosmotor.sim.reference import run_to_bag
     cfg = paper_config(duration)
     tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
     try:
@@ -199,7 +198,7 @@ def batch_sweep(runs, duration, jobs=1):
     """
     Throughput of the vectorised batch (rosmotor.analysis.sweep.run_configs).
 
-    ``runs`` paper-scenario runs with ii_observer.k1 spread over [0.5, 2], both
+    ``runs`` paper-scenario runs with the I&I gain k1 spread over [0.5, 2], all
     observers, run in ``jobs`` worker processes.
 
     Returns
@@ -208,7 +207,8 @@ def batch_sweep(runs, duration, jobs=1):
         ``runs``, ``duration``, ``jobs``, ``wall``, ``run_s_per_s``.
     """
     from rosmotor.analysis.sweep import run_configs
-    cfgs = [paper_config(duration, [('ii_observer.k1', 0.5 + 1.5 * i / max(1, runs - 1))])
+    k1 = '%s.k1' % registry.by_label('I&I')
+    cfgs = [paper_config(duration, [(k1, 0.5 + 1.5 * i / max(1, runs - 1))])
             for i in range(runs)]
     _, stats = run_configs(cfgs, jobs=jobs)
     return {'runs': runs, 'duration': duration, 'jobs': jobs, 'wall': stats['wall'],
@@ -219,12 +219,13 @@ def paper_bags(out_dir, duration):
     """
     The four paper runs (I&I and SM, noise-free and noisy) by the reference loop.
     """
-    from rosmotor.reference_loop import run_to_bag
+    from rosmotor.sim.reference import run_to_bag
     bags = []
-    for obs in ('ii_observer', 'sm_observer'):
+    from rosmotor import config as config_mod
+    for obs in registry.in_paper():
         for noise in (0.0, 3e-4):
-            cfg = paper_config(duration, [('controller.active_observer', obs),
-                                          ('plant.noise', noise)])
+            over = [('sim_clock.duration', duration), ('plant.noise', noise)]
+            cfg = config_mod.load(None, config_mod.with_observer(None, over, obs))
             bags.append(os.path.join(out_dir, '%s-noise%g' % (obs, noise)))
             run_to_bag(cfg, bags[-1])
     return bags
@@ -252,7 +253,7 @@ def report_time(durations, extras_duration, jobs=None):
     matplotlib.use('Agg')
     from rosmotor.analysis import figures  # noqa: F401  (imports outside the timing)
     from rosmotor.analysis.report import beyond_configs, paper_report
-    from rosmotor.core.batch import simulate_parallel
+    from rosmotor.sim.batch import simulate_parallel
     jobs = jobs or os.cpu_count() or 1
     points = []
     for d in durations:

@@ -3,6 +3,7 @@ The prose of BENCHMARKS.md around the tables, with the measured numbers.
 
 Where the time goes, what was done, and what each proposed change is worth.
 """
+from rosmotor.observers import registry
 
 
 def load_note(r):
@@ -123,7 +124,7 @@ def sections(r):
         'stage; the same generation keeps the array path for the batch. A hand-written '
         'prototype of the fused I&I step ran in about half the time of '
         '`IIObserver.advance`, with bit-identical states after 100 ticks.'
-        % (c['us']['ii_observer'], c['us']['plant']),
+        % (c['us'][registry.by_label('I&I')], c['us']['plant']),
     ]
     if fit is not None:
         fixed, per, need = fit
@@ -185,7 +186,7 @@ def findings(r):
           % (rate['composed'] / rate['multi'], srate['composed'] / srate['multi']),
           '- **core <= 100 us**: %.1f us per tick; the observers are %.0f%% of it '
           '(proposal 2).' % (r['core']['us_per_tick'], 100 * (
-              r['core']['us']['ii_observer'] + r['core']['us']['sm_observer'])
+              sum(v for k, v in r['core']['us'].items() if k not in ('plant', 'controller')))
               / r['core']['us_per_tick'])]
     if fit is not None:
         per = fit[1]

@@ -17,11 +17,15 @@ import sys
 import tempfile
 import time
 
+from rosmotor import config as config_mod
 from rosmotor import msgs
 from rosmotor.bench import procs
+from rosmotor.observers import registry
 
-OBSERVERS = ('ii_observer', 'sm_observer')
-NODES = ('sim_clock', 'plant', 'ii_observer', 'sm_observer', 'controller')
+# The observers of the paper scenario (config/paper.yaml), as the product graph runs them.
+_PAPER = config_mod.load()
+OBSERVERS = tuple(_PAPER['controller']['observers'])
+NODES = ('sim_clock', 'plant') + OBSERVERS + ('controller',)
 RECORDER_WINDOW = 64
 _STAMP = struct.Struct('<iI')
 _NS = 1000000000
@@ -179,12 +183,12 @@ def build(names, ticks, warm, recorder, sim_time):
 
     class Observer(Skeleton):
         """
-        Estimate and parameters at t_k from y_k, u_{k-1} (and x2(t_{k-1}) for SM).
+        Estimate and parameters at t_k from y_k, u_{k-1} (and x2(t_{k-1}) where needed).
         """
 
         def __init__(self, name):
             super().__init__(name)
-            self.needs_x2 = name == 'sm_observer'
+            self.needs_x2 = registry.get(name).uses_true_state(_PAPER[name])
             self.y, self.u, self.x2 = set(), set(), set()
             est, par = msgs.observer_topics(name)
             self.send_est = self.pub(est, msgs.estimate(0, 0.0, 0.0))

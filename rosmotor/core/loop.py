@@ -3,14 +3,14 @@ The sampled-data closed loop of SPEC section 3, one component per node.
 
 Each class holds one node's state and advances it exactly as the SPEC says; the
 ROS nodes and the in-process reference loop both drive these classes, so the
-graph and the reference compute the same numbers with the same code.
+graph and the reference compute the same numbers with the same code. The
+observers are plugins (:mod:`rosmotor.observers`) with the same two calls.
 """
 import math
 
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.integrate import rk4
-from rosmotor.core.models import (
-    control, ControlParams, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
+from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.noise import Noise
 
 _NS = 1000000000
@@ -39,7 +39,10 @@ class DivergenceError(RuntimeError):
         return self.describe()
 
 
-def _check(node, tick, names, values, dt=None):
+def check_finite(node, tick, names, values, dt=None):
+    """
+    Raise :class:`DivergenceError` naming the first non-finite value of ``values``.
+    """
     for n, v in zip(names, values):
         if not math.isfinite(v):
             raise DivergenceError(node, tick, n, v, dt)
@@ -95,7 +98,7 @@ class Plant:
         self.x = rk4(plant_f, self.k * self.dt, self.x, (u_prev,), self.p, self.dt,
                      self.substeps)
         self.k += 1
-        _check('plant', self.k, self.NAMES, self.x, self.dt)
+        check_finite('plant', self.k, self.NAMES, self.x, self.dt)
         return self.k
 
     def measure(self):
@@ -103,87 +106,8 @@ class Plant:
         y_k (consumes the tick's noise draw); call once per tick.
         """
         y = self.noise.sample(self.x[0])
-        _check('plant', self.k, ('y',), (y,), self.dt)
+        check_finite('plant', self.k, ('y',), (y,), self.dt)
         return y
-
-
-class IIObserver:
-    """
-    I&I adaptive observer; estimate = (xh1 = y, xh2, th1, th2).
-    """
-
-    NAMES = ('x2I', 'theta1I', 'theta2I')
-    name = 'ii_observer'
-    needs_state = False
-
-    def __init__(self, c):
-        self.p = IIParams(c['k1'], c['vartheta'])
-        self.dt, self.substeps = c['dt'], c['substeps']
-        self.x = (c['x2I_0'], c['theta1I_0'], c['theta2I_0'])
-        self.k = 0
-
-    def advance(self, y_prev, u_prev, x2_prev=None):
-        """
-        Integrate over one control period with y, u held at their tick-k values.
-        """
-        self.x = rk4(ii_f, self.k * self.dt, self.x, (y_prev, u_prev), self.p, self.dt,
-                     self.substeps)
-        self.k += 1
-        _check(self.name, self.k, self.NAMES, self.x, self.dt)
-        return self.k
-
-    def estimate(self, y):
-        """
-        ``(xh1, xh2, th1, th2)`` at the current tick from the measurement y_k.
-        """
-        xh2, th1, th2 = ii_output(self.x, y, self.p)
-        _check(self.name, self.k, ('xh2', 'th1', 'th2'), (xh2, th1, th2), self.dt)
-        return y, xh2, th1, th2
-
-
-class SMObserver:
-    """
-    Sliding-mode observer; estimate = (xh1, xh2, th1, th2), theta_hat = dth + thbar.
-    """
-
-    NAMES = ('xh1', 'xh2', 'dtheta1', 'dtheta2', 'Gamma11', 'Gamma12', 'Gamma22')
-    name = 'sm_observer'
-
-    def __init__(self, c):
-        tb = c['theta_bar']
-        self.needs_state = c['velocity_sign_source'] == 'true_state'
-        self.p = SMParams(c['c1'], c['c2'], tb[0], tb[1], c['vartheta'], self.needs_state)
-        self.dt, self.substeps = c['dt'], c['substeps']
-        th0, g0 = c['theta_hat_0'], c['gamma_0']
-        self.x = (c['xh1_0'], c['xh2_0'], th0[0] - tb[0], th0[1] - tb[1], g0[0], 0.0, g0[1])
-        self.k = 0
-
-    def advance(self, y_prev, u_prev, x2_prev=0.0):
-        """
-        Integrate over one control period with y, u (and the true x2) held.
-        """
-        self.x = rk4(sm_f, self.k * self.dt, self.x, (y_prev, u_prev, x2_prev), self.p,
-                     self.dt, self.substeps)
-        self.k += 1
-        _check(self.name, self.k, self.NAMES, self.x, self.dt)
-        return self.k
-
-    def estimate(self, y=None):
-        """
-        ``(xh1, xh2, th1, th2)`` at the current tick.
-        """
-        x = self.x
-        return x[0], x[1], x[2] + self.p.theta_bar1, x[3] + self.p.theta_bar2
-
-
-OBSERVER_CLASSES = {'ii_observer': IIObserver, 'sm_observer': SMObserver}
-
-
-def make_observer(name, c):
-    """
-    Build the observer component called ``name`` from its node configuration.
-    """
-    return OBSERVER_CLASSES[name](c)
 
 
 class Controller:
@@ -248,5 +172,5 @@ class Controller:
         u_k from y_k, the active observer's estimate ``(xh1, xh2, th1, th2)`` and the reference.
         """
         u = control(y, est[1], est[2], est[3], ref[0], ref[1], ref[2], self.p)
-        _check('controller', k, ('u',), (u,), self.dt)
+        check_finite('controller', k, ('u',), (u,), self.dt)
         return u

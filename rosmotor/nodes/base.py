@@ -40,9 +40,6 @@ NODE_EXIT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
                            reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
-# Parameters a user may change while the graph runs; everything else is fixed
-# for the run so that a bag always says how it was made.
-RUNTIME = {('controller', 'active_observer'), ('sim_clock', 'real_time_factor')}
 
 _PTYPE = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
           'str': ParameterType.PARAMETER_STRING,
@@ -64,8 +61,9 @@ def descriptor(node, name):
     The ParameterDescriptor of ``node.name``, from the schema.
     """
     spec = config_mod.SCHEMA[node][name]
+    # Only what the schema marks runtime may change during a run: a bag says how it was made.
     d = ParameterDescriptor(name=name, type=_PTYPE[spec.kind], description=spec.description,
-                            read_only=(node, name) not in RUNTIME)
+                            read_only=not spec.runtime)
     if spec.check is not None:
         rule = spec.check.__name__.strip('_')
         d.additional_constraints = rule if rule != 'check' else ''

@@ -5,7 +5,7 @@ On /plant/measurement y_k and the active observer's tick-k estimate and
 parameters it publishes /controller/torque u_k (header.frame_id names the
 observer used) and /controller/reference. ``active_observer`` may be changed
 while the graph runs (``rosmotor param set /controller active_observer
-sm_observer``): the change takes effect at the next tick and is published on
+NAME``): the change takes effect at the next tick and is published on
 /controller/active_observer, so it is recorded.
 """
 import sys

@@ -1,24 +1,32 @@
 """
-The observer node shell shared by ii_observer and sm_observer.
+The observer node: one shell for every registered observer plugin.
 
 On /plant/measurement y_k (and, for k > 0, /controller/torque u_{k-1}, plus
-/plant/state x2(t_{k-1}) where the SM sign source needs it) it integrates its
-state over [t_{k-1}, t_k] and publishes /<name>/estimate and /<name>/parameters.
-Inputs are matched by header stamp, never by arrival order.
+/plant/state x2(t_{k-1}) where the observer needs the true state) it advances
+the observer over [t_{k-1}, t_k] and publishes /<name>/estimate and
+/<name>/parameters. Inputs are matched by header stamp, never by arrival order.
+
+The executable ``observer`` runs any registered observer, named by the node
+name: ``ros2 run rosmotor observer --ros-args -r __node:=ekf_observer``. An
+executable named after an observer runs that one.
 """
+import os
+import sys
+
 from rosmotor import msgs
-from rosmotor.core.loop import DivergenceError, make_observer
-from rosmotor.nodes.base import RosmotorNode
+from rosmotor.core.loop import DivergenceError
+from rosmotor.nodes.base import RosmotorNode, run_node
+from rosmotor.observers import registry
 
 
 class ObserverNode(RosmotorNode):
     """
-    Thin shell around an observer component of :mod:`rosmotor.core.loop`.
+    Thin shell around an observer plugin (:mod:`rosmotor.observers`).
     """
 
     def __init__(self, name, **kwargs):
         super().__init__(name, **kwargs)
-        self.core = make_observer(name, self.cfg)
+        self.core = registry.make(name, self.cfg)
         self.next = 0
         self.y, self.u, self.x2 = {}, {}, {}
         est_topic, par_topic = msgs.observer_topics(name)
@@ -56,7 +64,7 @@ class ObserverNode(RosmotorNode):
                     j = k - 1
                     if j not in self.u or (needs_x2 and j not in self.x2):
                         return
-                    self.core.advance(self.y.pop(j), self.u.pop(j), self.x2.pop(j, 0.0))
+                    self.core.advance(self.y.pop(j), self.u.pop(j), self.x2.pop(j, None))
                 xh1, xh2, th1, th2 = self.core.estimate(y)
             except DivergenceError as e:
                 self.diverged(e)
@@ -65,3 +73,34 @@ class ObserverNode(RosmotorNode):
             self.pub_est.publish(msgs.estimate(stamp, xh1, xh2))
             self.pub_par.publish(msgs.parameters(stamp, th1, th2))
             self.next = k + 1
+
+
+def node_name(argv):
+    """
+    The observer an ``observer`` process runs: the ``__node`` remap, else the executable name.
+    """
+    args = argv[argv.index('--ros-args') + 1:] if '--ros-args' in argv else []
+    for i, a in enumerate(args):
+        rule = args[i + 1] if a in ('-r', '--remap') and i + 1 < len(args) else ''
+        if rule.split(':', 1)[-1].startswith('__node:=') or rule.startswith('__node:='):
+            return rule.rsplit(':=', 1)[1]
+    return os.path.basename(argv[0]) if argv else ''
+
+
+def main(args=None):
+    """
+    Run the observer node named by the ``__node`` remap or by the executable.
+    """
+    argv = sys.argv if args is None else args
+    name = node_name(argv)
+    if name not in registry.names():
+        print('observer: no registered observer %r (registered: %s); name one with '
+              '--ros-args -r __node:=NAME' % (name, ', '.join(registry.names())),
+              file=sys.stderr)
+        return 2
+    doc = (sys.modules[registry.get(name).__module__].__doc__ or '').strip() or __doc__
+    return run_node(lambda **kw: ObserverNode(name, **kw), name, doc, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

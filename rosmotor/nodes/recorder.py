@@ -97,7 +97,7 @@ class RecorderNode(RosmotorNode):
         return callback
 
     def _on_string(self, data):
-        self.strings.append(data)
+        self.strings.append(msgs.unpadded_string(data))
         self._flush()
 
     def _flush(self):

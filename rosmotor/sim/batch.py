@@ -27,9 +27,10 @@ import numpy as np
 from rosmotor.config import parse_schedule
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.loop import Clock
-from rosmotor.core.models import (
-    control, ControlParams, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
+from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.ops import ARRAY
+from rosmotor.observers import registry
+from rosmotor.observers.base import ArrayModel
 
 #: Magnitude beyond which a state or output counts as diverged.
 LIMIT = 1e10
@@ -40,14 +41,9 @@ _BLOCK = 1024
 STRUCTURAL = (
     ('sim_clock', 'dt'), ('sim_clock', 'duration'), ('plant', 'substeps'),
     ('plant', 'noise_model'), ('controller', 'observers'), ('controller', 'swap_schedule'),
-    ('sm_observer', 'velocity_sign_source'),
 )
 
 PLANT_STATES = ('x1', 'x2')
-OBSERVER_STATES = {
-    'ii_observer': ('x2I', 'theta1I', 'theta2I'),
-    'sm_observer': ('xh1', 'xh2', 'dtheta1', 'dtheta2', 'Gamma11', 'Gamma12', 'Gamma22'),
-}
 #: Signals that can be recorded (active observer's values for xh1..th2).
 SIGNALS = ('y', 'x1', 'x2', 'r', 'dr', 'ddr', 'u', 'u_star', 'xh1', 'xh2', 'th1', 'th2')
 
@@ -65,9 +61,17 @@ def _value(cfgs, node, name, index=None):
     return np.array(vals, dtype=float)
 
 
+def _structural(cfgs):
+    # A text parameter of an observer (SM's velocity sign source) shapes its model.
+    out = list(STRUCTURAL)
+    for o in cfgs[0]['controller']['observers']:
+        out += [(o, k) for k, p in registry.get(o).parameters.items() if p.kind == 'str']
+    return out
+
+
 def _check_structure(cfgs):
     first = cfgs[0]
-    for node, name in STRUCTURAL:
+    for node, name in _structural(cfgs):
         for i, c in enumerate(cfgs):
             if c[node][name] != first[node][name]:
                 raise BatchError('%s.%s differs between run 0 (%r) and run %d (%r): runs of '
@@ -80,19 +84,17 @@ class _Params:
     Per-run parameters (full batch), rebuilt on the live subset after a divergence.
     """
 
-    def __init__(self, cfgs):
+    def __init__(self, cfgs, models):
         v = lambda node, name, index=None: _value(cfgs, node, name, index)  # noqa: E731
         self.full = {
             'plant': (v('plant', 'theta1'), v('plant', 'theta2'), v('plant', 'vartheta')),
-            'ii_observer': (v('ii_observer', 'k1'), v('ii_observer', 'vartheta')),
-            'sm_observer': (v('sm_observer', 'c1'), v('sm_observer', 'c2'),
-                            v('sm_observer', 'theta_bar', 0), v('sm_observer', 'theta_bar', 1),
-                            v('sm_observer', 'vartheta')),
             'controller': (v('controller', 'alpha1'), v('controller', 'alpha2'),
                            v('controller', 'vartheta')),
             'noise': v('plant', 'noise'),
         }
-        self.true_sign = cfgs[0]['sm_observer']['velocity_sign_source'] == 'true_state'
+        # ODE observers join the stacked RK4; the others step themselves.
+        self.models = {o: m for o, m in models.items() if isinstance(m, ArrayModel)}
+        self.stepping = {o: m for o, m in models.items() if not isinstance(m, ArrayModel)}
         self.select(None)
 
     def select(self, idx):
@@ -104,9 +106,9 @@ class _Params:
                          for x in values)
         f = self.full
         self.plant = PlantParams(*take(f['plant']), ops=ARRAY)
-        self.ii = IIParams(*take(f['ii_observer']), ops=ARRAY)
-        c1, c2, tb1, tb2, vt = take(f['sm_observer'])
-        self.sm = SMParams(c1, c2, tb1, tb2, vt, self.true_sign, ops=ARRAY)
+        self.observer = {o: m.params(idx) for o, m in self.models.items()}
+        for m in self.stepping.values():
+            m.select(idx)
         self.control = ControlParams(*take(f['controller']), ops=ARRAY)
         self.theta = take(f['plant'][:2])
         (self.noise,) = take((f['noise'],))
@@ -268,8 +270,21 @@ class _Accumulators:
 def _state_names(observers):
     names = list(PLANT_STATES)
     for o in observers:
-        names += ['%s.%s' % (o, s) for s in OBSERVER_STATES[o]]
+        names += ['%s.%s' % (o, s) for s in registry.get(o).states]
     return names
+
+
+def array_models(cfgs):
+    """
+    ``{observer: ArrayModel}`` of a batch, or None if an observer has no array model.
+    """
+    models = {}
+    for o in cfgs[0]['controller']['observers']:
+        m = registry.get(o).array_model(cfgs)
+        if m is None:
+            return None
+        models[o] = m
+    return models
 
 
 def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIMIT,
@@ -318,7 +333,10 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
     k_window = int(np.ceil(window_start / dt - 1e-9))
     result = BatchResult(cfgs, observers, n_ticks, dt, window_start)
 
-    params = _Params(cfgs)
+    models = array_models(cfgs)
+    if models is None:
+        return _one_at_a_time(cfgs, record, record_every, window_start, limit, progress)
+    params = _Params(cfgs, models)
     noise = _Noise(cfgs)
     refs = _References(cfgs)
     schedule = parse_schedule(first['controller']['swap_schedule'])
@@ -327,24 +345,16 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
     noisy = isinstance(params.noise, np.ndarray) or params.noise != 0.0
 
     # Stacked state: plant rows, then each observer's rows.
-    names = _state_names(observers)
+    stacked = [o for o in observers if o in params.models]
+    stepping = params.stepping
+    names = _state_names(stacked)
     x0 = [np.array([c['plant']['x1_0'] for c in cfgs]),
           np.array([c['plant']['x2_0'] for c in cfgs])]
     blocks = [('plant', slice(0, 2))]
     row = 2
-    for o in observers:
-        c = [cc[o] for cc in cfgs]
-        if o == 'ii_observer':
-            x0 += [np.array([x[k] for x in c]) for k in ('x2I_0', 'theta1I_0', 'theta2I_0')]
-        else:
-            tb = [x['theta_bar'] for x in c]
-            th0 = [x['theta_hat_0'] for x in c]
-            g0 = [x['gamma_0'] for x in c]
-            x0 += [np.array([x['xh1_0'] for x in c]), np.array([x['xh2_0'] for x in c]),
-                   np.array([a[0] - t[0] for a, t in zip(th0, tb)]),
-                   np.array([a[1] - t[1] for a, t in zip(th0, tb)]),
-                   np.array([g[0] for g in g0]), np.zeros(b), np.array([g[1] for g in g0])]
-        n = len(OBSERVER_STATES[o])
+    for o in stacked:
+        x0 += list(models[o].x0)
+        n = len(models[o].x0)
         blocks.append((o, slice(row, row + n)))
         row += n
     X = np.array(x0, dtype=float)
@@ -365,6 +375,8 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
             t = k * dt
             if k:
                 sys_.advance(k - 1, u, y, x2)
+                for m in stepping.values():
+                    m.advance(y, u, x2)
             X = sys_.X
             x1 = X[0]
             x2 = X[1].copy()
@@ -376,23 +388,17 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
                     y = x1 + params.noise * d
             else:
                 y = x1.copy()
-            est = {}
-            for o, sl in blocks[1:]:
-                if o == 'ii_observer':
-                    xh2, th1, th2 = ii_output(tuple(X[sl]), y, params.ii)
-                    est[o] = (y, xh2, th1, th2)
-                else:
-                    r0 = sl.start
-                    est[o] = (X[r0], X[r0 + 1], X[r0 + 2] + params.sm.theta_bar1,
-                              X[r0 + 3] + params.sm.theta_bar2)
+            est = {o: models[o].output(tuple(X[sl]), y, params.observer[o])
+                   for o, sl in blocks[1:]}
+            est.update((o, m.estimate(y)) for o, m in stepping.items())
             while schedule and schedule[0][0] <= t + 1e-12:
                 active[:] = observers.index(schedule.pop(0)[1])
                 uniform_active = True
             if uniform_active:
                 e_act = est[observers[active[0]]]
             else:
-                e_act = tuple(np.where(active == 0, a, c) for a, c in
-                              zip(est[observers[0]], est[observers[1]]))
+                e_act = tuple(np.choose(active, [np.broadcast_to(est[o][i], active.shape)
+                                                 for o in observers]) for i in range(4))
             r, dr, ddr = refs(t)
             u = control(y, e_act[1], e_act[2], e_act[3], r, dr, ddr, params.control)
 
@@ -400,6 +406,8 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
             bad |= ~(np.abs(u) <= limit)
             for e in est.values():
                 bad |= ~(np.abs(e[1]) <= limit)
+            for m in stepping.values():
+                bad |= ~(np.abs(np.array(m.state())).max(axis=0) <= limit)
 
             if k >= k_window or rec_j < len(rec_ticks) and rec_ticks[rec_j] == k:
                 u_star = control(x1, x2, params.theta[0], params.theta[1], r, dr, ddr,
@@ -435,6 +443,8 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
                 theta_final[0][idx] = e_act[2] - params.theta[0]
                 theta_final[1][idx] = e_act[3] - params.theta[1]
             if bad.any():
+                for m in stepping.values():
+                    m.keep(~bad)
                 alive = _drop(bad, alive, b, k, dt, X, u, est, names, result, acc, sys_,
                               params, noise, refs)
                 if not len(alive):
@@ -445,6 +455,90 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
                 progress(k + 1, n_ticks)
     result.wall = time.perf_counter() - t_wall
     _finish(result, acc, alive, b, observers, theta_final, series)
+    return result
+
+
+class _Diverged(Exception):
+    pass
+
+
+def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
+    """
+    The batch for observers without an array model: each run by the reference loop.
+
+    The metrics, the recorded series and the divergence rule (non-finite, or
+    beyond ``limit``) are those of the vectorised path.
+    """
+    from rosmotor.core.loop import DivergenceError
+    from rosmotor.sim.reference import simulate
+    first = cfgs[0]
+    b = len(cfgs)
+    dt = float(first['sim_clock']['dt'])
+    n_ticks = Clock(dt, first['sim_clock']['duration']).n
+    observers = tuple(first['controller']['observers'])
+    if window_start >= n_ticks * dt - 0.5 * dt:
+        window_start = 0.0
+    k_window = int(np.ceil(window_start / dt - 1e-9))
+    result = BatchResult(cfgs, observers, n_ticks, dt, window_start)
+    rec_ticks = np.arange(0, n_ticks, max(1, int(record_every)))
+    result.t = rec_ticks * dt
+    series = {name: np.full((len(rec_ticks), b), np.nan) for name in record}
+    names = ('rms_tracking_error', 'rms_velocity_error', 'rms_torque_error', 'chattering',
+             'max_velocity_error', 'theta1_error_final', 'theta2_error_final')
+    m = {name: np.full(b, np.nan) for name in names}
+    m.update({'rms_velocity_error.%s' % o: np.full(b, np.nan) for o in observers})
+    t_wall = time.perf_counter()
+    for i, cfg in enumerate(cfgs):
+        p = cfg['plant']
+        cp = ControlParams(cfg['controller']['alpha1'], cfg['controller']['alpha2'],
+                           cfg['controller']['vartheta'])
+        rows = {key: np.full(n_ticks, np.nan) for key in SIGNALS}
+        vel = {o: np.full(n_ticks, np.nan) for o in observers}
+
+        def on_tick(k, v):
+            act = v['estimates'][v['active']]
+            big = [abs(x) for x in (v['x1'], v['x2'], v['u'], act[1])]
+            if not all(x <= limit for x in big):
+                raise _Diverged(k, 'u' if not abs(v['u']) <= limit else 'x2')
+            u_star = control(v['x1'], v['x2'], p['theta1'], p['theta2'], v['r'], v['dr'],
+                             v['ddr'], cp)
+            for key, val in (('y', v['y']), ('x1', v['x1']), ('x2', v['x2']), ('r', v['r']),
+                             ('dr', v['dr']), ('ddr', v['ddr']), ('u', v['u']),
+                             ('u_star', u_star), ('xh1', act[0]), ('xh2', act[1]),
+                             ('th1', act[2]), ('th2', act[3])):
+                rows[key][k] = val
+            for o in observers:
+                vel[o][k] = v['x2'] - v['estimates'][o][1]
+        try:
+            simulate(cfg, on_tick)
+            ok = True
+        except (DivergenceError, _Diverged) as e:
+            ok = False
+            tick, var = (e.tick, '%s.%s' % (e.node, e.variable)) if isinstance(
+                e, DivergenceError) else e.args
+            result.diverged[i] = True
+            result.diverge_time[i] = tick * dt
+            result.diverge_variable[i] = var
+        for name, arr in series.items():
+            arr[:, i] = rows[name][rec_ticks]
+        if ok:
+            w = slice(k_window, n_ticks)
+            ev = rows['x2'][w] - rows['xh2'][w]
+            m['rms_tracking_error'][i] = np.sqrt(np.mean((rows['r'][w] - rows['x1'][w]) ** 2))
+            m['rms_velocity_error'][i] = np.sqrt(np.mean(ev ** 2))
+            m['rms_torque_error'][i] = np.sqrt(np.mean((rows['u'][w] - rows['u_star'][w]) ** 2))
+            m['chattering'][i] = np.abs(np.diff(rows['u'][w])).sum() / (
+                max(n_ticks - k_window - 1, 1) * dt)
+            m['max_velocity_error'][i] = np.abs(ev).max()
+            for o in observers:
+                m['rms_velocity_error.%s' % o][i] = np.sqrt(np.mean(vel[o][w] ** 2))
+            m['theta1_error_final'][i] = rows['th1'][-1] - p['theta1']
+            m['theta2_error_final'][i] = rows['th2'][-1] - p['theta2']
+        if progress is not None:
+            progress(int((i + 1) * n_ticks / b), n_ticks)
+    result.wall = time.perf_counter() - t_wall
+    result.metrics = m
+    result.series = series
     return result
 
 
@@ -521,10 +615,9 @@ class _StackedRK4:
         self.K = [np.empty_like(self.X) for _ in range(4)]
         self.T = np.empty_like(self.X)
         self.params = params
-        models = {'plant': (plant_f, params.plant), 'ii_observer': (ii_f, params.ii),
-                  'sm_observer': (sm_f, params.sm)}
-        self.funcs = [models[name][0] for name, _ in self.blocks]
-        self.model_params = [models[name][1] for name, _ in self.blocks]
+        self.funcs = [plant_f] + [params.models[name].f for name, _ in self.blocks[1:]]
+        self.model_params = [params.plant] + [params.observer[name]
+                                              for name, _ in self.blocks[1:]]
         self.x_rows = self._rows(self.X)
         self.s_rows = self._rows(self.S)
         self.k_rows = [self._rows(K) for K in self.K]
@@ -553,8 +646,8 @@ class _StackedRK4:
         X, S, T = self.X, self.S, self.T
         K1, K2, K3, K4 = self.K
         f = self._f
-        held = {'plant': (u,), 'ii_observer': (y, u), 'sm_observer': (y, u, x2)}
-        inputs = [held[name] for name, _ in self.blocks]
+        models = self.params.models
+        inputs = [(u,)] + [models[name].inputs(y, u, x2) for name, _ in self.blocks[1:]]
         t0 = k * self.dt
         for i in range(self.substeps):
             t = t0 + i * h

@@ -7,7 +7,8 @@ integration tests compare against it.
 from rosmotor import msgs
 from rosmotor.bag import BagWriter
 from rosmotor.config import ticks
-from rosmotor.core.loop import Clock, Controller, make_observer, Plant
+from rosmotor.core.loop import Clock, Controller, Plant
+from rosmotor.observers import registry
 from rosmotor.progress import TickProgress as Progress  # noqa: F401 - the progress display
 
 
@@ -15,7 +16,7 @@ def simulate(cfg, on_tick, stop=None):
     """
     Run the closed loop of ``cfg``; call ``on_tick(k, values)`` after every tick.
 
-    ``values`` is a dict with ``y, x1, x2, u, r, dr, active, changed`` and
+    ``values`` is a dict with ``y, x1, x2, u, r, dr, ddr, active, changed`` and
     ``estimates`` ``{observer: (xh1, xh2, th1, th2)}``. Raises
     :class:`~rosmotor.core.loop.DivergenceError` on a non-finite state.
     ``stop()`` returning True ends the run early (after a whole tick).
@@ -23,7 +24,7 @@ def simulate(cfg, on_tick, stop=None):
     observers = cfg['controller']['observers']
     n = ticks(cfg)
     plant = Plant(cfg['plant'])
-    obs = [(name, make_observer(name, cfg[name])) for name in observers]
+    obs = [(name, registry.make(name, cfg[name])) for name in observers]
     ctl = Controller(cfg['controller'])
     u = y_prev = x2_prev = None
     for k in range(n):
@@ -39,7 +40,7 @@ def simulate(cfg, on_tick, stop=None):
         active, changed = ctl.select(k)
         ref = ctl.reference(k)
         u = ctl.torque(k, y, est[active], ref)
-        on_tick(k, {'y': y, 'x1': x1, 'x2': x2, 'u': u, 'r': ref[0], 'dr': ref[1],
+        on_tick(k, {'y': y, 'x1': x1, 'x2': x2, 'u': u, 'r': ref[0], 'dr': ref[1], 'ddr': ref[2],
                     'active': active, 'changed': changed or k == 0, 'estimates': est})
         y_prev, x2_prev = y, x2
         if stop is not None and stop():

@@ -1,0 +1,1 @@
+"""A high-gain velocity observer for rosmotor, as a separate package."""
