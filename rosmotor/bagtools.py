@@ -63,9 +63,13 @@ def integrity(raw, dt_ns, lockstep):
     return n, problems, ended
 
 
-def bag_info(path, stream=sys.stdout):
+def bag_info(path, stream=sys.stdout, err=None):
     """
     Print what a bag holds; returns the exit code (0 complete, 1 damaged).
+
+    A bag that is not closed or whose MCAP file cannot be read through its
+    index also gets one line on ``err`` (default: stderr) naming it, for scripts
+    that read only the exit code and stderr.
     """
     if not os.path.exists(path):
         raise BagError('bag %s: no such file or directory' % path)
@@ -120,16 +124,17 @@ def bag_info(path, stream=sys.stdout):
         n = min((counts.get(t, 0) for t in lockstep), default=0)
         failed = write_error(path)
         if damage is not None:
-            w('state:    DAMAGED (metadata.yaml present, but the MCAP file cannot be read '
-              'through its index: %s); readable part scanned from the MCAP stream\n' % damage)
+            why = ('DAMAGED (metadata.yaml present, but the MCAP file cannot be read through '
+                   'its index: %s)' % damage)
         elif failed is not None:
-            w('state:    NOT CLOSED (the writer stopped on a write error: %s); readable part '
-              'scanned from the MCAP stream\n' % failed)
+            why = 'NOT CLOSED (the writer stopped on a write error: %s)' % failed
         else:
             # Without a marker the cause is unknown: a kill, or an error that left none.
-            w('state:    NOT CLOSED (no metadata.yaml: the recorder was killed or stopped by '
-              'an error before closing the bag); readable part scanned from the MCAP '
-              'stream\n')
+            why = ('NOT CLOSED (no metadata.yaml: the recorder was killed or stopped by an '
+                   'error before closing the bag)')
+        w('state:    %s; readable part scanned from the MCAP stream\n' % why)
+        (err or sys.stderr).write('rosmotor: bag %s: %s; %d complete ticks readable\n'
+                                  % (path, why, n))
         w('readable: %d complete ticks (sim time 0 .. %.6g s)%s\n'
           % (n, (n - 1) * dt if n else 0.0, '; stream ends with %s' % problem
              if problem else ''))

@@ -16,7 +16,10 @@ from rosmotor import bag as bag_mod
 from rosmotor import cli, config
 from rosmotor.bag import BagWriteError, EXIT_DISK, scan_stream
 from rosmotor.bagtools import bag_info
-from rosmotor.reference_loop import run_to_bag
+# Imported here, not first inside cli.main under capsys: launch.Graph binds sys.stderr as a
+# default when imported, and capsys closes its stream after the test.
+import rosmotor.launch  # noqa: F401,I100
+from rosmotor.reference_loop import run_to_bag  # noqa: I100
 
 LOCKSTEP = ['/clock', '/plant/measurement', '/plant/state', '/controller/torque']
 
@@ -63,8 +66,11 @@ def disk_room(monkeypatch):
 
 def _info(path):
     import io
-    out = io.StringIO()
-    code = bag_info(path, stream=out)
+    out, err = io.StringIO(), io.StringIO()
+    code = bag_info(path, stream=out, err=err)
+    if code:
+        # Scripts that read stderr only still learn which bag and why, in one line.
+        assert _one_line(err.getvalue()).startswith('rosmotor: bag %s: ' % path)
     return code, out.getvalue()
 
 
