@@ -63,8 +63,11 @@ def disk_room(monkeypatch):
 
 def _info(path):
     import io
-    out = io.StringIO()
-    code = bag_info(path, stream=out)
+    out, err = io.StringIO(), io.StringIO()
+    code = bag_info(path, stream=out, err=err)
+    if code:
+        # Scripts that read stderr only still learn which bag and why, in one line.
+        assert _one_line(err.getvalue()).startswith('rosmotor: bag %s: ' % path)
     return code, out.getvalue()
 
 
