@@ -31,15 +31,79 @@ What is compared, and why there:
   the plant and the I&I observer advanced one tick from their recorded state
   (``one_tick_every_tick``). These need no closed loop and no window.
 
-Mutation testing (by hand; each mutation of rosmotor/core applied alone, every
-test of this file run, then reverted). Each mutation made the tests named
-beside it fail; all tests here are fast (none is marked slow).
+Mutation testing, by hand: each mutation of rosmotor/core below was applied alone and the
+tests named beside it failed (every test here is fast, none is marked slow); the file was then
+restored. Run per mutation: W, U[sines-sm] and T[sines-sm] (all on the 8 s sines-sm run, a few
+seconds), or, for the paper reference, U[paper-ii], T[paper-ii] and P[paper-ii]; for the two
+mutations of issue 11 (r'' and r' in the law), the whole file. (D): rosmotor's loop diverges
+(DivergenceError) under the mutation, which fails the test before any comparison.
 
-=========================================================  ===========================
-mutation (rosmotor/core/models.py, core/reference.py)        failing tests (this file)
-=========================================================  ===========================
-MUTATIONS_TABLE
-=========================================================  ===========================
+- W: test_sines_run_with_sm_matches_independent_loop_in_window
+- S: test_sines_run_with_ii_matches_independent_loop
+- P[run]: test_paper_run_matches_independent_loop
+- U[run]: test_control_law_every_tick
+- T[run]: test_one_tick_every_tick
+
+=========  ==========================================  ============================================
+model      mutation                                    failing tests
+=========  ==========================================  ============================================
+plant_f    x1' = x2 -> -x2                             W, T[sines-sm]
+plant_f    -theta1*x2 -> +theta1*x2                    W, T[sines-sm]
+plant_f    -theta2*tanh -> +theta2*tanh                W, T[sines-sm]
+plant_f    tanh(vartheta*x2) -> tanh(x2)               W, T[sines-sm]
+plant_f    +u -> -u                                    W, T[sines-sm]
+ii_output  xh2 = x2I + k1*y -> x2I - k1*y              W, T[sines-sm]
+ii_output  th1 = theta1I - ... -> theta1I + ...        W, T[sines-sm]
+ii_output  th2 = theta2I - logcosh/k1 -> + logcosh/k1  W, T[sines-sm]
+ii_f       -(th1 + k1)*xh2 -> -(-th1 + k1)*xh2         W, U[sines-sm], T[sines-sm] (D)
+ii_f       -(th1 + k1)*xh2 -> -(th1 - k1)*xh2          W, T[sines-sm]
+ii_f       -th2*tanh -> +th2*tanh                      W, T[sines-sm]
+ii_f       +u -> -u                                    W, T[sines-sm]
+ii_f       (x2I' + k1*xh2) -> (x2I' - k1*xh2)          W, U[sines-sm], T[sines-sm] (D)
+ii_f       theta1I' sign                               W, U[sines-sm], T[sines-sm] (D)
+ii_f       theta2I' sign                               W, T[sines-sm]
+sm_f       e = y - xh1 -> xh1 - y                      W
+sm_f       phi1 = -xh2 -> xh2                          W
+sm_f       phi2 = -tanh -> tanh                        W
+sm_f       sign source true x2 <-> xh2                 W
+sm_f       xh1' = xh2 + ... -> -xh2 + ...              W
+sm_f       xh1' + c2 sqrt|e| sign e -> -               W
+sm_f       xh2' + u -> -u                              W
+sm_f       xh2' + phi1*thbar1 -> -                     W
+sm_f       xh2' + phi2*thbar2 -> -                     W
+sm_f       xh2' + c1 sign e -> -                       W
+sm_f       Gamma*phi row 1, +G12*phi2 -> -             W, U[sines-sm], T[sines-sm] (D)
+sm_f       Gamma*phi row 2, +G22*phi2 -> -             W, U[sines-sm], T[sines-sm] (D)
+sm_f       w: -phi.dth, phi2*d2 term sign              W
+sm_f       w: -phi.dth -> +phi.dth                     W, U[sines-sm], T[sines-sm] (D)
+sm_f       w: + c1 sign e -> -                         W
+sm_f       d1' = (Gamma phi)_1 w sign                  W
+sm_f       d2' = (Gamma phi)_2 w sign                  W
+sm_f       G11' sign                                   W, U[sines-sm], T[sines-sm] (D)
+sm_f       G12' sign                                   W, U[sines-sm], T[sines-sm] (D)
+sm_f       G22' sign                                   W, U[sines-sm], T[sines-sm] (D)
+control    th1*xh2 -> -th1*xh2                         W, U[sines-sm]
+control    +th2*tanh -> -th2*tanh                      W, U[sines-sm]
+control    + r'' -> - r''                              S, W, U[sines-ii], U[sines-sm]
+control    - alpha1*e1 -> + alpha1*e1                  W, U[sines-sm]
+control    e1 = y - r -> y + r                         W, U[sines-sm]
+control    - alpha2*(xh2 - r') -> + alpha2*(...)       W, U[sines-sm], T[sines-sm] (D)
+control    - alpha2*(xh2 - r') -> - alpha2*(xh2 + r')  P[paper-ii, paper-sm], S, W, U[every run]
+paper      r = 1 on [0, 50) -> 1.1                     U[paper-ii], P[paper-ii]
+paper      step at 50 s -> 49 s                        U[paper-ii], P[paper-ii]
+paper      r = 1.5 on [50, 90) -> 1.6                  U[paper-ii], P[paper-ii]
+paper      ramp start 90 s -> 91 s                     U[paper-ii], P[paper-ii]
+paper      ramp slope /20 -> /25                       U[paper-ii], P[paper-ii]
+paper      ramp r' = -0.05 -> +0.05                    U[paper-ii], P[paper-ii]
+paper      ramp r'' = 0 -> 0.01                        U[paper-ii], P[paper-ii]
+paper      ramp end 110 s -> 111 s                     U[paper-ii], P[paper-ii]
+paper      r = 0.5 after 110 s -> 0.6                  U[paper-ii], P[paper-ii]
+sines      offset -> offset + 0.1                      W, U[sines-sm]
+sines      r += a sin -> r -= a sin                    W, U[sines-sm]
+sines      r' += a w cos -> -=                         W, U[sines-sm]
+sines      r'' -= a w^2 sin -> +=                      W, U[sines-sm]
+sines      sin(w t) -> sin(t)                          W, U[sines-sm]
+=========  ==========================================  ============================================
 """
 import math
 
@@ -342,14 +406,14 @@ def _times(n):
     return np.arange(n) * PAPER['dt']
 
 
-def _assert_close(got, want, columns, tol, where=''):
+def _assert_close(got, want, columns, tol, where='', t0=0.0):
     for c in columns:
         i = COL[c]
         err = np.abs(got[:, i] - want[:, i])
         k = int(np.argmax(err))
         assert err[k] <= tol * (1.0 + abs(want[k, i])), (
             '%s%s differs by %.3g at t = %.3f s (rosmotor %r, independent %r)'
-            % (c, where, err[k], k * PAPER['dt'], got[k, i], want[k, i]))
+            % (c, where, err[k], t0 + k * PAPER['dt'], got[k, i], want[k, i]))
 
 
 # --- Tests -----------------------------------------------------------------------------------
@@ -364,7 +428,7 @@ def test_paper_run_matches_independent_loop(recorded, independent, name):
     t = _times(len(got))
     for lo, hi in SEGMENTS:
         seg = (t >= lo) & (t < hi)
-        _assert_close(got[seg], want[seg], COLUMNS, TOL, ' on [%g, %g) s' % (lo, hi))
+        _assert_close(got[seg], want[seg], COLUMNS, TOL, ' on [%g, %g) s' % (lo, hi), lo)
         # the segment is really there
         r, dr = got[seg, COL['r']], got[seg, COL['dr']]
         if lo == 90.0:
