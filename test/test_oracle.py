@@ -1,7 +1,7 @@
 """
 Whole runs of the reference loop against an independent implementation of SPEC sections 1-3.
 
-rosmotor's in-process reference loop (:func:`rosmotor.reference_loop.simulate`,
+rosmotor's in-process reference loop (:func:`rosmotor.sim.reference.simulate`,
 the loop that every bag and graph run is compared with) is run on the paper
 scenario and on the sines reference, and every recorded series is recomputed
 here by code that shares nothing with rosmotor.core: the scenario, the
@@ -111,7 +111,7 @@ import numpy as np
 import pytest
 
 from rosmotor import config
-from rosmotor.reference_loop import simulate
+from rosmotor.sim.reference import simulate
 
 # SPEC section 2, written out again here on purpose.
 PAPER = dict(theta1=0.4, theta2=1.0, vartheta=100.0, x1_0=0.1, x2_0=0.5, alpha1=0.49,
