@@ -31,7 +31,7 @@ setup(
     description='I&I vs sliding-mode adaptive observers in a ROS 2 closed loop',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': ['rosmotor = rosmotor.cli:main']
+        'console_scripts': ['rosmotor = rosmotor.cli.main:main']
         + ['{0} = rosmotor.nodes.{0}:main'.format(n) for n in NODES]
         + ['observer = rosmotor.nodes.observer:main']
         + ['%s = rosmotor.nodes.observer:main' % n for n in OBSERVERS],

@@ -13,6 +13,7 @@ from typing import Any, Callable, NamedTuple, Optional
 
 import yaml
 
+from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 
 #: Every registered observer (entry-point group ``rosmotor.observers``), rosmotor's own first.
@@ -21,10 +22,12 @@ NODES = ('sim_clock', 'plant') + OBSERVERS + ('controller', 'recorder')
 WILDCARD = '/**'
 
 
-class ConfigError(ValueError):
+class ConfigError(RosmotorError, ValueError):
     """
     A configuration value or file is unusable; the message says which and why.
     """
+
+    prefix = 'configuration error: '
 
 
 class Param(NamedTuple):

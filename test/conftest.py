@@ -16,7 +16,7 @@ def domain():
     """
     A ROS_DOMAIN_ID held for this test only.
     """
-    from rosmotor.domains import lease
+    from rosmotor.graph.domains import lease
     held = lease(exclude=(int(os.environ.get('ROS_DOMAIN_ID', '0')),))
     yield held.domain_id
     held.release()
@@ -27,7 +27,7 @@ def ros_env(domain):
     """
     Environment for child processes of this test (localhost-only, own domain).
     """
-    from rosmotor.domains import child_env
+    from rosmotor.graph.domains import child_env
     return child_env(domain)
 
 

@@ -3,7 +3,7 @@ import os
 import subprocess
 import sys
 
-from rosmotor.bag import read_raw
+from rosmotor.wire.bag import read_raw
 
 BIN = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
 
@@ -47,7 +47,7 @@ def wait_for_ticks(launcher, ticks, timeout=120.0):
     Polls the launch's run marker; returns the ticks reported.
     """
     import time
-    from rosmotor.domains import active_runs
+    from rosmotor.graph.domains import active_runs
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         assert launcher.poll() is None, 'launch ended early: %s' % (launcher.communicate(),)

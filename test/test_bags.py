@@ -8,9 +8,9 @@ import pytest
 
 from graphutil import (
     alive, assert_same_bag, children, cmdline, rosmotor, running, start, wait_for_ticks)
-from rosmotor import msgs
-from rosmotor.bag import read_raw, Run
-from rosmotor.bagtools import integrity
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import read_raw, Run
+from rosmotor.wire.baginfo import integrity
 
 pytestmark = pytest.mark.graph
 RUN = ['--observer', 'ii_observer', '--noise', '3e-4', '--quiet']

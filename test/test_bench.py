@@ -1,4 +1,5 @@
 """`rosmotor bench --quick`: completes, prints every row, writes the report."""
+import json
 import math
 import re
 import subprocess
@@ -34,7 +35,8 @@ def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
     assert '| measurement | layout | result | per tick / hop |' in md
     assert 'Machine:' in md and 'cores' in md
     assert re.search(r'on \d{4}-\d\d-\d\d', md)
-    assert '## Where the time goes' in md and '## Proposals' in md
+    assert '## Where the time goes' in md and '## Proposals' not in md
+    assert json.loads((tmp_path / 'bench.json').read_text())['core']['us_per_tick'] > 0
     table = md.split('## Ratios and targets')[1].split('\n## ')[0]
     rows = [line.split('|')[1:-1] for line in table.splitlines() if line.startswith('| ')]
     rows = [[c.strip() for c in row] for row in rows if row[0].strip() != 'ratio']
@@ -69,13 +71,13 @@ def test_steady_rate_skips_the_start():
 def test_profile_breakdown_charges_builtins_to_callers(tmp_path):
     import cProfile
 
-    from rosmotor import msgs
     from rosmotor.bench import profiling
+    from rosmotor.wire import msgs
     path = str(tmp_path / 'p.prof')
     data = msgs.measurement(5, 1.0)
     prof = cProfile.Profile()
     prof.runcall(lambda: [msgs.decode_joint_state(data) for _ in range(2000)])
     prof.dump_stats(path)
     b = profiling.breakdown(path)
-    assert max(b, key=b.get) == 'CDR decode (rosmotor.msgs)'
+    assert max(b, key=b.get) == 'CDR decode (rosmotor.wire.msgs)'
     assert b[max(b, key=b.get)] > 0

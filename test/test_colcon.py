@@ -65,7 +65,7 @@ def test_colcon_build_installs_the_executables(tmp_path):
         r = subprocess.run([str(lib / name), '--help'], cwd=str(tmp_path), env=run_env,
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and 'usage: %s' % name in r.stdout, (name, r.stdout, r.stderr)
-    from rosmotor.domains import child_env, lease
+    from rosmotor.graph.domains import child_env, lease
     held = lease()
     try:
         graph_bag = str(tmp_path / 'graph')

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from rosmotor import config
-from rosmotor.bag import BagError, BagWriter, Run
 from rosmotor.sim.reference import run_to_bag
+from rosmotor.wire.bag import BagError, BagWriter, Run
 
 PNG = b'\x89PNG\r\n\x1a\n'
 # name: (duration, observer, noise, extra settings)
@@ -284,9 +284,9 @@ def test_paper_report_command_needs_bags_or_reference(rosmotor_bin, tmp_path):
 
 @pytest.mark.timeout(120)
 def test_fast_decoding_equals_the_bag_reader(bags):
-    """The vectorised JointState decoding gives exactly what rosmotor.bag.Run decodes."""
-    from rosmotor import msgs
+    """The vectorised JointState decoding gives exactly what rosmotor.wire.bag.Run decodes."""
     from rosmotor.analysis.metrics import fast_series
+    from rosmotor.wire import msgs
     run = Run(bags['swap'])
     for topic in run.raw:
         if topic in ('/clock', '/controller/active_observer'):
@@ -358,7 +358,7 @@ def test_bad_window_is_refused(short_bags, rosmotor_bin, tmp_path, window):
 def test_rerun_into_a_report_directory_replaces_only_what_compare_wrote(short_bags, tmp_path):
     """A second compare into the same --out clears the first one's files, and no others."""
     from rosmotor.analysis.report import compare, MANIFEST
-    from rosmotor.cli import UsageError
+    from rosmotor.errors import RosmotorError as UsageError
     out = tmp_path / 'out'
     first = compare([short_bags['ii_observer'], short_bags['sm_observer']], str(out))
     assert len(first['figures']) == 2 * 4 + 4
@@ -388,8 +388,8 @@ def _reestimation_bag(source, observer, out):
     gains: the source's own estimates of that observer are what the fresh one reproduces
     (test_bags.py checks this bit for bit through the graph).
     """
-    from rosmotor import msgs
-    from rosmotor.bag import read_raw, run_info
+    from rosmotor.wire import msgs
+    from rosmotor.wire.bag import read_raw, run_info
     run = run_info(source)
     raw = read_raw(source)
     info = {'source': 'replay', 'observer': observer, 'ticks': run['ticks'],

@@ -14,7 +14,7 @@ import sys
 import pytest
 
 from graphutil import assert_same_bag, rosmotor, running, start, wait_for_ticks
-from rosmotor.bag import Run
+from rosmotor.wire.bag import Run
 
 pytestmark = pytest.mark.graph
 RUN = ['--noise', '3e-4', '--duration', '3', '--quiet']

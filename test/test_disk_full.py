@@ -12,11 +12,12 @@ import subprocess
 
 import pytest
 
-from rosmotor import bag as bag_mod
-from rosmotor import cli, config
-from rosmotor.bag import BagWriteError, EXIT_DISK, scan_stream
-from rosmotor.bagtools import bag_info
+from rosmotor import config
+from rosmotor.cli import main as cli
 from rosmotor.sim.reference import run_to_bag
+from rosmotor.wire import bag as bag_mod
+from rosmotor.wire.bag import BagWriteError, EXIT_DISK, scan_stream
+from rosmotor.wire.baginfo import bag_info
 
 LOCKSTEP = ['/clock', '/plant/measurement', '/plant/state', '/controller/torque']
 

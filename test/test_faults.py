@@ -7,9 +7,9 @@ import time
 import pytest
 
 from graphutil import alive, children, cmdline, rosmotor, running, start, wait_for_ticks
-from rosmotor import msgs
-from rosmotor.bag import read_raw, Run
-from rosmotor.bagtools import integrity
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import read_raw, Run
+from rosmotor.wire.baginfo import integrity
 
 pytestmark = pytest.mark.graph
 BOTH = ['ii_observer', 'sm_observer']
@@ -89,7 +89,7 @@ def test_core_node_dies_run_ends_named(victim, tmp_path, ros_env):
 @pytest.mark.timeout(120)
 def test_node_that_cannot_start_is_named(tmp_path, ros_env, domain, monkeypatch):
     from rosmotor import config
-    from rosmotor.launch import Graph, LaunchError
+    from rosmotor.graph.launch import Graph, LaunchError
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     cfg = config.load(overrides=[('sim_clock.duration', 2.0)])
     g = Graph(cfg, str(tmp_path / 'a'), commands={'plant': ['/nonexistent/plant']})

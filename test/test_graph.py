@@ -4,8 +4,8 @@ import os
 import pytest
 
 from graphutil import assert_same_bag, rosmotor, running, start
-from rosmotor import msgs
-from rosmotor.bag import Run
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import Run
 
 pytestmark = pytest.mark.graph
 RUN = ['--observer', 'ii_observer', '--noise', '3e-4', '--duration', '3', '--quiet']
@@ -21,7 +21,7 @@ def reference_bag(tmp_path_factory):
 @pytest.mark.timeout(300)
 def test_two_concurrent_launches_equal_reference(reference_bag, tmp_path, ros_env):
     """Two launches at once (own domains) both equal the reference: no cross-talk."""
-    from rosmotor.domains import child_env, lease
+    from rosmotor.graph.domains import child_env, lease
     other = lease(exclude=(int(ros_env['ROS_DOMAIN_ID']),))
     try:
         env2 = child_env(other.domain_id)

@@ -4,9 +4,9 @@ import os
 import pytest
 
 from graphutil import children, rosmotor, running, wait_for_ticks
-from rosmotor import msgs
-from rosmotor.bag import read_raw
-from rosmotor.bagtools import integrity
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import read_raw
+from rosmotor.wire.baginfo import integrity
 
 N = 150000
 

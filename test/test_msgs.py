@@ -1,5 +1,5 @@
 """
-The CDR codec of rosmotor.msgs against rosbags' and rclpy's own serialisers.
+The CDR codec of rosmotor.wire.msgs against rosbags' and rclpy's own serialisers.
 """
 import math
 import struct
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rosbags.typesys import get_typestore, Stores
 
-from rosmotor import msgs
+from rosmotor.wire import msgs
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 JS = 'sensor_msgs/msg/JointState'

@@ -13,12 +13,12 @@ import pytest
 
 from graphutil import assert_same_bag, rosmotor
 from rosmotor import config
-from rosmotor.bag import Run
 from rosmotor.observers import registry
 from rosmotor.observers.base import Observer, ObserverError
 from rosmotor.sim import batch as batch_mod
 from rosmotor.sim.batch import simulate_batch
 from rosmotor.sim.reference import simulate
+from rosmotor.wire.bag import Run
 
 SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
 THREE = ['ii_observer', 'sm_observer', 'ekf_observer']

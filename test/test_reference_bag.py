@@ -18,8 +18,9 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
-from rosmotor import config, msgs
-from rosmotor.bag import BagError, BagWriter, read_raw, Run, RUN_FILE, run_info
+from rosmotor import config
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagError, BagWriter, read_raw, Run, RUN_FILE, run_info
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
@@ -324,7 +325,7 @@ def test_divergence_stops_run_naming_node_and_tick(tmp_path, rosmotor_bin):
 @pytest.mark.timeout(120)
 def test_bag_module_reads_what_rosbags_reads(bag):
     """
-    rosmotor.bag.Run gives the series rosbags decodes, the swaps and the run's configuration.
+    rosmotor.wire.bag.Run gives the series rosbags decodes, the swaps and the run's configuration.
     """
     b = bag('swap')
     run = Run(b['__path__'])

@@ -13,7 +13,7 @@ RUN = ['--noise', '3e-4', '--duration', '3', '--quiet']
 
 @pytest.mark.timeout(120)
 def test_two_launches_into_one_bag_the_loser_is_refused(tmp_path, ros_env):
-    from rosmotor.domains import reserve_bag
+    from rosmotor.graph.domains import reserve_bag
     bag = str(tmp_path / 'same')
     held = reserve_bag(bag)     # what a first launch into this bag holds while it starts
     try:
@@ -30,7 +30,7 @@ def test_two_launches_into_one_bag_the_loser_is_refused(tmp_path, ros_env):
 def test_bag_whose_parent_is_a_file_is_named_so(tmp_path, ros_env):
     (tmp_path / 'file').write_text('x')
     bag = str(tmp_path / 'file' / 'bag')
-    for cmd in (['launch'],):
+    for cmd in (['launch'], ['reference']):
         r = rosmotor(cmd + ['--bag', bag] + RUN, ros_env, check=False, timeout=60)
         assert r.returncode == 2
         assert 'is not a directory' in r.stderr and 'Traceback' not in r.stderr, r.stderr

@@ -17,7 +17,7 @@ import time
 import pytest
 
 from graphutil import assert_same_bag, wait_for_ticks
-from rosmotor.bag import Run
+from rosmotor.wire.bag import Run
 
 pytestmark = pytest.mark.graph
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

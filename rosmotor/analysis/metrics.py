@@ -17,13 +17,13 @@ import os
 
 import numpy as np
 
-from rosmotor import msgs
-from rosmotor.bag import BagError, Run
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.models import control, ControlParams
 from rosmotor.core.ops import ARRAY
-from rosmotor.msgs import DecodeError
 from rosmotor.observers import registry
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagError, Run
+from rosmotor.wire.msgs import DecodeError
 
 #: Start [s] of the window of the error metrics (the paper's transient is over by then).
 WINDOW_START = 10.0
@@ -53,7 +53,7 @@ def fast_series(raw):
     Returns
     -------
     dict or None
-        As :meth:`rosmotor.bag.Run.series`.
+        As :meth:`rosmotor.wire.bag.Run.series`.
     """
     if not raw:
         return None
@@ -495,7 +495,7 @@ def load_runs(paths, jobs=1):
 
     Raises
     ------
-    rosmotor.bag.BagError
+    rosmotor.wire.bag.BagError
         Naming the first bag, in the order given, that is not a readable rosmotor run.
     """
     paths = list(paths)

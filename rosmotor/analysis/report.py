@@ -17,9 +17,13 @@ import numpy as np
 from rosmotor import config as config_mod
 from rosmotor.analysis import claims as claims_mod
 from rosmotor.analysis.metrics import load_runs, run_metrics, WINDOW_START
+from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 
 PAPER_NOISE = 3e-4
+# The report of `rosmotor paper`: Monte-Carlo and excitation runs (batch loop).
+PAPER_SEEDS = 4
+PAPER_EXTRAS_DURATION = 60.0
 
 
 def _safe(text):
@@ -43,9 +47,14 @@ MANIFEST = 'compare-files.txt'
 LOOP_MARK = ' (loop)'
 
 
+class ReportError(RosmotorError):
+    """
+    A comparison or report that cannot be made; the message names the cause.
+    """
+
+
 def _usage(text):
-    from rosmotor.cli import UsageError
-    return UsageError(text)
+    return ReportError(text)
 
 
 def check_window(window_start):
@@ -201,7 +210,7 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
 
     Raises
     ------
-    rosmotor.bag.BagError
+    rosmotor.wire.bag.BagError
         Naming the first bag that is not a readable rosmotor run.
     """
     window_start = check_window(window_start)

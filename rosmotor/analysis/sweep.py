@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from rosmotor import config as config_mod
+from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.sim import batch as batch_mod
 
@@ -23,7 +24,7 @@ PAPER_K1_WINDOW = 88.0
 RESOLUTION = 1.25
 
 
-class SweepError(ValueError):
+class SweepError(RosmotorError, ValueError):
     """
     A sweep request that cannot be run; the message says why.
     """

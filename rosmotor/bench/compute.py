@@ -268,7 +268,7 @@ def report_time(durations, extras_duration, jobs=None):
     (d1, w1), (d2, w2) = points[0], points[-1]
     per = max(0.0, (w2 - w1) / (d2 - d1))
     compare = max(0.0, w1 - per * d1) + per * 150.0
-    from rosmotor.launch import PAPER_EXTRAS_DURATION, PAPER_SEEDS
+    from rosmotor.analysis.report import PAPER_EXTRAS_DURATION, PAPER_SEEDS
     cfgs = [c for *_, c in beyond_configs(seeds=PAPER_SEEDS, duration=extras_duration)]
     n = int(round(extras_duration / cfgs[0]['sim_clock']['dt']))
     t0 = time.perf_counter()

@@ -1,5 +1,5 @@
 """
-The product graph (:class:`rosmotor.launch.Graph`), timed from its progress.
+The product graph (:class:`rosmotor.graph.launch.Graph`), timed from its progress.
 
 A background thread samples the recorder's progress (ticks written to the
 bag) and the resident memory of every node process while the graph runs; the
@@ -27,7 +27,7 @@ def run(duration, composed, commands=None, overrides=()):
     composed : bool
         All nodes in one process (else one process per node).
     commands : dict, optional
-        Passed to :class:`rosmotor.launch.Graph` (e.g. to run under a profiler).
+        Passed to :class:`rosmotor.graph.launch.Graph` (e.g. to run under a profiler).
     overrides : sequence of (str, object)
         Further configuration settings.
 
@@ -41,7 +41,7 @@ def run(duration, composed, commands=None, overrides=()):
         ``peak_rss_total_mb``.
     """
     from rosmotor import config as config_mod
-    from rosmotor.launch import Graph
+    from rosmotor.graph.launch import Graph
     cfg = config_mod.load(None, [('sim_clock.duration', float(duration))] + list(overrides))
     tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
     g = None

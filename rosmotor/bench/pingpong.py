@@ -14,8 +14,8 @@ import sys
 import tempfile
 import time
 
-from rosmotor import msgs
 from rosmotor.bench import procs
+from rosmotor.wire import msgs
 
 PING, PONG = '/bench/ping', '/bench/pong'
 

@@ -1,5 +1,5 @@
 """
-Child processes of the benchmarks (:mod:`rosmotor.processes`), on leased domains.
+Child processes of the benchmarks (:mod:`rosmotor.graph.processes`), on leased domains.
 
 Also samples the resident memory of running children from ``/proc``.
 """
@@ -8,10 +8,11 @@ import os
 import threading
 import time
 
-from rosmotor import domains, processes
+from rosmotor.errors import RosmotorError
+from rosmotor.graph import domains, processes
 
 
-class BenchError(RuntimeError):
+class BenchError(RosmotorError):
     """
     A benchmark could not be measured; the message says which and why.
     """

@@ -167,7 +167,7 @@ def rows(r):
                         m['wall'], m['steady_ticks_per_s'], m['halves'][0], m['halves'][1],
                         m['peak_rss_total_mb']),
                     '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
-    from rosmotor.launch import PAPER_EXTRAS_DURATION
+    from rosmotor.analysis.report import PAPER_EXTRAS_DURATION
     rp = r['report']
     out.append(('paper report: comparison of the 4 bags (read, metrics, figures)',
                 'in process', '%s -> %.0f s at 150 s' % (
@@ -205,11 +205,51 @@ def _fmt(v):
     return '%.3g' % v
 
 
+def profile_tables(r):
+    """
+    Markdown lines: the profile of the composed graph and of the core, the skeleton what-ifs.
+    """
+    pr, prof = r['product'], r['profile']
+    us_c = 1e6 / pr['composed']['steady_ticks_per_s']
+    md = ['', '## Where the time goes', '',
+          'cProfile of the composed product graph (%g s simulated; %.0f ticks/s under the '
+          'profiler). Shares of the running loop (start-up excluded), builtins charged to '
+          'their callers; the last column scales the shares to the unprofiled composed '
+          'tick of %.0f us (the profiler inflates Python calls more than C calls, so the '
+          'Python rows are somewhat overstated).' % (prof['graph_s'], prof['graph_rate'], us_c),
+          '', '| where | share | us per tick |', '|---|---|---|']
+    for cat, share, us in prof['graph_shares']:
+        md.append('| %s | %.0f%% | %.0f |' % (cat, 100 * share, us))
+    md += ['', 'Functions with the most own time (composed graph, profiled run):', '',
+           '| function | own s | calls |', '|---|---|---|']
+    for name, tt, calls in prof['graph_top']:
+        md.append('| `%s` | %.2f | %d |' % (name, tt, calls))
+    c = r['core']
+    md += ['', 'The core alone (no ROS), %.1f us per tick: %s us. Own time of its functions '
+           '(cProfile):' % (c['us_per_tick'], ', '.join('%s %.1f' % kv
+                                                        for kv in c['us'].items())), '',
+           '| function | own s | calls |', '|---|---|---|']
+    for name, tt, calls in prof['core_top']:
+        md.append('| `%s` | %.2f | %d |' % (name, tt, calls))
+
+    base = r['whatif'][0][1]['steady_ticks_per_s']
+    md += ['', '## What the spin loop and the TimeSources cost', '',
+           'The composed skeleton (5 nodes, no math) with one change at a time to the '
+           'machinery the product shares with it:', '',
+           '| composed skeleton | ticks/s | us per tick | vs as-is |', '|---|---|---|---|']
+    rec_base = next((m['steady_ticks_per_s'] for label, m in r['whatif']
+                     if label.startswith('+ recorder sink, as')), base)
+    for label, m in r['whatif']:
+        rate = m['steady_ticks_per_s']
+        ref = rec_base if label.startswith('+ recorder') else base
+        md.append('| %s | %.0f | %.0f | %.2fx |' % (label, rate, 1e6 / rate, rate / ref))
+    return md
+
+
 def markdown(r, command):
     """
     BENCHMARKS.md: the table, the ratios, where the time goes, the command and the machine.
     """
-    from rosmotor.bench import notes
     plan = r['plan']
     date = time.strftime('%Y-%m-%d %H:%M %Z', time.localtime(r['t_start']))
     md = ['# rosmotor benchmarks', '',
@@ -218,7 +258,7 @@ def markdown(r, command):
           'Machine: %s, %d cores, Python %s, rclpy %s (PyPI wheels), Fast DDS, '
           'localhost discovery. Load average %.1f before and %.1f after the run%s.'
           % (_cpu(), os.cpu_count() or 0, platform.python_version(), _rclpy_version(),
-             r['load_before'], r['load_after'], notes.load_note(r)), '',
+             r['load_before'], r['load_after'], ''), '',
           '%s; tick rates are steady-state, after the first tenth of the ticks (start-up '
           'and discovery are reported apart).' % (
               'ROS measurements are the best of %d runs each (every run in brackets)'
@@ -232,5 +272,5 @@ def markdown(r, command):
     for _, label, value, target, holds in ratios(r):
         md.append('| %s | %s | %s | %s |' % (label, _fmt(value), target,
                                              _verdict(holds, value, target)))
-    md += notes.sections(r)
+    md += profile_tables(r)
     return '\n'.join(md) + '\n'

@@ -18,9 +18,9 @@ import tempfile
 import time
 
 from rosmotor import config as config_mod
-from rosmotor import msgs
 from rosmotor.bench import procs
 from rosmotor.observers import registry
+from rosmotor.wire import msgs
 
 # The observers of the paper scenario (config/paper.yaml), as the product graph runs them.
 _PAPER = config_mod.load()

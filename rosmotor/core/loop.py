@@ -12,14 +12,17 @@ from rosmotor.core import reference as reference_mod
 from rosmotor.core.integrate import rk4
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.noise import Noise
+from rosmotor.errors import RosmotorError
 
 _NS = 1000000000
 
 
-class DivergenceError(RuntimeError):
+class DivergenceError(RosmotorError):
     """
     A state became non-finite: names the node, the tick (and its time) and the variable.
     """
+
+    exit_code = 3
 
     def __init__(self, node, tick, variable, value, dt=None):
         super().__init__(node, tick, variable, value)

@@ -16,11 +16,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from rosmotor import config as config_mod
-from rosmotor.bag import BagError
 from rosmotor.core.loop import Clock as TickClock
 from rosmotor.core.loop import DivergenceError
-from rosmotor.domains import ensure_localhost
-from rosmotor.processes import die_with_parent_if_asked
+from rosmotor.graph.domains import ensure_localhost
+from rosmotor.graph.processes import die_with_parent_if_asked
+from rosmotor.wire.bag import BagError
 
 # Lockstep topics: reliable, and transient-local so that a node that joins late
 # (start-up order is up to the OS) still receives every tick it missed.
@@ -162,7 +162,7 @@ class RosmotorNode(Node):
         Call ``callback(name)`` when the launcher reports that node ``name`` ended.
         """
         def receive(data):
-            from rosmotor.msgs import decode_string
+            from rosmotor.wire.msgs import decode_string
             callback(decode_string(data))
         self.raw_sub(NODE_EXIT_TOPIC, 'std_msgs/msg/String', receive, NODE_EXIT_QOS)
 

@@ -11,10 +11,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.utilities import remove_ros_args
 
 from rosmotor import config as config_mod
-from rosmotor.bag import BagError
-from rosmotor.domains import ensure_localhost
+from rosmotor.graph.domains import ensure_localhost
+from rosmotor.graph.processes import die_with_parent_if_asked
 from rosmotor.nodes.base import RosmotorNode, spin
-from rosmotor.processes import die_with_parent_if_asked
+from rosmotor.wire.bag import BagError
 
 
 def build(observers, cli_args, with_recorder=True):

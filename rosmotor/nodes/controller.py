@@ -10,9 +10,9 @@ NAME``): the change takes effect at the next tick and is published on
 """
 import sys
 
-from rosmotor import msgs
 from rosmotor.core.loop import Controller, DivergenceError
 from rosmotor.nodes.base import LATCHED_QOS, RosmotorNode, run_node
+from rosmotor.wire import msgs
 
 
 class ControllerNode(RosmotorNode):

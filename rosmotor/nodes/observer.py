@@ -13,10 +13,10 @@ executable named after an observer runs that one.
 import os
 import sys
 
-from rosmotor import msgs
 from rosmotor.core.loop import DivergenceError
 from rosmotor.nodes.base import RosmotorNode, run_node
 from rosmotor.observers import registry
+from rosmotor.wire import msgs
 
 
 class ObserverNode(RosmotorNode):

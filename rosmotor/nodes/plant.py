@@ -6,9 +6,9 @@ On /clock t_k (and, for k > 0, /controller/torque u_{k-1}) it integrates over
 """
 import sys
 
-from rosmotor import msgs
 from rosmotor.core.loop import DivergenceError, Plant
 from rosmotor.nodes.base import RosmotorNode, run_node
+from rosmotor.wire import msgs
 
 
 class PlantNode(RosmotorNode):

@@ -19,10 +19,10 @@ import sys
 
 import yaml
 
-from rosmotor import bag as bag_mod
-from rosmotor import msgs
-from rosmotor.bag import BagError, BagWriteError, BagWriter
 from rosmotor.nodes.base import LATCHED_QOS, PROGRESS_TOPIC, RosmotorNode, run_node
+from rosmotor.wire import bag as bag_mod
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagError, BagWriteError, BagWriter
 
 #: Exit code of a recorder stopped because the disk of its bag is full (ENOSPC,
 #: EDQUOT), so that the launcher can say so; any other write error exits 2.

@@ -10,9 +10,9 @@ ticks, the recorder's progress). Pacing: as fast as possible, or
 import sys
 import time
 
-from rosmotor import msgs
-from rosmotor.domains import EXIT_FOREIGN_GRAPH
+from rosmotor.graph.domains import EXIT_FOREIGN_GRAPH
 from rosmotor.nodes.base import PROGRESS_TOPIC, RosmotorNode, run_node
+from rosmotor.wire import msgs
 
 # Wall seconds between two looks at the ROS graph for a foreign graph.
 GRAPH_CHECK_S = 0.5

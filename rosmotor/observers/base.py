@@ -17,8 +17,10 @@ labels) is derived from these declarations.
 import math
 from typing import Any, NamedTuple, Optional, Tuple
 
+from rosmotor.errors import RosmotorError
 
-class ObserverError(ValueError):
+
+class ObserverError(RosmotorError, ValueError):
     """
     An observer plugin is unknown or unusable; the message names it.
     """

@@ -29,6 +29,7 @@ from rosmotor.core import reference as reference_mod
 from rosmotor.core.loop import Clock
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.ops import ARRAY
+from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.observers.base import ArrayModel
 
@@ -48,7 +49,7 @@ PLANT_STATES = ('x1', 'x2')
 SIGNALS = ('y', 'x1', 'x2', 'r', 'dr', 'ddr', 'u', 'u_star', 'xh1', 'xh2', 'th1', 'th2')
 
 
-class BatchError(ValueError):
+class BatchError(RosmotorError, ValueError):
     """
     Configurations that cannot share one batch; the message says which parameter.
     """

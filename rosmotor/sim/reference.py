@@ -4,12 +4,11 @@ The in-process reference loop (no ROS): SPEC section 3 exactly, recorded to a ba
 It writes the bag a graph run records, message for message; the graph's
 integration tests compare against it.
 """
-from rosmotor import msgs
-from rosmotor.bag import BagWriter
 from rosmotor.config import ticks
 from rosmotor.core.loop import Clock, Controller, Plant
 from rosmotor.observers import registry
-from rosmotor.progress import TickProgress as Progress  # noqa: F401 - the progress display
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagWriter
 
 
 def simulate(cfg, on_tick, stop=None):

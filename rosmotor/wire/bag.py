@@ -14,8 +14,9 @@ import shutil
 import numpy as np
 import yaml
 
-from rosmotor import msgs
 from rosmotor.config import dump_yaml
+from rosmotor.errors import RosmotorError
+from rosmotor.wire import msgs
 
 RUN_FILE = 'rosmotor_run.yaml'
 FORMAT = 'rosmotor-bag-1'
@@ -28,7 +29,7 @@ DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 EXIT_DISK = 4
 
 
-class BagError(RuntimeError):
+class BagError(RosmotorError):
     """
     A bag that cannot be written or read; the message names the file and the problem.
     """
@@ -132,6 +133,19 @@ def _qos(latched):
                QosDurability.TRANSIENT_LOCAL, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
 
 
+def check_bag_path(bag):
+    """
+    Refuse an output bag path that exists or whose parent is not a directory.
+    """
+    if os.path.lexists(bag):
+        raise BagError('bag %s: already exists (choose a new directory)' % bag)
+    parent = os.path.dirname(os.path.abspath(bag))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise BagError('bag %s: parent %s is not a directory' % (bag, parent))
+    if not os.path.isdir(parent):
+        raise BagError('bag %s: parent directory %s does not exist' % (bag, parent))
+
+
 class BagWriter:
     """
     Streams messages into a new rosbag2/MCAP bag (chunked, zstd-compressed).
@@ -151,11 +165,7 @@ class BagWriter:
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
         from rosbags.typesys import get_typestore, Stores
-        if os.path.exists(path):
-            raise BagError('bag %s: already exists (choose a new directory)' % path)
-        parent = os.path.dirname(os.path.abspath(path))
-        if not os.path.isdir(parent):
-            raise BagError('bag %s: parent directory %s does not exist' % (path, parent))
+        check_bag_path(path)
         ts = get_typestore(Stores.ROS2_JAZZY)
         self.path = path
         self.lockstep = [t.name for t in msgs.topics(observers) if t.lockstep]

@@ -6,10 +6,11 @@ import sys
 
 import yaml
 
-from rosmotor import domains
+from rosmotor.errors import RosmotorError
+from rosmotor.graph import domains
 
 
-class ParamError(RuntimeError):
+class ParamError(RosmotorError):
     """
     The parameter could not be set; the message says why.
     """

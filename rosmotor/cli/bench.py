@@ -1,7 +1,14 @@
 """
-``rosmotor bench``: measure the transport, the graph and the core; write BENCHMARKS.md.
+``rosmotor bench``: measure the transport, the graph and the core, as tables and JSON.
+
+The bench writes measured numbers only; the prose of BENCHMARKS.md is written by
+hand from them.
 """
+import json
+import os
 import sys
+
+DEFAULT_OUT = 'bench-results.md'
 
 
 def cmd_bench(args):
@@ -15,7 +22,7 @@ def cmd_bench(args):
         plan = plan._replace(repeat=args.repeat)
     command = 'rosmotor bench' + (' --quick' if args.quick else '') + (
         ' --repeat %d' % args.repeat if args.repeat else '') + (
-        ' --out %s' % args.out if args.out != 'BENCHMARKS.md' else '')
+        ' --out %s' % args.out if args.out != DEFAULT_OUT else '')
 
     def say(key, text):
         print('bench: %s' % text, flush=True)
@@ -28,7 +35,11 @@ def cmd_bench(args):
     print(report.text_table(results))
     with open(args.out, 'w', encoding='utf-8') as f:
         f.write(report.markdown(results, command))
-    print('\nbench: wrote %s' % args.out)
+    data = os.path.splitext(args.out)[0] + '.json'
+    with open(data, 'w', encoding='utf-8') as f:
+        json.dump(results, f, indent=1, default=str)
+    print('\nbench: wrote %s and %s (tables and figures only: BENCHMARKS.md is written by '
+          'hand from them)' % (args.out, data))
     return 0
 
 
@@ -47,6 +58,7 @@ def register(sub):
                    help='short durations (about two minutes; for tests)')
     p.add_argument('--repeat', type=int, default=0, metavar='N',
                    help='ROS measurements: best of N runs (default 2, --quick 1)')
-    p.add_argument('--out', default='BENCHMARKS.md', metavar='FILE',
-                   help='markdown report (default BENCHMARKS.md)')
+    p.add_argument('--out', default=DEFAULT_OUT, metavar='FILE',
+                   help='measured tables as markdown, and FILE.json (default %s)'
+                   % DEFAULT_OUT)
     p.set_defaults(func=cmd_bench)

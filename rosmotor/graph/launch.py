@@ -20,16 +20,13 @@ import time
 import yaml
 
 from rosmotor import config as config_mod
-from rosmotor import domains, processes
-from rosmotor.bag import BagError
+from rosmotor.errors import RosmotorError
+from rosmotor.graph import domains, processes
 from rosmotor.progress import TickProgress
-
-# The report of `rosmotor paper`: Monte-Carlo and excitation runs (batch loop).
-PAPER_SEEDS = 4
-PAPER_EXTRAS_DURATION = 60.0
+from rosmotor.wire.bag import BagError, check_bag_path
 
 
-class LaunchError(RuntimeError):
+class LaunchError(RosmotorError):
     """
     The graph could not be run; the message names the node.
     """
@@ -85,19 +82,6 @@ def executable(node, ros2_prefix=False):
                       % (node, ', '.join(dirs)))
 
 
-def check_bag_path(bag):
-    """
-    Refuse an output bag path that exists or whose parent is not a directory.
-    """
-    if os.path.lexists(bag):
-        raise BagError('bag %s: already exists (choose a new directory)' % bag)
-    parent = os.path.dirname(os.path.abspath(bag))
-    if os.path.exists(parent) and not os.path.isdir(parent):
-        raise BagError('bag %s: parent %s is not a directory' % (bag, parent))
-    if not os.path.isdir(parent):
-        raise BagError('bag %s: parent directory %s does not exist' % (bag, parent))
-
-
 def bag_holds(path, observers):
     """
     What a bag holds, read as ``bag info`` reads it: ``(closed, complete ticks)``.
@@ -105,7 +89,7 @@ def bag_holds(path, observers):
     A closed bag is counted from its metadata.yaml, an unclosed one by scanning
     its MCAP stream up to the first unreadable record.
     """
-    from rosmotor import msgs
+    from rosmotor.wire import msgs
     lockstep = [t.name for t in msgs.topics(observers) if t.lockstep
                 and not t.name.endswith(('/estimate', '/parameters'))]
     meta = os.path.join(path, 'metadata.yaml')
@@ -120,7 +104,7 @@ def bag_holds(path, observers):
         except (OSError, yaml.YAMLError, KeyError, TypeError):
             closed = False
     if counts is None:
-        from rosmotor.bagtools import scan_mcap
+        from rosmotor.wire.baginfo import scan_mcap
         files = sorted(glob.glob(os.path.join(path, '*.mcap')))
         if not files:
             return False, 0
@@ -275,8 +259,8 @@ class Graph:
         """
         import rclpy
         from rclpy.context import Context
-        from rosmotor.msgs import encode_string
         from rosmotor.nodes.base import NODE_EXIT_QOS, NODE_EXIT_TOPIC
+        from rosmotor.wire.msgs import encode_string
         from std_msgs.msg import String
         self.ended.add(node)
         rc = self.procs[node].returncode
@@ -452,163 +436,3 @@ def describe_bag(bag, observers):
         return 'bag %s holds %d complete ticks' % (bag, n)
     return ('bag %s was not closed; %d complete ticks are readable (rosmotor bag info %s)'
             % (bag, n, bag))
-
-
-def cmd_launch(args):
-    """
-    ``rosmotor launch``.
-    """
-    from rosmotor.cli import default_bag, run_config
-    base = None
-    if args.from_bag:
-        from rosmotor.bag import run_info
-        base = run_info(args.from_bag)['config']
-    cfg = run_config(args, base=base)
-    bag = args.bag or default_bag('graph', cfg)
-    # Orphans of the nodes (a node whose ``ros2 run`` ended) come back here to be reaped.
-    processes.become_subreaper()
-    g = Graph(cfg, bag, composed=args.composed)
-    try:
-        code = g.run(show_progress=not args.quiet)
-    except Exception:
-        g.cleanup()
-        raise
-    observers = cfg['controller']['observers']
-    held = describe_bag(bag, observers)
-    if code == 0:
-        closed, n = bag_holds(bag, observers)
-        print('launch: %d ticks in %.1f s wall (%.0f ticks/s%s) -> %s'
-              % (n, g.wall, n / max(g.wall, 1e-9), ', composed' if args.composed else '', bag))
-        if not closed:
-            print('launch: %s' % held, file=sys.stderr)
-            code = 1
-        for w in g.warnings:
-            print('launch: warning: %s' % w, file=sys.stderr)
-    elif code in (128 + signal.SIGINT, 128 + signal.SIGTERM):
-        print('launch: stopped at tick %d; %s' % (g.ticks_recorded, held), file=sys.stderr)
-    else:
-        why = ', '.join(g.failed) or ('no progress' if g.stalled else 'see above')
-        print('launch: run failed (%s); %s' % (why, held), file=sys.stderr)
-    if code in (0, 128 + signal.SIGINT, 128 + signal.SIGTERM):
-        g.cleanup()
-    elif g.workdir is not None:
-        print('launch: node logs kept in %s' % g.workdir, file=sys.stderr)
-    return code
-
-
-def cmd_param(args):
-    """
-    ``rosmotor param set NODE NAME VALUE``.
-    """
-    from rosmotor.paramclient import set_parameter
-    return set_parameter(args.node, args.name, args.value, timeout=args.timeout)
-
-
-def cmd_paper(args):
-    """
-    ``rosmotor paper``: the four paper runs through the ROS 2 graph, then the report.
-    """
-    from rosmotor.analysis.report import paper_configs, paper_report
-    out = os.path.abspath(args.out or os.path.join(
-        'paper', time.strftime('%Y%m%d-%H%M%S')))
-    if os.path.exists(os.path.join(out, 'bags')):
-        raise LaunchError('paper: %s already holds bags (choose a new --out)' % out)
-    overrides = [config_mod.parse_override(p) for p in args.param]
-    if args.duration is not None:
-        overrides.append(('sim_clock.duration', args.duration))
-    runs = paper_configs(args.config, overrides)   # refuses bad values before any output
-    os.makedirs(os.path.join(out, 'bags'))
-    exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
-    jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
-    pending = list(runs)
-    active = {}
-    bags, failed = [], []
-    t0 = time.monotonic()
-    env = dict(os.environ)
-    env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
-    try:
-        while pending or active:
-            while pending and len(active) < jobs:
-                name, cfg = pending.pop(0)
-                bag = os.path.join(out, 'bags', name)
-                cfg_file = os.path.join(out, 'bags', name + '.yaml')
-                with open(cfg_file, 'w', encoding='utf-8') as f:
-                    f.write(config_mod.to_params_yaml(cfg))
-                cmd = [exe, 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
-                if not args.multi_process:
-                    cmd.append('--composed')
-                print('paper: run %s started' % name, file=sys.stderr)
-                active[name] = (processes.start(name, cmd, env, log=bag + '.log'), bag,
-                                time.monotonic())
-            for name, (p, bag, started) in list(active.items()):
-                if not p.gone():
-                    continue
-                del active[name]
-                if p.returncode != 0:
-                    failed.append(name)
-                    print('paper: run %s failed:\n%s' % (name, p.tail(12)), file=sys.stderr)
-                else:
-                    bags.append(bag)
-                    print('paper: run %s done in %.0f s (%s)'
-                          % (name, time.monotonic() - started, p.tail(1).strip()),
-                          file=sys.stderr)
-            time.sleep(0.2)
-    finally:
-        # Ctrl-C: each launch stops its graph in order and closes its bag.
-        processes.stop([p for p, _, _ in active.values()], signal.SIGINT, 120.0)
-    if failed:
-        raise LaunchError('paper: run(s) %s failed; the report needs all four' % ', '.join(failed))
-    wall_runs = time.monotonic() - t0
-    print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
-          file=sys.stderr)
-    path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
-                        extras=not args.no_extras, seeds=args.seeds,
-                        extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
-                        progress=lambda text: print('paper: %s' % text, file=sys.stderr))
-    print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
-    return 0
-
-
-def register(sub):
-    """
-    Add ``launch``, ``paper`` and ``param`` to the command line.
-    """
-    from rosmotor.cli import add_run_flags
-    p = sub.add_parser('launch', help='run the ROS 2 node graph, recorded to a bag')
-    add_run_flags(p)
-    p.add_argument('--composed', action='store_true',
-                   help='all nodes in one process on one executor')
-    p.add_argument('--from-bag', metavar='BAG',
-                   help='re-run the experiment a bag recorded (flags still override)')
-    p.add_argument('--quiet', action='store_true', help='no progress line')
-    p.set_defaults(func=cmd_launch)
-
-    p = sub.add_parser('paper', help="the four paper runs through the graph, then the report")
-    p.add_argument('--out', metavar='DIR', help='output directory (default paper/<time>)')
-    p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file (default paper.yaml)')
-    p.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
-                   help='set any node parameter for all four runs (repeatable)')
-    p.add_argument('--duration', type=float, metavar='S', help='simulated seconds per run')
-    p.add_argument('--multi-process', action='store_true',
-                   help='one process per node (default: each run composed in one process)')
-    p.add_argument('--jobs', type=int, metavar='N',
-                   help='runs at a time (default: one per core)')
-    p.add_argument('--no-extras', action='store_true',
-                   help='skip the Monte-Carlo and excitation runs of the report')
-    p.add_argument('--seeds', type=int, default=PAPER_SEEDS, metavar='N',
-                   help='noise seeds of the Monte-Carlo runs (default %d)' % PAPER_SEEDS)
-    p.add_argument('--extras-duration', type=float, default=PAPER_EXTRAS_DURATION, metavar='S',
-                   help='simulated seconds of the Monte-Carlo and excitation runs '
-                   '(default %g)' % PAPER_EXTRAS_DURATION)
-    p.set_defaults(func=cmd_paper)
-
-    p = sub.add_parser('param', help='parameters of a running node')
-    psub = p.add_subparsers(dest='action', metavar='ACTION')
-    psub.required = True
-    s = psub.add_parser('set', help='set a parameter of a running node')
-    s.add_argument('node', help='node name, e.g. /controller')
-    s.add_argument('name', help='parameter name, e.g. active_observer')
-    s.add_argument('value', help='new value (YAML syntax: 1.5, text, [a, b])')
-    s.add_argument('--timeout', type=float, default=10.0,
-                   help='seconds to wait for the node (default 10)')
-    s.set_defaults(func=cmd_param)

@@ -17,9 +17,10 @@ import tempfile
 import time
 
 from rosmotor import config as config_mod
-from rosmotor import domains, msgs, processes
-from rosmotor.bag import BagError, BagWriter, read_raw, run_info
 from rosmotor.core.loop import Clock
+from rosmotor.graph import domains, processes
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagError, BagWriter, check_bag_path, read_raw, run_info
 
 
 def _load(path):
@@ -154,7 +155,7 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     Returns the exit code (0 when every tick was re-estimated).
     """
     from rclpy.node import Node
-    from rosmotor.launch import check_bag_path, executable
+    from rosmotor.graph.launch import executable
     from rosmotor.nodes.base import LOCKSTEP_QOS, MSG_TYPES
     run, raw, cfg, n = _load(path)
     check_bag_path(out)

@@ -13,10 +13,9 @@ import os
 import sys
 
 
-from rosmotor import config as config_mod
-from rosmotor import msgs
-from rosmotor.bag import BagError, read_raw, run_info, scan_stream, write_error
 from rosmotor.config import dump_yaml
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagError, read_raw, run_info, scan_stream, write_error
 
 
 def scan_mcap(path):
@@ -146,57 +145,3 @@ def bag_info(path, stream=sys.stdout, err=None):
     w(''.join('  ' + line + '\n' for line in dump_yaml(
         cfg, default_flow_style=None).splitlines()))
     return code
-
-
-def cmd_bag(args):
-    """
-    ``rosmotor bag info BAG``.
-    """
-    return bag_info(args.bag)
-
-
-def cmd_replay(args):
-    """
-    ``rosmotor replay BAG``: publish, or re-estimate with ``--observer``.
-    """
-    from rosmotor import replay
-    if args.observer:
-        if not args.out_bag:
-            from rosmotor.cli import UsageError
-            raise UsageError('replay --observer needs --bag OUT for what the observer '
-                             'estimates')
-        return replay.reestimate(args.input, args.observer, args.param, args.out_bag,
-                                 show_progress=not args.quiet)
-    return replay.publish(args.input, topics=args.topic or None, rate=args.rate,
-                          show_progress=not args.quiet, wait=args.wait)
-
-
-def register(sub):
-    """
-    Add ``bag`` and ``replay`` to the command line.
-    """
-    p = sub.add_parser('bag', help='inspect bags')
-    bsub = p.add_subparsers(dest='action', metavar='ACTION')
-    bsub.required = True
-    i = bsub.add_parser('info', help='topics, counts, sim-time span, the run configuration')
-    i.add_argument('bag', help='bag directory')
-    i.set_defaults(func=cmd_bag)
-
-    r = sub.add_parser('replay', help='replay a bag on the sim clock, or re-run an observer '
-                       'on its data')
-    r.add_argument('input', metavar='BAG', help='recorded bag')
-    r.add_argument('--topic', action='append', metavar='TOPIC',
-                   help='replay only this topic (repeatable; /clock always)')
-    r.add_argument('--rate', type=float, default=1.0, metavar='RTF',
-                   help='simulated seconds per wall second (default 1; 0: as fast as '
-                   'possible, where a slow subscriber may miss messages, as with ros2 bag play)')
-    r.add_argument('--wait', type=float, default=2.0, metavar='SEC',
-                   help='wait up to SEC for subscribers before publishing (default 2)')
-    r.add_argument('--observer', choices=config_mod.OBSERVERS,
-                   help='drive a fresh observer node with the recorded inputs')
-    r.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
-                   help='observer parameter for the re-estimation (repeatable)')
-    r.add_argument('--bag', dest='out_bag', metavar='OUT',
-                   help='bag for what the fresh observer estimates')
-    r.add_argument('--quiet', action='store_true', help='no progress line')
-    r.set_defaults(func=cmd_replay)

@@ -1,0 +1,3 @@
+"""
+The command line: :mod:`~rosmotor.cli.main` and one module per command.
+"""

@@ -1,0 +1,36 @@
+"""
+``rosmotor compare``: metrics, figures and a report from any rosmotor bags.
+
+matplotlib and the analysis modules are imported inside the handler only.
+"""
+import os
+
+
+def cmd_compare(args):
+    """
+    ``rosmotor compare BAG... --out DIR``.
+    """
+    from rosmotor.analysis.report import check_window, compare
+    check_window(args.window)
+    out = compare(args.bags, args.out, window_start=args.window,
+                  jobs=args.jobs or os.cpu_count() or 1)
+    print('compare: %d run(s) -> %s (%d figures), %s'
+          % (len(out['metrics']), out['metrics_path'], len(out['figures']), out['report']))
+    return 0
+
+
+def register(sub):
+    """
+    Add ``compare`` to the subcommand parsers ``sub``.
+    """
+    p = sub.add_parser('compare', help='offline comparison of bags: metrics, figures, report',
+                       description='Reads rosmotor bags and writes DIR/metrics.json, the '
+                       "paper's figures F1-F4 per run and I&I vs SM overlays (PNG) and "
+                       'DIR/report.md.')
+    p.add_argument('bags', nargs='+', metavar='BAG', help='rosmotor bag directories')
+    p.add_argument('--out', required=True, metavar='DIR', help='output directory')
+    p.add_argument('--window', type=float, default=10.0, metavar='S',
+                   help='start of the metrics window [s] (default 10)')
+    p.add_argument('--jobs', type=int, default=0, metavar='N',
+                   help='processes reading the bags (default: one per CPU)')
+    p.set_defaults(func=cmd_compare)

@@ -1,0 +1,58 @@
+"""
+The ``rosmotor`` command line: one module per command, each with ``register(sub)``.
+
+Every subcommand reports bad input as one line naming what is wrong and exits
+non-zero (:class:`rosmotor.errors.RosmotorError` and its exit code); tracebacks
+are for bugs only. The command modules import rclpy and matplotlib inside their
+handlers only.
+"""
+import argparse
+import os
+import sys
+
+from rosmotor.cli import (bag, bench, compare, launch, paper, paper_report, param, reference,
+                          replay, sweep)
+from rosmotor.core.loop import DivergenceError
+from rosmotor.errors import RosmotorError
+
+COMMANDS = (reference, launch, paper, param, bag, replay, compare, sweep, paper_report, bench)
+
+
+def build_parser():
+    """
+    The argument parser of every subcommand.
+    """
+    p = argparse.ArgumentParser(prog='rosmotor', description=(
+        'I&I, sliding-mode and other adaptive observers in a ROS 2 closed loop '
+        '(Ortega, Fang, Romero).'))
+    sub = p.add_subparsers(dest='command', metavar='COMMAND')
+    sub.required = True
+    for module in COMMANDS:
+        module.register(sub)
+    return p
+
+
+def main(argv=None):
+    """
+    Entry point of the ``rosmotor`` console script.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except DivergenceError as e:
+        print('rosmotor: %s; run stopped' % e, file=sys.stderr)
+        return 3
+    except RosmotorError as e:
+        print('rosmotor: %s%s' % (e.prefix, e), file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print('rosmotor: interrupted', file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # The reader of our output went away (``| head``): stop quietly, as cat does.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""
+``rosmotor paper``: the paper runs through the ROS 2 graph, then the report.
+"""
+import os
+import signal
+import sys
+import time
+
+from rosmotor import config as config_mod
+from rosmotor.analysis.report import PAPER_EXTRAS_DURATION, PAPER_SEEDS
+from rosmotor.graph import processes
+from rosmotor.graph.launch import LaunchError
+
+
+def cmd_paper(args):
+    """
+    ``rosmotor paper``: the four paper runs through the ROS 2 graph, then the report.
+    """
+    from rosmotor.analysis.report import paper_configs, paper_report
+    out = os.path.abspath(args.out or os.path.join(
+        'paper', time.strftime('%Y%m%d-%H%M%S')))
+    if os.path.exists(os.path.join(out, 'bags')):
+        raise LaunchError('paper: %s already holds bags (choose a new --out)' % out)
+    overrides = [config_mod.parse_override(p) for p in args.param]
+    if args.duration is not None:
+        overrides.append(('sim_clock.duration', args.duration))
+    runs = paper_configs(args.config, overrides)   # refuses bad values before any output
+    os.makedirs(os.path.join(out, 'bags'))
+    exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+    jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
+    pending = list(runs)
+    active = {}
+    bags, failed = [], []
+    t0 = time.monotonic()
+    env = dict(os.environ)
+    env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
+    try:
+        while pending or active:
+            while pending and len(active) < jobs:
+                name, cfg = pending.pop(0)
+                bag = os.path.join(out, 'bags', name)
+                cfg_file = os.path.join(out, 'bags', name + '.yaml')
+                with open(cfg_file, 'w', encoding='utf-8') as f:
+                    f.write(config_mod.to_params_yaml(cfg))
+                cmd = [exe, 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
+                if not args.multi_process:
+                    cmd.append('--composed')
+                print('paper: run %s started' % name, file=sys.stderr)
+                active[name] = (processes.start(name, cmd, env, log=bag + '.log'), bag,
+                                time.monotonic())
+            for name, (p, bag, started) in list(active.items()):
+                if not p.gone():
+                    continue
+                del active[name]
+                if p.returncode != 0:
+                    failed.append(name)
+                    print('paper: run %s failed:\n%s' % (name, p.tail(12)), file=sys.stderr)
+                else:
+                    bags.append(bag)
+                    print('paper: run %s done in %.0f s (%s)'
+                          % (name, time.monotonic() - started, p.tail(1).strip()),
+                          file=sys.stderr)
+            time.sleep(0.2)
+    finally:
+        # Ctrl-C: each launch stops its graph in order and closes its bag.
+        processes.stop([p for p, _, _ in active.values()], signal.SIGINT, 120.0)
+    if failed:
+        raise LaunchError('paper: run(s) %s failed; the report needs all four' % ', '.join(failed))
+    wall_runs = time.monotonic() - t0
+    print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
+          file=sys.stderr)
+    path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
+                        extras=not args.no_extras, seeds=args.seeds,
+                        extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
+                        progress=lambda text: print('paper: %s' % text, file=sys.stderr))
+    print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
+    return 0
+
+
+def register(sub):
+    """
+    Add ``paper`` to the subcommand parsers ``sub``.
+    """
+    p = sub.add_parser('paper', help="the four paper runs through the graph, then the report")
+    p.add_argument('--out', metavar='DIR', help='output directory (default paper/<time>)')
+    p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file (default paper.yaml)')
+    p.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
+                   help='set any node parameter for all four runs (repeatable)')
+    p.add_argument('--duration', type=float, metavar='S', help='simulated seconds per run')
+    p.add_argument('--multi-process', action='store_true',
+                   help='one process per node (default: each run composed in one process)')
+    p.add_argument('--jobs', type=int, metavar='N',
+                   help='runs at a time (default: one per core)')
+    p.add_argument('--no-extras', action='store_true',
+                   help='skip the Monte-Carlo and excitation runs of the report')
+    p.add_argument('--seeds', type=int, default=PAPER_SEEDS, metavar='N',
+                   help='noise seeds of the Monte-Carlo runs (default %d)' % PAPER_SEEDS)
+    p.add_argument('--extras-duration', type=float, default=PAPER_EXTRAS_DURATION, metavar='S',
+                   help='simulated seconds of the Monte-Carlo and excitation runs '
+                   '(default %g)' % PAPER_EXTRAS_DURATION)
+    p.set_defaults(func=cmd_paper)

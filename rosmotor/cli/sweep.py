@@ -1,0 +1,68 @@
+"""
+``rosmotor sweep``: batch runs of the reference loop over a parameter grid.
+"""
+import os
+import sys
+
+from rosmotor import config as config_mod
+from rosmotor.cli.common import overrides, UsageError
+from rosmotor.progress import TickProgress
+
+
+def cmd_sweep(args):
+    """
+    ``rosmotor sweep --param NODE.NAME --values V1,V2,... --out DIR``.
+    """
+    from rosmotor.analysis import sweep
+    from rosmotor.sim.batch import BatchError
+    try:
+        values = sweep.parse_values(args.values)
+        sweep.check_param(args.param)
+    except sweep.SweepError as e:
+        raise UsageError(str(e))
+    prog = None if args.quiet else TickProgress(sys.stderr, label='sweep')
+    try:
+        result = sweep.run_sweep(args.param, values, noise=args.noise, seeds=args.seeds,
+                                 duration=args.duration, config=args.config,
+                                 overrides=overrides(args.set), observer=args.observer,
+                                 jobs=args.jobs or os.cpu_count() or 1, progress=prog)
+    except (sweep.SweepError, BatchError) as e:
+        raise UsageError(str(e))
+    paths = sweep.write(result, args.out)
+    w, st = result['window'], result['stats']
+    text = ('no run diverged' if w['first_diverged'] is None
+            else 'first divergence on the grid at %g' % w['first_diverged'])
+    if 'reproduces' in w:
+        text += '; paper window (0, %g] %s (%s)' % (w['claimed'], sweep.verdict_text(w),
+                                                    w['verdict'])
+    print('sweep: %d runs, %s; %.1f run-s per wall s -> %s'
+          % (st['runs'], text, st['throughput'], ', '.join(paths)))
+    return 0
+
+
+def register(sub):
+    """
+    Add ``sweep`` to the subcommand parsers ``sub``.
+    """
+    p = sub.add_parser('sweep', help='batch runs of the reference loop over a parameter grid',
+                       description='Runs the reference loop, vectorised over the batch, for '
+                       'every value and noise seed; writes DIR/sweep.json, sweep.md and '
+                       'sweep.png (observer error and divergence against the parameter).')
+    p.add_argument('--param', required=True, metavar='NODE.NAME',
+                   help='numeric parameter to sweep, e.g. %s.k1' % config_mod.OBSERVERS[0])
+    p.add_argument('--values', required=True, metavar='V1,V2,...',
+                   help='values (items may be LO:HI:N for N evenly spaced values)')
+    p.add_argument('--noise', type=float, metavar='A', help='noise amplitude a')
+    p.add_argument('--seeds', type=int, default=1, metavar='N',
+                   help='noise seeds per value (seed, seed+1, ...; default 1)')
+    p.add_argument('--duration', type=float, metavar='S', help='simulated seconds')
+    p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file')
+    p.add_argument('--observer', choices=config_mod.OBSERVERS,
+                   help='active observer (default: the swept one, else the config\'s)')
+    p.add_argument('--set', action='append', default=[], metavar='NODE.NAME=VALUE',
+                   help='fixed setting for every run, e.g. sim_clock.dt=1e-4 (repeatable)')
+    p.add_argument('--jobs', type=int, default=0, metavar='N',
+                   help='worker processes (default: one per CPU)')
+    p.add_argument('--out', required=True, metavar='DIR', help='output directory')
+    p.add_argument('--quiet', action='store_true', help='no progress line')
+    p.set_defaults(func=cmd_sweep)
