@@ -35,13 +35,13 @@ def register(sub):
     """
     Add ``paper-report`` to the subcommand parsers ``sub``.
     """
-    p = sub.add_parser('paper-report', help="the paper's report from the four paper bags",
+    p = sub.add_parser('paper-report', help="the paper's report from the paper bags",
                        description='Comparison, the section 3.4 claims checked and the runs '
                        'beyond the paper (Monte-Carlo over noise seeds, a persistently '
                        'exciting reference).')
-    p.add_argument('bags', nargs='*', metavar='BAG', help='bags of the four paper runs')
+    p.add_argument('bags', nargs='*', metavar='BAG', help='bags of the paper runs')
     p.add_argument('--reference', action='store_true',
-                   help='record the four runs with the reference loop first')
+                   help='record the paper runs with the reference loop first')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory')
     p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file')
     p.add_argument('--duration', type=float, metavar='S',
