@@ -285,20 +285,19 @@ def test_paper_report_command_needs_bags_or_reference(rosmotor_bin, tmp_path):
 @pytest.mark.timeout(120)
 def test_fast_decoding_equals_the_bag_reader(bags):
     """The vectorised JointState decoding gives exactly what rosmotor.wire.bag.Run decodes."""
-    from rosmotor.analysis.metrics import fast_series
     from rosmotor.wire import msgs
     run = Run(bags['swap'])
     for topic in run.raw:
         if topic in ('/clock', '/controller/active_observer'):
             continue
-        fast, slow = fast_series(run.raw[topic]), run.series(topic)
+        fast, slow = msgs.decode_joint_states(run.raw[topic]), run.series(topic)
         assert fast is not None, topic
         for key in ('t', 'stamp_ns', 'position', 'velocity', 'effort'):
             np.testing.assert_array_equal(fast[key], slow[key], err_msg=topic)
         assert fast['frame_id'] == slow['frame_id']
     # Messages of different layouts are left to the bag reader.
     mixed = [(0, msgs.torque(0, 1.0, 'ii_observer')), (1, msgs.torque(1, 2.0, 'other'))]
-    assert fast_series(mixed) is None
+    assert msgs.decode_joint_states(mixed) is None
 
 
 def _compare(rosmotor_bin, args, timeout=110):

@@ -260,3 +260,12 @@ def test_fast_layouts_agree_with_the_general_parser():
     assert len(same_size) == len(msgs.measurement(0, 0.0))
     assert msgs.Shape(1).decode(same_size) is None
     assert msgs.joint_values(same_size) == (17, (5.0,), (), ())
+
+
+def test_restamper_gives_the_encoder_bytes_with_another_stamp():
+    """The skeleton's re-stamped templates are the messages the encoder writes."""
+    for make in (lambda s: msgs.measurement(s, 0.25), lambda s: msgs.torque(s, 1.5, 'x'),
+                 lambda s: msgs.encode_clock(s)):
+        again = msgs.restamper(make(0))
+        for stamp in (0, 1, 999999999, 1000000000, 150 * 10 ** 9 - 10 ** 6):
+            assert again(stamp) == make(stamp)

@@ -31,88 +31,10 @@ WINDOW_START = 10.0
 SETTLING_BAND = 0.02
 
 
-def _marker(i):
-    return 1.0e-300 * (1.0 + 0.125 * i)
-
-
-def fast_series(raw):
-    """
-    Decode the JointState messages of one topic with numpy, or None if they vary in layout.
-
-    The messages of a lockstep topic share one layout (same frame_id length,
-    names and array sizes); then every field sits at the same offset in every
-    message and a column is one strided view. The layout is found by encoding
-    a template of the first message, and every byte that is not a stamp, a
-    frame_id character or a number is checked to be the template's.
-
-    Parameters
-    ----------
-    raw : list of tuple
-        ``[(log_time_ns, bytes), ...]`` of one topic.
-
-    Returns
-    -------
-    dict or None
-        As :meth:`rosmotor.wire.bag.Run.series`.
-    """
-    if not raw:
-        return None
-    datas = [d for _, d in raw]
-    size = len(datas[0])
-    if any(len(d) != size for d in datas):
-        return None
-    m0 = msgs.decode_joint_state(datas[0])
-    counts = (len(m0.position), len(m0.velocity), len(m0.effort))
-    fields, i = [], 0
-    for c in counts:
-        fields.append(tuple(_marker(i + j) for j in range(c)))
-        i += c
-    tpl = msgs.encode_joint_state(0, fields[0], fields[1], fields[2], names=m0.names,
-                                  frame_id=m0.frame_id)
-    if len(tpl) != size:
-        return None
-    buf = np.frombuffer(b''.join(datas), dtype=np.uint8).reshape(len(datas), size)
-    fixed = np.ones(size, dtype=bool)
-    fixed[4:12] = False                      # header stamp (after the 4-byte encapsulation)
-    nf = len(m0.frame_id.encode('utf-8'))
-    fixed[16:16 + nf] = False               # frame_id characters (after its length)
-    offsets = []
-    for vals in fields:
-        if not vals:
-            offsets.append(None)
-            continue
-        off = tpl.find(np.array(vals, dtype='<f8').tobytes())
-        if off < 0:
-            return None
-        fixed[off:off + 8 * len(vals)] = False
-        offsets.append(off)
-    tb = np.frombuffer(tpl, dtype=np.uint8)
-    if not (buf[:, fixed] == tb[fixed]).all():
-        return None
-    sec = np.ascontiguousarray(buf[:, 4:8]).view('<i4')[:, 0].astype(np.int64)
-    nsec = np.ascontiguousarray(buf[:, 8:12]).view('<u4')[:, 0].astype(np.int64)
-    stamp = sec * 1000000000 + nsec
-    out = {'t': stamp * 1e-9, 'stamp_ns': stamp}
-    for name, off, c in zip(('position', 'velocity', 'effort'), offsets, counts):
-        if off is None:
-            out[name] = np.zeros((len(datas), 0))
-        else:
-            out[name] = np.ascontiguousarray(buf[:, off:off + 8 * c]).view('<f8').reshape(
-                len(datas), c).astype(float)
-    if nf:
-        chars = np.ascontiguousarray(buf[:, 16:16 + nf]).view('S%d' % nf)[:, 0]
-        uniq, inv = np.unique(chars, return_inverse=True)
-        names = np.array([u.decode('utf-8') for u in uniq], dtype=object)
-        out['frame_id'] = list(names[inv.ravel()])
-    else:
-        out['frame_id'] = [''] * len(datas)
-    return out
-
-
 def _series(run, topic):
     if topic not in run.raw:
         raise BagError('bag %s: has no topic %s' % (run.path, topic))
-    s = fast_series(run.raw[topic])
+    s = msgs.decode_joint_states(run.raw[topic])
     return s if s is not None else run.series(topic)
 
 
