@@ -7,6 +7,7 @@ of ``../shared/ros2cli`` that ``scripts/_env.sh`` installs into the environment)
 SIGINT and waits for its node: these tests stop such graphs every way a user
 can and count the processes left (there must be none).
 """
+import contextlib
 import os
 import shutil
 import signal
@@ -121,12 +122,31 @@ def _none_left(ws, timeout=30.0):
     return left
 
 
-def _kill(pids):
-    for pid in pids:
+def _nothing_left(ws):
+    """
+    Processes of the workspace still alive (killed here, so that none outlives the test).
+    """
+    left = _procs_of(ws)
+    for pid in left:
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+    return left
+
+
+@contextlib.contextmanager
+def _launched(ws, domain, args):
+    """
+    A background ``rosmotor launch`` of the workspace, killed by PID if the block leaves it.
+    """
+    p = _launch(ws, domain, args)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 @pytest.mark.timeout(900)
@@ -147,23 +167,16 @@ def test_ros2_knows_every_executable(ws):
 def test_normal_end_through_ros2_run_leaves_nothing(ws, domain, tmp_path):
     bag, ref = str(tmp_path / 'g'), str(tmp_path / 'ref')
     run = ['--duration', '3', '--noise', '3e-4']
-    p = _launch(ws, domain, run + ['--bag', bag])
     seen = {}
-    try:
+    with _launched(ws, domain, run + ['--bag', bag]) as p:
         wait_for_ticks(p, 200)
         seen = _ros2_run_nodes(ws)
         out, err = p.communicate(timeout=240)
         t_end = time.monotonic()
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert set(seen) == set(NODES), 'not started through ros2 run: %s' % seen
     assert p.returncode == 0, err
     assert 'did not stop' not in err and 'leftover' not in err, err
-    left = _procs_of(ws)
-    _kill(left)
-    assert left == [], 'processes left after the launcher ended'
+    assert _nothing_left(ws) == [], 'processes left after the launcher ended'
     assert all(not os.path.exists('/proc/%d' % pid) for pid in seen.values())
     assert time.monotonic() - t_end < 5.0
     subprocess.run([ws['rosmotor'], 'reference', '--quiet', '--bag', ref] + run,
@@ -175,8 +188,7 @@ def test_normal_end_through_ros2_run_leaves_nothing(ws, domain, tmp_path):
 @pytest.mark.parametrize('how', ['ctrl-c', 'sigterm'])
 def test_stop_through_ros2_run_is_ordered_and_complete(how, ws, domain, tmp_path):
     bag = str(tmp_path / 'g')
-    p = _launch(ws, domain, ['--duration', '60', '--bag', bag])
-    try:
+    with _launched(ws, domain, ['--duration', '60', '--bag', bag]) as p:
         wait_for_ticks(p, 1500)
         t0 = time.monotonic()
         if how == 'ctrl-c':
@@ -185,13 +197,7 @@ def test_stop_through_ros2_run_is_ordered_and_complete(how, ws, domain, tmp_path
             p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=120)
         took = time.monotonic() - t0
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    left = _procs_of(ws)
-    _kill(left)
-    assert left == [], 'processes left after the stop'
+    assert _nothing_left(ws) == [], 'processes left after the stop'
     assert p.returncode == (130 if how == 'ctrl-c' else 143), err
     assert 'did not stop' not in err, err
     assert took < 15.0, 'the stop took %.1f s' % took
@@ -206,18 +212,11 @@ def test_stop_through_ros2_run_is_ordered_and_complete(how, ws, domain, tmp_path
 @pytest.mark.timeout(300)
 def test_node_that_dies_under_ros2_run_ends_the_run_cleanly(ws, domain, tmp_path):
     bag = str(tmp_path / 'g')
-    p = _launch(ws, domain, ['--duration', '60', '--bag', bag])
-    try:
+    with _launched(ws, domain, ['--duration', '60', '--bag', bag]) as p:
         wait_for_ticks(p, 1000)
         os.kill(_ros2_run_nodes(ws)['plant'], signal.SIGKILL)
         out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    left = _procs_of(ws)
-    _kill(left)
-    assert left == []
+    assert _nothing_left(ws) == []
     assert p.returncode == 1 and 'node plant exited' in err, err
     assert 'did not stop' not in err, err
     n = len(Run(bag).raw['/clock'])
@@ -227,19 +226,12 @@ def test_node_that_dies_under_ros2_run_ends_the_run_cleanly(ws, domain, tmp_path
 @pytest.mark.timeout(300)
 def test_second_ctrl_c_kills_everything(ws, domain, tmp_path):
     bag = str(tmp_path / 'g')
-    p = _launch(ws, domain, ['--duration', '60', '--bag', bag])
-    try:
+    with _launched(ws, domain, ['--duration', '60', '--bag', bag]) as p:
         wait_for_ticks(p, 1000)
         os.killpg(p.pid, signal.SIGINT)
         os.killpg(p.pid, signal.SIGINT)
         out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    left = _procs_of(ws)
-    _kill(left)
-    assert left == []
+    assert _nothing_left(ws) == []
     assert p.returncode == 130, err
     assert 'Traceback' not in err
     # Whatever the bag holds is said as `bag info` reads it.
@@ -253,20 +245,14 @@ def test_killed_launcher_leaves_no_node_and_a_closed_bag(ws, domain, tmp_path):
     recorder closes the bag with the ticks it holds (README, "Stopping").
     """
     bag = str(tmp_path / 'g')
-    p = _launch(ws, domain, ['--duration', '60', '--bag', bag])
-    try:
+    with _launched(ws, domain, ['--duration', '60', '--bag', bag]) as p:
         wait_for_ticks(p, 1000)
         nodes = _ros2_run_nodes(ws)
         assert set(nodes) == set(NODES), nodes
         p.kill()
         p.wait(timeout=30)
-        left = _none_left(ws, timeout=30.0)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    _kill(left)
-    assert left == [], 'processes outlived the killed launcher'
+        _none_left(ws, timeout=30.0)
+    assert _nothing_left(ws) == [], 'processes outlived the killed launcher'
     run = Run(bag)
     n = len(run.raw['/clock'])
     assert n >= 1000
@@ -277,8 +263,6 @@ def test_killed_launcher_leaves_no_node_and_a_closed_bag(ws, domain, tmp_path):
 def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
     bag = str(tmp_path / 'live')
     env = _env(ws, domain)
-    p = _launch(ws, domain, ['--duration', '30', '--bag', bag,
-                             '--param', 'sim_clock.real_time_factor=1.0'])
 
     def ros2(*args, timeout=60):
         return subprocess.run(['ros2'] + list(args), env=env, capture_output=True, text=True,
@@ -287,7 +271,8 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
     def param(verb, *args):
         # Without the daemon (it would outlive the test); discovery gets a few seconds.
         return ros2('param', verb, '--no-daemon', '--spin-time', '3', *args)
-    try:
+    args = ['--duration', '30', '--bag', bag, '--param', 'sim_clock.real_time_factor=1.0']
+    with _launched(ws, domain, args) as p:
         wait_for_ticks(p, 200)
         # Discovery without the daemon takes its time on a loaded machine: ask until all show.
         deadline, names = time.monotonic() + 60.0, []
@@ -309,13 +294,7 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
         assert 'sm_observer' in got.stdout, got.stdout
         os.killpg(p.pid, signal.SIGINT)
         out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    left = _procs_of(ws)
-    _kill(left)
-    assert left == []
+    assert _nothing_left(ws) == []
     assert p.returncode == 130, err
     run = Run(bag)
     swaps = run.strings('/controller/active_observer')
