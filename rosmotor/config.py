@@ -430,7 +430,12 @@ def with_observer(path, overrides, observer, base=None):
     the configuration does not run it yet.
     """
     overrides = list(overrides)
-    running = list(load(path, overrides, base=base)['controller']['observers'])
+    given = [v for k, v in overrides if k.lstrip('/') == 'controller.observers']
+    if given:
+        running = coerce('controller', 'observers', given[-1])
+    else:
+        # Not from ``overrides``: those may be valid only once the observer runs.
+        running = list(load(path, base=base)['controller']['observers'])
     if observer not in running:
         overrides.append(('controller.observers', running + [observer]))
     return overrides + [('controller.active_observer', observer)]

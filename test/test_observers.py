@@ -98,14 +98,18 @@ def test_one_run_at_a_time_path_gives_the_vectorised_metrics(monkeypatch):
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize('mode', [[], ['--composed']], ids=['multi-process', 'composed'])
 def test_ekf_through_the_graph_equals_the_reference(mode, tmp_path, ros_env):
-    run = ['--observer', 'ekf_observer', '--noise', '3e-4', '--duration', '2', '--quiet']
+    # The EKF starts, and a scheduled swap hands over to I&I at 1 s and back at 1.5 s.
+    run = ['--observer', 'ekf_observer', '--noise', '3e-4', '--duration', '2', '--quiet',
+           '--param', 'controller.swap_schedule=1.0:ii_observer, 1.5:ekf_observer']
     ref, bag = str(tmp_path / 'ref'), str(tmp_path / 'g')
     rosmotor(['reference', '--bag', ref] + run, ros_env)
     rosmotor(['launch', '--bag', bag] + run + mode, ros_env)
     assert_same_bag(ref, bag)
     r = Run(bag)
     assert r.config['controller']['observers'] == THREE
-    assert set(r.series('/controller/torque')['frame_id']) == {'ekf_observer'}
+    frames = r.series('/controller/torque')['frame_id']
+    assert set(frames[:1000]) == set(frames[1500:]) == {'ekf_observer'}
+    assert set(frames[1000:1500]) == {'ii_observer'}
     assert len(r.raw['/ekf_observer/parameters']) == 2000
 
 
