@@ -10,12 +10,13 @@ import argparse
 import os
 import sys
 
-from rosmotor.cli import (bag, bench, compare, launch, paper, paper_report, param, reference,
-                          replay, sweep)
+from rosmotor.cli import (bag, bench, compare, grid, launch, paper, paper_report, param,
+                          reference, replay, sweep)
 from rosmotor.core.loop import DivergenceError
 from rosmotor.errors import RosmotorError
 
-COMMANDS = (reference, launch, paper, param, bag, replay, compare, sweep, paper_report, bench)
+COMMANDS = (reference, launch, paper, param, bag, replay, compare, sweep, grid, paper_report,
+            bench)
 
 
 def build_parser():

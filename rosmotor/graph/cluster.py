@@ -1,0 +1,534 @@
+"""
+Runs on a Dask cluster (SPEC section 8): the client, graph runs as tasks, bag transfer.
+
+A graph run is one task. On its worker it leases a ROS domain, runs
+``rosmotor launch`` (composed or multi-process) as a subprocess with
+localhost-only discovery, and records the bag in a local temporary directory.
+When the worker can see the client's output directory (a probe file the client
+wrote there is readable with the right token), the finished bag is moved
+there; otherwise the bag directory comes back to the client as a tar archive in
+memory and the client writes it. A bag appears under its final name only once
+it is complete, so an interrupted or failed run never leaves a partial bag
+where a finished one is expected.
+
+Batch chunks of the sweeps go to the cluster as tasks of
+:func:`rosmotor.sim.batch.simulate_batch`; every run carries its own seed, so
+the results do not depend on which worker runs which chunk.
+
+Everything scheduling, transport and retrying is Dask's: futures,
+``as_completed``, ``workers=`` restrictions and the scheduler's rescheduling of
+the tasks of a worker that died. ``distributed`` is imported by the functions
+that need it only.
+"""
+import io
+import os
+import shutil
+import signal
+import sys
+import tarfile
+import tempfile
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from rosmotor import config as config_mod
+from rosmotor.errors import RosmotorError
+from rosmotor.graph import domains, processes
+
+#: The environment variable Dask itself reads for the scheduler's address.
+SCHEDULER_ENV = 'DASK_SCHEDULER_ADDRESS'
+#: Seconds to wait for a scheduler before giving up.
+CONNECT_TIMEOUT_S = 10.0
+#: Log lines of a failed run shown on the client.
+TAIL_LINES = 12
+#: Seconds between progress reports of a running graph run.
+REPORT_PERIOD_S = 1.0
+#: Seconds a graph run gets to close its bag after a stop (Ctrl-C on the client).
+STOP_TIMEOUT_S = 60.0
+PROBE_PREFIX = '.rosmotor-probe-'
+
+
+class ClusterError(RosmotorError):
+    """
+    The cluster cannot be used (no scheduler at the address, no workers); one line.
+    """
+
+
+class RunFailed(Exception):
+    """
+    A graph run that failed on a worker: its name, the worker and its last log lines.
+
+    Raised on the worker and sent back to the client by Dask (so it pickles
+    through its ``args``).
+    """
+
+    def __init__(self, name, worker, tail):
+        super().__init__(name, worker, tail)
+        self.name, self.worker, self.tail = name, worker, tail
+
+    def __str__(self):
+        return 'run %s failed on worker %s:\n%s' % (self.name, self.worker, self.tail)
+
+
+class RunStopped(Exception):
+    """
+    A graph run stopped because the client asked all runs to stop.
+    """
+
+
+def scheduler_address(address=None):
+    """
+    The scheduler to use: ``address``, else ``$DASK_SCHEDULER_ADDRESS``, else None (local).
+    """
+    return address or os.environ.get(SCHEDULER_ENV) or None
+
+
+def connect(address, timeout=CONNECT_TIMEOUT_S):
+    """
+    A ``distributed.Client`` of the scheduler at ``address``.
+
+    Raises
+    ------
+    ClusterError
+        If no scheduler answers there within ``timeout`` seconds.
+    """
+    import logging
+    from distributed import Client
+    # A refused connection is reported here as one line, not logged by distributed too.
+    quiet = [logging.getLogger(n) for n in ('distributed.client', 'distributed.comm.core',
+                                            'distributed.core')]
+    levels = [lg.level for lg in quiet]
+    for lg in quiet:
+        lg.setLevel(logging.CRITICAL)
+    try:
+        return Client(address, timeout='%gs' % timeout, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as e:
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ClusterError('scheduler %s: not reachable within %g s (%s); start one with '
+                           '`dask scheduler` or check --scheduler / %s'
+                           % (address, timeout, why, SCHEDULER_ENV)) from None
+    finally:
+        for lg, lev in zip(quiet, levels):
+            lg.setLevel(lev)
+
+
+def local_client(workers):
+    """
+    A client of a cluster in this process: ``workers`` workers of one thread each.
+
+    A graph run's work happens in its ``rosmotor launch`` subprocess, so the
+    task threads only wait; in-process workers start in about a second (worker
+    processes take two to three times as long) and talk over ``inproc://``,
+    with no socket at all.
+    """
+    import logging
+    from distributed import Client, LocalCluster
+    domains.ensure_localhost()
+    cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1,
+                           processes=False, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster, set_as_default=False)
+
+
+def close(client):
+    """
+    Close ``client`` and, if it started one, its local cluster.
+    """
+    cluster = getattr(client, 'cluster', None)
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
+def worker_threads(client):
+    """
+    The number of task threads of the cluster's workers (at least 1).
+
+    Raises
+    ------
+    ClusterError
+        If the scheduler has no worker.
+    """
+    info = client.scheduler_info()['workers']
+    if not info:
+        raise ClusterError('scheduler %s: has no workers; start some with `dask worker %s`'
+                           % (client.scheduler.address, client.scheduler.address))
+    return max(1, sum(int(w.get('nthreads', 1)) for w in info.values()))
+
+
+# --- batch chunks ------------------------------------------------------------------------
+
+def simulate_on(client, cfgs, progress=None, chunks=None, **kw):
+    """
+    :func:`rosmotor.sim.batch.simulate_batch` over ``cfgs``, in chunks on the cluster.
+
+    Parameters
+    ----------
+    client : distributed.Client
+    cfgs : list of dict
+        Configurations of one batch structure.
+    progress : callable, optional
+        ``progress(done, total)`` in ticks, advanced as chunks finish.
+    chunks : int, optional
+        Number of chunks (default: one per worker thread).
+    **kw
+        Passed to :func:`simulate_batch`.
+
+    Returns
+    -------
+    list of BatchResult
+        One per chunk, in the order of ``cfgs`` (as
+        :func:`rosmotor.sim.batch.simulate_parallel` returns them).
+    """
+    from distributed import as_completed
+    from rosmotor.sim.batch import simulate_batch
+    n = max(1, min(int(chunks or worker_threads(client)), len(cfgs)))
+    bounds = np.linspace(0, len(cfgs), n + 1).round().astype(int)
+    futures = [client.submit(simulate_batch, cfgs[a:b], pure=False, retries=1, **kw)
+               for a, b in zip(bounds[:-1], bounds[1:])]
+    ticks = config_mod.ticks(cfgs[0])
+    try:
+        for i, _ in enumerate(as_completed(futures, loop=client.loop), 1):
+            if progress is not None:
+                progress(ticks * i // n, ticks)
+        return client.gather(futures)
+    finally:
+        client.cancel(futures)
+
+
+# --- graph runs ----------------------------------------------------------------------------
+
+def _probe_ok(probe):
+    if not probe:
+        return False
+    path, token = probe
+    try:
+        with open(path, encoding='utf-8') as f:
+            return f.read() == token
+    except OSError:
+        return False
+
+
+def write_probe(out_dir):
+    """
+    Write a probe file into ``out_dir``; returns ``(path, token)`` for :func:`graph_run`.
+    """
+    token = uuid.uuid4().hex
+    path = os.path.join(out_dir, PROBE_PREFIX + token)
+    with open(path, 'w', encoding='utf-8') as f:
+        f.write(token)
+    return path, token
+
+
+def _tar_bytes(path):
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode='w') as tar:
+        tar.add(path, arcname=os.path.basename(path))
+    return buf.getvalue()
+
+
+def _publish(dest, final):
+    # Complete copy under a hidden name first, then one rename: no partial bag at `final`.
+    tmp = os.path.join(os.path.dirname(final), '.%s.part-%s' % (os.path.basename(final),
+                                                               uuid.uuid4().hex[:8]))
+    try:
+        dest(tmp)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _this_worker():
+    try:
+        from distributed import get_worker
+        return get_worker()
+    except (ImportError, ValueError):
+        return None
+
+
+def graph_run(name, cfg, composed, out_dir, probe=None, stop=None, topic=None):
+    """
+    The task of one graph run: ``rosmotor launch`` on this worker, in a domain leased here.
+
+    Parameters
+    ----------
+    name : str
+        Run name; the bag is ``out_dir/<name>``.
+    cfg : dict
+        Its full, validated configuration.
+    composed : bool
+        All nodes in one process (else one process per node).
+    out_dir : str
+        The client's output directory.
+    probe : tuple, optional
+        ``(path, token)`` of the client's probe file: if this worker reads it,
+        the bag is written to ``out_dir`` here, otherwise it is returned.
+    stop : str, optional
+        Name of a ``distributed.Event``; once set, the run is stopped (its
+        launch closes the bag) and :class:`RunStopped` is raised.
+    topic : str, optional
+        Event topic for progress reports ``(name, ticks, total, worker)``.
+
+    Returns
+    -------
+    dict
+        ``name``, ``worker``, ``domain``, ``wall``, ``last_line``, and either
+        ``written`` (the bag's path, written by this worker) or ``tar`` (the
+        bag directory as tar bytes).
+
+    Raises
+    ------
+    RunFailed
+        If the launch failed; with the worker and the last lines of its log.
+    """
+    worker = _this_worker()
+    where = worker.address if worker is not None else 'local'
+    event = None
+    if stop is not None and worker is not None:
+        from distributed import Event
+        event = Event(stop, client=worker.client)
+    if event is not None and event.is_set():
+        raise RunStopped('run %s not started: the client stopped the grid' % name)
+    total = config_mod.ticks(cfg)
+
+    def report(ticks):
+        if topic is not None and worker is not None:
+            worker.log_event(topic, {'run': name, 'ticks': ticks, 'total': total,
+                                     'worker': where})
+
+    env = domains.child_env(base=os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = domains.LOCALHOST
+    held = domains.lease()
+    env['ROS_DOMAIN_ID'] = str(held.domain_id)
+    work = tempfile.mkdtemp(prefix='rosmotor-grid-')
+    t0 = time.monotonic()
+    try:
+        cfg_file = os.path.join(work, 'run.yaml')
+        with open(cfg_file, 'w', encoding='utf-8') as f:
+            f.write(config_mod.to_params_yaml(cfg))
+        bag = os.path.join(work, name)
+        log = os.path.join(work, 'launch.log')
+        exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+        if not os.path.exists(exe):
+            exe = shutil.which('rosmotor') or exe
+        cmd = [exe, 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
+        if composed:
+            cmd.append('--composed')
+        report(0)
+        child = processes.start(name, cmd, env, log=log)
+        last, last_report, stopped = 0, time.monotonic(), False
+        try:
+            while not child.gone():
+                time.sleep(0.1)
+                if time.monotonic() - last_report < REPORT_PERIOD_S:
+                    continue
+                last_report = time.monotonic()
+                if event is not None and event.is_set():
+                    stopped = True
+                    break
+                ticks = next((t for pid, _, _, t in domains.active_runs() if pid == child.pid),
+                             last)
+                if ticks != last:
+                    last = ticks
+                    report(ticks)
+        finally:
+            if not child.gone():
+                processes.stop([child], signal.SIGINT, STOP_TIMEOUT_S)
+        if stopped:
+            raise RunStopped('run %s stopped on worker %s' % (name, where))
+        if child.returncode != 0:
+            raise RunFailed(name, where, processes.tail_file(log, TAIL_LINES)
+                            or '    (no output; exit code %s)' % child.returncode)
+        report(total)
+        result = {'name': name, 'worker': where, 'domain': held.domain_id,
+                  'wall': time.monotonic() - t0, 'last_line': child.tail(1).strip()}
+        final = os.path.join(out_dir, name)
+        if _probe_ok(probe):
+            _publish(lambda tmp: shutil.copytree(bag, tmp), final)
+            result['written'] = final
+        else:
+            result['tar'] = _tar_bytes(bag)
+        return result
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        held.release()
+
+
+def write_returned(result, out_dir):
+    """
+    Write a bag that came back as tar bytes to ``out_dir/<name>``; returns its path.
+    """
+    final = os.path.join(out_dir, result['name'])
+
+    def extract(tmp):
+        os.makedirs(tmp)
+        with tarfile.open(fileobj=io.BytesIO(result['tar']), mode='r') as tar:
+            tar.extractall(tmp, filter='data')
+        inner = os.path.join(tmp, result['name'])
+        for n in os.listdir(inner):
+            os.rename(os.path.join(inner, n), os.path.join(tmp, n))
+        os.rmdir(inner)
+
+    _publish(extract, final)
+    return final
+
+
+class _Display:
+    """
+    One progress display of all runs on the client (ticks summed over runs).
+    """
+
+    def __init__(self, runs, stream, quiet):
+        from rosmotor.progress import TickProgress
+        self.total = {name: config_mod.ticks(cfg) for name, cfg, _ in runs}
+        self.done = dict.fromkeys(self.total, 0)
+        self.stream, self.quiet = stream, quiet
+        self.lock = threading.Lock()
+        dt = runs[0][1]['sim_clock']['dt'] if runs else 1e-3
+        self.bar = None if quiet else TickProgress(stream, dt=dt, label='grid')
+
+    def ticks(self, name, ticks):
+        with self.lock:
+            if name in self.done and not self.bar_closed():
+                self.done[name] = max(self.done[name], min(ticks, self.total[name]))
+                self.bar(sum(self.done.values()), sum(self.total.values()))
+
+    def bar_closed(self):
+        return self.bar is None or self.bar.closed
+
+    def say(self, text):
+        with self.lock:
+            bar = getattr(self.bar, '_bar', None)
+            if bar is not None:
+                bar.write(text, file=self.stream)
+            else:
+                self.stream.write(text + '\n')
+                self.stream.flush()
+
+    def close(self):
+        with self.lock:
+            if not self.bar_closed():
+                self.bar(sum(self.done.values()), sum(self.total.values()), final=True)
+
+
+def run_graphs(client, runs, out_dir, stream=None, quiet=False):
+    """
+    Run graph runs on the cluster; each bag lands in ``out_dir/<name>``.
+
+    Every run is a task (:func:`graph_run`). A run whose task fails is
+    submitted once more, restricted to the other workers when there are any;
+    a run whose worker dies is rescheduled by the scheduler. Runs never wait
+    for one another (``as_completed``). Ctrl-C (KeyboardInterrupt) stops the
+    running runs, cancels the rest and re-raises; finished bags stay.
+
+    Parameters
+    ----------
+    client : distributed.Client
+    runs : list of tuple
+        ``(name, cfg, composed)``.
+    out_dir : str
+        Output directory (created).
+    stream : file, optional
+        Where progress and messages go (default stderr).
+    quiet : bool
+        No progress display (messages still go to ``stream``).
+
+    Returns
+    -------
+    bags : dict
+        Run name -> bag path, for the runs that finished.
+    failed : dict
+        Run name -> the failure text, for runs that failed twice.
+    """
+    from distributed import as_completed, Event
+    stream = stream if stream is not None else sys.stderr
+    os.makedirs(out_dir, exist_ok=True)
+    out_dir = os.path.abspath(out_dir)
+    worker_threads(client)   # refuses a cluster without workers
+    probe = write_probe(out_dir)
+    tag = uuid.uuid4().hex[:12]
+    stop_name, topic = 'rosmotor-stop-%s' % tag, 'rosmotor-progress-%s' % tag
+    stop = Event(stop_name, client=client)
+    show = _Display(runs, stream, quiet)
+    started = {}
+
+    def on_event(event):
+        _, msg = event
+        if msg['ticks'] == 0 and started.get(msg['run']) != msg['worker']:
+            started[msg['run']] = msg['worker']
+            show.say('grid: run %s started on %s' % (msg['run'], msg['worker']))
+        show.ticks(msg['run'], msg['ticks'])
+
+    client.subscribe_topic(topic, on_event)
+    by_name = {name: (cfg, composed) for name, cfg, composed in runs}
+
+    def submit(name, attempt, workers=None):
+        cfg, composed = by_name[name]
+        fut = client.submit(graph_run, name, cfg, composed, out_dir, probe, stop_name, topic,
+                            key='rosmotor-run-%s-%s-%d' % (name, tag, attempt), pure=False,
+                            workers=workers, allow_other_workers=False)
+        names[fut.key] = (name, attempt)
+        return fut
+
+    names = {}
+    futures = [submit(name, 1) for name, _, _ in runs]
+    bags, failed = {}, {}
+    ac = as_completed(futures, loop=client.loop)
+    try:
+        for fut in ac:
+            name, attempt = names[fut.key]
+            if fut.status == 'finished':
+                res = fut.result()
+                path = res['written'] if 'written' in res else write_returned(res, out_dir)
+                bags[name] = path
+                show.ticks(name, show.total[name])
+                show.say('grid: run %s done on %s in %.0f s%s' % (
+                    name, res['worker'], res['wall'],
+                    '' if 'written' in res else ' (bag sent back)'))
+                continue
+            err = fut.exception()
+            where = getattr(err, 'worker', None) or getattr(err, 'last_worker', None)
+            where = getattr(where, 'address', where)
+            text = str(err) if isinstance(err, RunFailed) else 'run %s failed on %s: %s' % (
+                name, where or 'a worker', (str(err) or type(err).__name__).splitlines()[0])
+            if attempt == 1:
+                others = [w for w in client.scheduler_info()['workers'] if w != where]
+                show.say('grid: %s\ngrid: run %s retried%s' % (
+                    text, name, ' on another worker' if others else ''))
+                ac.add(submit(name, 2, others or None))
+            else:
+                failed[name] = text
+                show.say('grid: %s\ngrid: run %s failed twice; giving up on it' % (text, name))
+    except KeyboardInterrupt:
+        show.say('grid: interrupted; stopping the running runs (finished bags stay)')
+        stop.set()
+        try:
+            _drain(ac.futures, names, out_dir, bags)
+        finally:
+            client.cancel(list(ac.futures))
+        raise
+    finally:
+        show.close()
+        client.unsubscribe_topic(topic)
+        try:
+            os.remove(probe[0])
+        except OSError:
+            pass
+    return bags, failed
+
+
+def _drain(futures, names, out_dir, bags):
+    # After a stop: every task ends soon (queued ones at once); keep what finished meanwhile.
+    deadline = time.monotonic() + STOP_TIMEOUT_S + 10.0
+    for fut in list(futures):
+        while fut.status == 'pending' and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if fut.status == 'finished':
+            res = fut.result()
+            name = names[fut.key][0]
+            if name not in bags:
+                bags[name] = res['written'] if 'written' in res else write_returned(res,
+                                                                                    out_dir)
