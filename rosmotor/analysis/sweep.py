@@ -148,7 +148,7 @@ def _group_key(cfg):
     return tuple(repr(cfg[n][k]) for n, k in batch_mod.STRUCTURAL)
 
 
-def run_configs(cfgs, jobs=1, progress=None, **kw):
+def run_configs(cfgs, jobs=1, progress=None, client=None, **kw):
     """
     Run configurations as batches (one per group of equal loop structure).
 
@@ -160,6 +160,10 @@ def run_configs(cfgs, jobs=1, progress=None, **kw):
         Worker processes; each takes a share of every batch.
     progress : callable, optional
         ``progress(done, total)`` in ticks of the largest batch.
+    client : distributed.Client, optional
+        Run the batches on this Dask cluster instead, in chunks of about
+        ``len(batch) / jobs`` runs (:func:`rosmotor.graph.cluster.simulate_on`).
+        The rows are the same: every run carries its own seed.
     **kw
         Passed to :func:`rosmotor.sim.batch.simulate_batch`.
 
@@ -178,9 +182,15 @@ def run_configs(cfgs, jobs=1, progress=None, **kw):
     rows = [None] * len(cfgs)
     t0 = time.perf_counter()
     sim = 0.0
+    if client is not None:
+        from rosmotor.graph import cluster
     for idx in groups.values():
-        results = batch_mod.simulate_parallel([cfgs[i] for i in idx], jobs=jobs,
-                                              progress=progress, **kw)
+        if client is not None:
+            results = cluster.simulate_on(client, [cfgs[i] for i in idx], progress=progress,
+                                          chunks=jobs, **kw)
+        else:
+            results = batch_mod.simulate_parallel([cfgs[i] for i in idx], jobs=jobs,
+                                                  progress=progress, **kw)
         for res in results:
             sim += res.runs * res.ticks * res.dt
         flat = [(res, j) for res in results for j in range(res.runs)]
@@ -308,9 +318,9 @@ def verdict_text(w):
 
 
 def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, overrides=(),
-              observer=None, jobs=1, progress=None):
+              observer=None, jobs=1, progress=None, client=None):
     """
-    Build, run and summarise a sweep.
+    Build, run and summarise a sweep (on a Dask cluster with ``client``).
 
     Returns
     -------
@@ -322,7 +332,7 @@ def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, ov
     """
     items = sweep_configs(param, values, noise, seeds, duration, config, overrides, observer)
     cfgs = [c for _, _, c in items]
-    rows, stats = run_configs(cfgs, jobs=jobs, progress=progress)
+    rows, stats = run_configs(cfgs, jobs=jobs, progress=progress, client=client)
     for (v, s, _), r in zip(items, rows):
         r['value'], r['seed'] = v, s
     vals = [v for v, _, _ in items]

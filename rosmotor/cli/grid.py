@@ -159,14 +159,14 @@ def cmd_grid(args):
     if taken:
         raise GridError('--out %s: already holds %s (choose a new directory)'
                         % (args.out, ', '.join(taken)))
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as e:
-        raise GridError('--out %s: cannot be created (%s)' % (args.out, e.strerror or e))
     jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
     t0 = time.monotonic()
     client, where = make_client(args.scheduler, jobs)
     try:
+        try:
+            os.makedirs(out, exist_ok=True)
+        except OSError as e:
+            raise GridError('--out %s: cannot be created (%s)' % (args.out, e.strerror or e))
         print('grid: %d run(s) on %s' % (len(runs), where), file=sys.stderr)
         bags, failed = cluster.run_graphs(client, runs, out, quiet=args.quiet)
     finally:

@@ -26,12 +26,51 @@ def cmd_paper(args):
         overrides.append(('sim_clock.duration', args.duration))
     runs = paper_configs(args.config, overrides)   # refuses bad values before any output
     os.makedirs(os.path.join(out, 'bags'))
+    from rosmotor.graph import cluster
+    address = cluster.scheduler_address(args.scheduler)
+    t0 = time.monotonic()
+    if address is not None:
+        bags = _runs_on_cluster(address, runs, out, args.multi_process)
+    else:
+        bags = _runs_here(runs, out, args)
+    wall_runs = time.monotonic() - t0
+    print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
+          file=sys.stderr)
+    path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
+                        extras=not args.no_extras, seeds=args.seeds,
+                        extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
+                        progress=lambda text: print('paper: %s' % text, file=sys.stderr))
+    print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
+    return 0
+
+
+def _runs_on_cluster(address, runs, out, multi_process):
+    """
+    The four graph runs as tasks on the Dask cluster at ``address``; returns the bags.
+    """
+    from rosmotor.graph import cluster
+    client = cluster.connect(address)
+    try:
+        print('paper: four runs on scheduler %s' % address, file=sys.stderr)
+        bags, failed = cluster.run_graphs(client, [(n, c, not multi_process) for n, c in runs],
+                                          os.path.join(out, 'bags'))
+    finally:
+        cluster.close(client)
+    if failed:
+        raise LaunchError('paper: run(s) %s failed; the report needs all four'
+                          % ', '.join(failed))
+    return list(bags.values())
+
+
+def _runs_here(runs, out, args):
+    """
+    The four graph runs on this machine, ``--jobs`` at a time; returns the bags.
+    """
     exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
     jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
     pending = list(runs)
     active = {}
     bags, failed = [], []
-    t0 = time.monotonic()
     env = dict(os.environ)
     env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
     try:
@@ -66,15 +105,7 @@ def cmd_paper(args):
         processes.stop([p for p, _, _ in active.values()], signal.SIGINT, 120.0)
     if failed:
         raise LaunchError('paper: run(s) %s failed; the report needs all four' % ', '.join(failed))
-    wall_runs = time.monotonic() - t0
-    print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
-          file=sys.stderr)
-    path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
-                        extras=not args.no_extras, seeds=args.seeds,
-                        extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
-                        progress=lambda text: print('paper: %s' % text, file=sys.stderr))
-    print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
-    return 0
+    return bags
 
 
 def register(sub):
@@ -91,6 +122,9 @@ def register(sub):
                    help='one process per node (default: each run composed in one process)')
     p.add_argument('--jobs', type=int, metavar='N',
                    help='runs at a time (default: one per core)')
+    p.add_argument('--scheduler', metavar='ADDRESS',
+                   help='run the four graph runs as tasks on this Dask scheduler, e.g. '
+                   'tcp://host:8786 (default: $DASK_SCHEDULER_ADDRESS, else this machine)')
     p.add_argument('--no-extras', action='store_true',
                    help='skip the Monte-Carlo and excitation runs of the report')
     p.add_argument('--seeds', type=int, default=PAPER_SEEDS, metavar='N',

@@ -20,14 +20,26 @@ def cmd_sweep(args):
         sweep.check_param(args.param)
     except sweep.SweepError as e:
         raise UsageError(str(e))
+    from rosmotor.graph import cluster
+    address = cluster.scheduler_address(args.scheduler)
+    client, jobs = None, args.jobs or os.cpu_count() or 1
+    if address is not None:
+        # Batch chunks go to the cluster: by default one per worker thread.
+        sweep.sweep_configs(args.param, values, args.noise, args.seeds, args.duration,
+                            args.config, overrides(args.set), args.observer)
+        client = cluster.connect(address)
+        jobs = args.jobs or cluster.worker_threads(client)
     prog = None if args.quiet else TickProgress(sys.stderr, label='sweep')
     try:
         result = sweep.run_sweep(args.param, values, noise=args.noise, seeds=args.seeds,
                                  duration=args.duration, config=args.config,
                                  overrides=overrides(args.set), observer=args.observer,
-                                 jobs=args.jobs or os.cpu_count() or 1, progress=prog)
+                                 jobs=jobs, progress=prog, client=client)
     except (sweep.SweepError, BatchError) as e:
         raise UsageError(str(e))
+    finally:
+        if client is not None:
+            cluster.close(client)
     paths = sweep.write(result, args.out)
     w, st = result['window'], result['stats']
     text = ('no run diverged' if w['first_diverged'] is None
@@ -62,7 +74,11 @@ def register(sub):
     p.add_argument('--set', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='fixed setting for every run, e.g. sim_clock.dt=1e-4 (repeatable)')
     p.add_argument('--jobs', type=int, default=0, metavar='N',
-                   help='worker processes (default: one per CPU)')
+                   help='worker processes (default: one per CPU); with --scheduler, batch '
+                   'chunks (default: one per worker thread)')
+    p.add_argument('--scheduler', metavar='ADDRESS',
+                   help='run the batches on this Dask scheduler, e.g. tcp://host:8786 '
+                   '(default: $DASK_SCHEDULER_ADDRESS, else this machine)')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory')
     p.add_argument('--quiet', action='store_true', help='no progress line')
     p.set_defaults(func=cmd_sweep)

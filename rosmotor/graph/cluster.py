@@ -40,7 +40,7 @@ from rosmotor.graph import domains, processes
 #: The environment variable Dask itself reads for the scheduler's address.
 SCHEDULER_ENV = 'DASK_SCHEDULER_ADDRESS'
 #: Seconds to wait for a scheduler before giving up.
-CONNECT_TIMEOUT_S = 10.0
+CONNECT_TIMEOUT_S = 5.0
 #: Log lines of a failed run shown on the client.
 TAIL_LINES = 12
 #: Seconds between progress reports of a running graph run.
@@ -105,8 +105,8 @@ def connect(address, timeout=CONNECT_TIMEOUT_S):
     try:
         return Client(address, timeout='%gs' % timeout, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
-        why = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise ClusterError('scheduler %s: not reachable within %g s (%s); start one with '
+        why = '' if isinstance(e, (OSError, TimeoutError)) else ' (%s)' % e
+        raise ClusterError('scheduler %s: not reachable within %g s%s; start one with '
                            '`dask scheduler` or check --scheduler / %s'
                            % (address, timeout, why, SCHEDULER_ENV)) from None
     finally:
@@ -231,8 +231,8 @@ def _tar_bytes(path):
 
 def _publish(dest, final):
     # Complete copy under a hidden name first, then one rename: no partial bag at `final`.
-    tmp = os.path.join(os.path.dirname(final), '.%s.part-%s' % (os.path.basename(final),
-                                                               uuid.uuid4().hex[:8]))
+    hidden = '.%s.part-%s' % (os.path.basename(final), uuid.uuid4().hex[:8])
+    tmp = os.path.join(os.path.dirname(final), hidden)
     try:
         dest(tmp)
         os.rename(tmp, final)
