@@ -82,15 +82,16 @@ class Cluster:
             return len(c.scheduler_info()['workers'])
 
     def close(self):
+        # Workers first, each gone before the scheduler is (a worker's client would
+        # otherwise keep reconnecting to the closed scheduler).
         for p in reversed(self.procs):
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        for p in reversed(self.procs):
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(10)
 
 
 @pytest.fixture(scope='module')
