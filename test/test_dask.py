@@ -269,3 +269,33 @@ def test_bad_grid_file_is_one_line(tmp_path, text, words):
     assert words in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert 'Traceback' not in r.stderr
     assert not (tmp_path / 'out').exists()
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(240)
+def test_ctrl_c_stops_the_grid_and_keeps_finished_bags(tmp_path):
+    """Ctrl-C on the client: the running run stops, the finished bag stays whole."""
+    from rosmotor.graph.launch import bag_holds
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text(GRID % {'d1': 1, 'd2': 60})
+    out = tmp_path / 'out'
+    p = subprocess.Popen([os.path.join(BIN_DIR, 'rosmotor'), 'grid', str(grid), '--out',
+                          str(out), '--quiet', '--jobs', '2'], env=_env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        first = out / '01-ii_observer-noise0-seed0'
+        _wait(lambda: first.is_dir(), 120, 'first bag')
+        launch = _wait(lambda: _launch_of({p.pid}, 300), 120, 'second run going')[0]
+        os.kill(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+    assert p.returncode == 130, err
+    assert 'interrupted' in err
+    assert not os.path.exists('/proc/%d' % launch) or \
+        open('/proc/%d/stat' % launch).read().split()[2] == 'Z'
+    assert bag_holds(str(first), ['ii_observer', 'sm_observer']) == (True, 1000)
+    assert sorted(os.listdir(out)) == [first.name]
