@@ -50,6 +50,7 @@ class Cluster:
         sched_file = os.path.join(root, 'scheduler.json')
         self.procs.append(self._start('scheduler', [
             'scheduler', '--host', '127.0.0.1', '--port', '0', '--no-dashboard',
+            '--dashboard-address', '127.0.0.1:0',
             '--scheduler-file', sched_file]))
         _wait(lambda: os.path.exists(sched_file) and os.path.getsize(sched_file), 60,
               'scheduler file')
@@ -155,8 +156,8 @@ def test_grid_on_cluster_equals_local_grid(cluster, tmp_path):
         assert _bag_files(tmp_path / 'local' / n) == _bag_files(tmp_path / 'cl' / n), n
 
 
-def _launch_of(worker_pids, min_ticks):
-    # A running launch (its run marker) whose parent is one of the given workers.
+def _launch_of(worker_pids, min_ticks, name):
+    # The running launch of run `name` (its run marker) whose parent is one of the workers.
     from rosmotor.graph.domains import active_runs
     for pid, _, bag, ticks in active_runs():
         try:
@@ -164,7 +165,7 @@ def _launch_of(worker_pids, min_ticks):
                 ppid = int(f.read().rsplit(')', 1)[1].split()[1])
         except (OSError, ValueError, IndexError):
             continue
-        if ppid in worker_pids and ticks >= min_ticks:
+        if ppid in worker_pids and ticks >= min_ticks and os.path.basename(bag) == name:
             return pid, ppid, bag
     return None
 
@@ -184,7 +185,8 @@ def test_worker_killed_mid_grid_run_is_retried(cluster, tmp_path):
                          start_new_session=True)
     try:
         pids = {w.pid for w in cluster.workers if w.poll() is None}
-        launch, worker, staged = _wait(lambda: _launch_of(pids, 300), 180, 'sm-noisy running')
+        launch, worker, staged = _wait(lambda: _launch_of(pids, 300, 'sm-noisy'), 180,
+                                       'sm-noisy running')
         victim = next(w for w in cluster.workers if w.pid == worker)
         os.kill(worker, signal.SIGKILL)
         victim.wait(10)
@@ -286,7 +288,7 @@ def test_ctrl_c_stops_the_grid_and_keeps_finished_bags(tmp_path):
     try:
         first = out / '01-ii_observer-noise0-seed0'
         _wait(lambda: first.is_dir(), 120, 'first bag')
-        launch = _wait(lambda: _launch_of({p.pid}, 300), 120, 'second run going')[0]
+        launch = _wait(lambda: _launch_of({p.pid}, 300, 'sm-noisy'), 120, 'second run going')[0]
         os.kill(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=120)
     finally:

@@ -126,8 +126,12 @@ def local_client(workers):
     import logging
     from distributed import Client, LocalCluster
     domains.ensure_localhost()
+    # The HTTP routes (health, metrics) of scheduler and workers: loopback, free ports.
     cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1,
                            processes=False, dashboard_address=None,
+                           worker_dashboard_address='127.0.0.1:0',
+                           scheduler_kwargs={'dashboard': False,
+                                             'dashboard_address': '127.0.0.1:0'},
                            silence_logs=logging.ERROR)
     return Client(cluster, set_as_default=False)
 
