@@ -434,7 +434,8 @@ def beyond_configs(config=None, seeds=8, duration=None, noise=PAPER_NOISE):
     return out
 
 
-def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
+def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None,
+           simulate=None):
     """
     Monte-Carlo over noise seeds and the persistently exciting reference, by the batch loop.
 
@@ -452,6 +453,10 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
         Worker processes.
     progress : callable, optional
         Batch progress callback.
+    simulate : callable, optional
+        ``simulate(cfgs, progress=..., **kw)`` returning the batch results in
+        order (default :func:`rosmotor.sim.batch.simulate_parallel` on ``jobs``
+        processes; ``rosmotor paper --scheduler`` passes the cluster's).
 
     Returns
     -------
@@ -464,9 +469,11 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None):
     cfgs = [c for *_, c in items]
     n = config_mod.ticks(cfgs[0])
     every = max(1, n // 1500)
-    results = simulate_parallel(cfgs, jobs=jobs, progress=progress,
-                                record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
-                                record_every=every)
+    if simulate is None:
+        def simulate(cfgs, **kw):
+            return simulate_parallel(cfgs, jobs=jobs, **kw)
+    results = simulate(cfgs, progress=progress, record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
+                       record_every=every)
     t = results[0].t
     series = {k: np.concatenate([r.series[k] for r in results], axis=1)
               for k in results[0].series}
@@ -571,7 +578,7 @@ def _convergence_text(rows, theta):
 
 
 def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extras=True,
-                 seeds=8, extras_duration=None, jobs=1, progress=None):
+                 seeds=8, extras_duration=None, jobs=1, progress=None, simulate=None):
     """
     The paper report: comparison, the section 3.4 claims and the runs beyond the paper.
 
@@ -602,6 +609,8 @@ def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extr
         Worker processes of the batch runs and of reading the bags.
     progress : callable, optional
         ``progress(text)`` for one-line status messages.
+    simulate : callable, optional
+        How the batch runs beyond the paper are computed (see :func:`beyond`).
 
     Returns
     -------
@@ -616,7 +625,7 @@ def paper_report(bags, out_dir, reference=False, config=None, overrides=(), extr
         md = claims_section(metrics) + three_way_section(metrics)
         if extras:
             say('batch runs beyond the paper (%d seeds)' % seeds)
-            md += beyond(out_dir, config, seeds, extras_duration, jobs)
+            md += beyond(out_dir, config, seeds, extras_duration, jobs, simulate=simulate)
         return md
 
     say('comparing %d bag(s)' % len(bags))

@@ -1,6 +1,7 @@
 """
 ``rosmotor paper``: the paper runs through the ROS 2 graph, then the report.
 """
+import functools
 import os
 import signal
 import sys
@@ -14,7 +15,7 @@ from rosmotor.graph.launch import LaunchError
 
 def cmd_paper(args):
     """
-    ``rosmotor paper``: the four paper runs through the ROS 2 graph, then the report.
+    ``rosmotor paper``: the paper runs through the ROS 2 graph, then the report.
     """
     from rosmotor.analysis.report import paper_configs, paper_report
     out = os.path.abspath(args.out or os.path.join(
@@ -29,42 +30,46 @@ def cmd_paper(args):
     from rosmotor.graph import cluster
     address = cluster.scheduler_address(args.scheduler)
     t0 = time.monotonic()
-    if address is not None:
-        bags = _runs_on_cluster(address, runs, out, args.multi_process)
-    else:
-        bags = _runs_here(runs, out, args)
-    wall_runs = time.monotonic() - t0
-    print('paper: four runs through the graph in %.0f s; writing the report' % wall_runs,
-          file=sys.stderr)
-    path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
-                        extras=not args.no_extras, seeds=args.seeds,
-                        extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
-                        progress=lambda text: print('paper: %s' % text, file=sys.stderr))
+    client = simulate = None
+    try:
+        if address is not None:
+            client = cluster.connect(address)
+            bags = _runs_on_cluster(client, address, runs, out, args.multi_process)
+            simulate = functools.partial(cluster.simulate_on, client)
+        else:
+            bags = _runs_here(runs, out, args)
+        wall_runs = time.monotonic() - t0
+        print('paper: %d runs through the graph in %.0f s; writing the report'
+              % (len(runs), wall_runs), file=sys.stderr)
+        path = paper_report(sorted(bags), os.path.join(out, 'report'), config=args.config,
+                            extras=not args.no_extras, seeds=args.seeds,
+                            extras_duration=args.extras_duration, jobs=os.cpu_count() or 1,
+                            progress=lambda text: print('paper: %s' % text, file=sys.stderr),
+                            simulate=simulate)
+    finally:
+        if client is not None:
+            cluster.close(client)
     print('paper: report %s (%.0f s in all)' % (path, time.monotonic() - t0))
     return 0
 
 
-def _runs_on_cluster(address, runs, out, multi_process):
+def _runs_on_cluster(client, address, runs, out, multi_process):
     """
-    The four graph runs as tasks on the Dask cluster at ``address``; returns the bags.
+    The graph runs as tasks on the Dask cluster of ``client``; returns the bags.
     """
     from rosmotor.graph import cluster
-    client = cluster.connect(address)
-    try:
-        print('paper: four runs on scheduler %s' % address, file=sys.stderr)
-        bags, failed = cluster.run_graphs(client, [(n, c, not multi_process) for n, c in runs],
-                                          os.path.join(out, 'bags'))
-    finally:
-        cluster.close(client)
+    print('paper: %d runs on scheduler %s' % (len(runs), address), file=sys.stderr)
+    bags, failed = cluster.run_graphs(client, [(n, c, not multi_process) for n, c in runs],
+                                      os.path.join(out, 'bags'))
     if failed:
-        raise LaunchError('paper: run(s) %s failed; the report needs all four'
+        raise LaunchError('paper: run(s) %s failed; the report needs them all'
                           % ', '.join(failed))
     return list(bags.values())
 
 
 def _runs_here(runs, out, args):
     """
-    The four graph runs on this machine, ``--jobs`` at a time; returns the bags.
+    The graph runs on this machine, ``--jobs`` at a time; returns the bags.
     """
     exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
     jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
@@ -104,7 +109,7 @@ def _runs_here(runs, out, args):
         # Ctrl-C: each launch stops its graph in order and closes its bag.
         processes.stop([p for p, _, _ in active.values()], signal.SIGINT, 120.0)
     if failed:
-        raise LaunchError('paper: run(s) %s failed; the report needs all four' % ', '.join(failed))
+        raise LaunchError('paper: run(s) %s failed; the report needs them all' % ', '.join(failed))
     return bags
 
 
@@ -112,19 +117,21 @@ def register(sub):
     """
     Add ``paper`` to the subcommand parsers ``sub``.
     """
-    p = sub.add_parser('paper', help="the four paper runs through the graph, then the report")
+    p = sub.add_parser('paper', help='the paper runs (I&I, SM, EKF) through the graph, then '
+                       'the report')
     p.add_argument('--out', metavar='DIR', help='output directory (default paper/<time>)')
     p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file (default paper.yaml)')
     p.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
-                   help='set any node parameter for all four runs (repeatable)')
+                   help='set any node parameter for every run (repeatable)')
     p.add_argument('--duration', type=float, metavar='S', help='simulated seconds per run')
     p.add_argument('--multi-process', action='store_true',
                    help='one process per node (default: each run composed in one process)')
     p.add_argument('--jobs', type=int, metavar='N',
                    help='runs at a time (default: one per core)')
     p.add_argument('--scheduler', metavar='ADDRESS',
-                   help='run the four graph runs as tasks on this Dask scheduler, e.g. '
-                   'tcp://host:8786 (default: $DASK_SCHEDULER_ADDRESS, else this machine)')
+                   help='run the graph runs and the batch runs as tasks on this Dask '
+                   'scheduler, e.g. tcp://host:8786 (default: $DASK_SCHEDULER_ADDRESS, else '
+                   'this machine)')
     p.add_argument('--no-extras', action='store_true',
                    help='skip the Monte-Carlo and excitation runs of the report')
     p.add_argument('--seeds', type=int, default=PAPER_SEEDS, metavar='N',
