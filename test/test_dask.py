@@ -301,3 +301,25 @@ def test_ctrl_c_stops_the_grid_and_keeps_finished_bags(tmp_path):
         open('/proc/%d/stat' % launch).read().split()[2] == 'Z'
     assert bag_holds(str(first), ['ii_observer', 'sm_observer']) == (True, 1000)
     assert sorted(os.listdir(out)) == [first.name]
+
+
+@pytest.mark.timeout(300)
+def test_paper_report_batch_runs_on_cluster_equal_local(cluster, tmp_path):
+    """The report's batch section (`rosmotor paper --scheduler`) gives the local numbers."""
+    import functools
+
+    from distributed import Client
+
+    from rosmotor.analysis.report import beyond
+    from rosmotor.graph.cluster import simulate_on
+    local = tmp_path / 'local'
+    remote = tmp_path / 'remote'
+    for d in (local, remote):
+        d.mkdir()
+    beyond(str(local), seeds=2, duration=0.5, jobs=1)
+    with Client(cluster.address, timeout=30) as client:
+        beyond(str(remote), seeds=2, duration=0.5,
+               simulate=functools.partial(simulate_on, client))
+    rows = [json.loads((d / 'beyond.json').read_text())['rows'] for d in (local, remote)]
+    assert len(rows[0]) == 2 * 3 * 2
+    assert rows[0] == rows[1]
