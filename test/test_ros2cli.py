@@ -171,14 +171,18 @@ def test_normal_end_through_ros2_run_leaves_nothing(ws, domain, tmp_path):
     with _launched(ws, domain, run + ['--bag', bag]) as p:
         wait_for_ticks(p, 200)
         seen = _ros2_run_nodes(ws)
+        # From near the last tick (the run marker is refreshed every 0.25 s) to the exit:
+        # the last few hundred ticks, then the whole stop.
+        wait_for_ticks(p, 2500)
+        t_last = time.monotonic()
         out, err = p.communicate(timeout=240)
-        t_end = time.monotonic()
+        stop_s = time.monotonic() - t_last
     assert set(seen) == set(NODES), 'not started through ros2 run: %s' % seen
     assert p.returncode == 0, err
     assert 'did not stop' not in err and 'leftover' not in err, err
     assert _nothing_left(ws) == [], 'processes left after the launcher ended'
     assert all(not os.path.exists('/proc/%d' % pid) for pid in seen.values())
-    assert time.monotonic() - t_end < 5.0
+    assert stop_s < 6.0, 'the graph took %.1f s to end after tick 2500 of 3000' % stop_s
     subprocess.run([ws['rosmotor'], 'reference', '--quiet', '--bag', ref] + run,
                    env=ws['env'], check=True, timeout=120)
     assert_same_bag(ref, bag)
