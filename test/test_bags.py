@@ -122,7 +122,9 @@ def test_replay_publishes_every_recorded_message(ref_bag, ros_env, domain):
                                  lambda m: got.append(m.position[0]), LOCKSTEP_QOS)
         ex = EventsExecutor(context=ctx)
         ex.add_node(node)
-        p = start(['replay', ref_bag, '--topic', '/plant/measurement', '--rate', '2'], ros_env)
+        # Waits for the subscriber (up to 30 s: discovery is slow on a loaded machine).
+        p = start(['replay', ref_bag, '--topic', '/plant/measurement', '--rate', '2',
+                   '--wait', '30'], ros_env)
         deadline = time.monotonic() + 60.0
         try:
             while len(got) < 2000 and time.monotonic() < deadline:

@@ -10,8 +10,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
-EXECUTABLES = ('rosmotor', 'sim_clock', 'plant', 'ii_observer', 'sm_observer', 'controller',
-               'recorder')
+EXECUTABLES = ('rosmotor', 'sim_clock', 'plant', 'ii_observer', 'sm_observer', 'ekf_observer',
+               'observer', 'controller', 'recorder')
 # Not part of the package source: environments, build products, outputs.
 IGNORE = shutil.ignore_patterns('.venv', '.git', 'build', 'install', 'log', 'bags', 'out',
                                 '__pycache__', '*.egg-info', '.pytest_cache')

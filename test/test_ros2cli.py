@@ -156,7 +156,7 @@ def test_ros2_knows_every_executable(ws):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     listed = {line.split()[1] for line in r.stdout.splitlines()}
-    assert set(NODES) | {'rosmotor'} <= listed, r.stdout
+    assert set(NODES) | {'rosmotor', 'ekf_observer', 'observer'} <= listed, r.stdout
     for node in NODES:
         h = subprocess.run(['ros2', 'run', 'rosmotor', node, '--help'], env=env,
                            capture_output=True, text=True, timeout=60)

@@ -93,6 +93,11 @@ def main(args=None):
     """
     argv = sys.argv if args is None else args
     name = node_name(argv)
+    if name not in registry.names() and ('-h' in argv or '--help' in argv):
+        print('usage: observer [-h] --ros-args -r __node:=NAME [--params-file FILE]\n\n'
+              'Runs the registered observer NAME (%s) as a node.'
+              % ', '.join(registry.names()))
+        return 0
     if name not in registry.names():
         print('observer: no registered observer %r (registered: %s); name one with '
               '--ros-args -r __node:=NAME' % (name, ', '.join(registry.names())),
