@@ -5,6 +5,11 @@ A model is ``f(t, x, u, params) -> dx`` with ``x`` and ``dx`` tuples of equal
 length and ``u`` the tuple of inputs held over the step (zero-order hold). The
 tuple elements may be floats or numpy arrays of one shape (a batch).
 """
+import ast
+import copy
+import inspect
+import textwrap
+import types
 
 _RK4 = {}
 
@@ -59,7 +64,11 @@ def rk4(f, t0, x, u, params, dt, substeps):
     at ``x + h/2 k1``, ``x + h/2 k2`` and ``x + h k3``. The loop body is
     generated once per state length as straight-line code (the hot path of
     every node), which gives the same floating-point operations as the
-    textbook loop over components.
+    textbook loop over components. A model written as straight-line code
+    (assignments and a returned tuple, as every model of rosmotor.core) is
+    inlined from its own source into that code, once per model and state
+    length, with the same operations in the same order; any other model (a
+    plugin's, say) is called at each stage.
 
     Parameters
     ----------
@@ -83,4 +92,320 @@ def rk4(f, t0, x, u, params, dt, substeps):
     tuple
         State at ``t0 + dt``.
     """
+    fused = _fused_for(f, len(x), len(u))
+    if fused is not None:
+        return fused(t0, x, u, params, dt, substeps)
     return _rk4_for(len(x))(f, t0, tuple(x), u, params, dt, substeps)
+
+
+# -- the fused path: the model's own body inlined into the RK4 stages --------
+#
+# For a model written as straight-line code (assignments and one return of a
+# tuple, the form of every model in rosmotor.core), the RK4 of its state length
+# is generated with the model body inlined into each of the four stages:
+# ``x[i]`` and ``u[i]`` become local names, ``p.name`` and ``p.ops.name`` are
+# read once per call, and calls to straight-line functions of the same module
+# that take the parameters are inlined as well. The floating-point operations,
+# their operands and their order are those of the model called by the generic
+# RK4, so the results are identical; any construct outside this form leaves the
+# model on the generic path.
+
+_FUSED = {}
+_PRE = '_rk_'
+
+
+class _NotFusable(Exception):
+    pass
+
+
+def _model_ast(fn):
+    code = getattr(fn, '__code__', None)
+    if code is None or code.co_flags & 0x0C or fn.__defaults__ or fn.__kwdefaults__:
+        raise _NotFusable('not a plain function')
+    if fn.__closure__:
+        raise _NotFusable('a closure')
+    try:
+        src = textwrap.dedent(inspect.getsource(fn))
+    except (OSError, TypeError) as e:
+        raise _NotFusable(str(e))
+    tree = ast.parse(src)
+    node = tree.body[0]
+    if not isinstance(node, ast.FunctionDef) or node.decorator_list:
+        raise _NotFusable('not a plain def')
+    a = node.args
+    if a.vararg or a.kwarg or a.kwonlyargs or a.posonlyargs or a.defaults:
+        raise _NotFusable('arguments')
+    body = list(node.body)
+    if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+        body = body[1:]
+    if not body or not isinstance(body[-1], ast.Return) or body[-1].value is None:
+        raise _NotFusable('no final return')
+    for st in body[:-1]:
+        if not (isinstance(st, ast.Assign) and len(st.targets) == 1):
+            raise _NotFusable('not straight-line')
+    return [x.arg for x in a.args], body
+
+
+class _Inliner:
+    """
+    Inlines one model (and its same-module callees) into straight-line statements.
+    """
+
+    def __init__(self, glb):
+        self.glb = glb
+        self.attrs = {}          # ('P', name) / ('O', name) -> local name
+        self.depth = 0
+        self.count = 0
+        self.out = []
+
+    def local(self, kind, name):
+        key = (kind, name)
+        if key not in self.attrs:
+            self.attrs[key] = '%s%s_%s' % (_PRE, kind, name)
+        return self.attrs[key]
+
+    def inline(self, fn, env):
+        """
+        Append ``fn``'s body to ``self.out``; return its returned expression.
+
+        ``env`` maps argument names to ``('vec', [ast...])``, ``('expr', ast)``
+        or ``('params',)``.
+        """
+        if fn.__globals__ is not self.glb:
+            raise _NotFusable('another module')
+        names, body = _model_ast(fn)
+        if len(names) != len(env):
+            raise _NotFusable('arity')
+        env = dict(zip(names, env))
+        self.depth += 1
+        prefix = '_m%d_' % self.depth
+        locals_ = {}
+        for st in body[:-1]:
+            self.assign(st.targets[0], st.value, env, locals_, prefix)
+        ret = self.expr(body[-1].value, env, locals_)
+        self.depth -= 1
+        return ret
+
+    def assign(self, target, value, env, locals_, prefix):
+        # x unpacked: xh1, ..., = x
+        if (isinstance(value, ast.Name) and value.id in env and env[value.id][0] == 'vec'):
+            elems = env[value.id][1]
+            if not isinstance(target, ast.Tuple) or len(target.elts) != len(elems):
+                raise _NotFusable('unpacking')
+            for t, e in zip(target.elts, elems):
+                self.bind(t, e, locals_, prefix)
+            return
+        # ops = p.ops
+        if (isinstance(value, ast.Attribute) and value.attr == 'ops'
+                and isinstance(value.value, ast.Name) and value.value.id in env
+                and env[value.value.id][0] == 'params'):
+            if not isinstance(target, ast.Name):
+                raise _NotFusable('ops alias')
+            locals_[target.id] = ('ops',)
+            return
+        # a call of a same-module model taking the parameters
+        callee = self.callee(value, env, locals_)
+        if callee is not None:
+            fn, args = callee
+            ret = self.inline(fn, args)
+            if isinstance(target, ast.Tuple):
+                if not isinstance(ret, ast.Tuple) or len(ret.elts) != len(target.elts):
+                    raise _NotFusable('callee result')
+                for t, e in zip(target.elts, ret.elts):
+                    self.bind(t, e, locals_, prefix)
+            else:
+                if isinstance(ret, ast.Tuple):
+                    raise _NotFusable('callee tuple kept whole')
+                self.bind(target, ret, locals_, prefix)
+            return
+        if isinstance(target, ast.Tuple):
+            if not isinstance(value, ast.Tuple) or len(value.elts) != len(target.elts):
+                raise _NotFusable('tuple assignment')
+            # a, b = p.k1, p.vartheta: every right-hand side first, then the
+            # names (each binding is a new name, so none is overwritten).
+            vals = [self.expr(v, env, locals_) for v in value.elts]
+            for t, e in zip(target.elts, vals):
+                self.bind(t, e, locals_, prefix)
+            return
+        self.bind(target, self.expr(value, env, locals_), locals_, prefix)
+
+    def bind(self, target, value, locals_, prefix):
+        # Every binding gets a name of its own (a name is never reassigned in a
+        # stage), so a plain name on the right is an alias and emits nothing.
+        if not isinstance(target, ast.Name):
+            raise _NotFusable('assignment target')
+        if isinstance(value, ast.Name):
+            locals_[target.id] = ('name', value.id)
+            return
+        self.count += 1
+        name = '%s%s_%d' % (prefix, target.id, self.count)
+        self.out.append(ast.Assign([ast.Name(name, ast.Store())], value))
+        locals_[target.id] = ('name', name)
+
+    def model_callee(self, value, env, locals_):
+        """
+        The same-module function ``value`` calls with the parameters, else None.
+        """
+        if not (isinstance(value, ast.Call) and isinstance(value.func, ast.Name)
+                and not value.keywords):
+            return None
+        name = value.func.id
+        if name in env or name in locals_:
+            return None
+        fn = self.glb.get(name)
+        if not isinstance(fn, types.FunctionType):
+            return None
+        for a in value.args:
+            if isinstance(a, ast.Name) and a.id in env and env[a.id][0] == 'params':
+                return fn
+        return None
+
+    def callee(self, value, env, locals_):
+        fn = self.model_callee(value, env, locals_)
+        if fn is None:
+            return None
+        args = []
+        for a in value.args:
+            if isinstance(a, ast.Name) and a.id in env and env[a.id][0] in ('vec', 'params'):
+                args.append(env[a.id])
+            elif isinstance(a, ast.Starred):
+                raise _NotFusable('starred argument')
+            else:
+                e = self.expr(a, env, locals_)
+                if isinstance(e, ast.Name):
+                    args.append(('expr', e))
+                    continue
+                self.count += 1
+                tmp = '_a%d_%d' % (self.depth, self.count)
+                self.out.append(ast.Assign([ast.Name(tmp, ast.Store())], e))
+                args.append(('expr', ast.Name(tmp, ast.Load())))
+        return fn, args
+
+    def expr(self, node, env, locals_):
+        inl = self
+
+        class T(ast.NodeTransformer):
+            def visit_Name(self, n):
+                if n.id in locals_:
+                    b = locals_[n.id]
+                    if b[0] != 'name':
+                        raise _NotFusable('ops alias used as a value')
+                    return ast.Name(b[1], ast.Load())
+                if n.id in env:
+                    b = env[n.id]
+                    if b[0] != 'expr':
+                        raise _NotFusable('vector or parameters used as a value')
+                    return b[1]
+                if n.id.startswith(_PRE) or n.id.startswith('_m') or n.id.startswith('_a'):
+                    raise _NotFusable('name clash')
+                return n
+
+            def visit_Subscript(self, n):
+                v = n.value
+                if isinstance(v, ast.Name) and v.id in env and env[v.id][0] == 'vec':
+                    if not (isinstance(n.slice, ast.Constant) and type(n.slice.value) is int):
+                        raise _NotFusable('non-constant index')
+                    elems = env[v.id][1]
+                    i = n.slice.value
+                    if not -len(elems) <= i < len(elems):
+                        raise _NotFusable('index out of range')
+                    return elems[i]
+                return self.generic_visit(n)
+
+            def visit_Attribute(self, n):
+                v = n.value
+                if isinstance(v, ast.Name) and v.id in env and env[v.id][0] == 'params':
+                    if n.attr == 'ops':
+                        raise _NotFusable('ops used as a value')
+                    return ast.Name(inl.local('P', n.attr), ast.Load())
+                if (isinstance(v, ast.Attribute) and v.attr == 'ops'
+                        and isinstance(v.value, ast.Name) and v.value.id in env
+                        and env[v.value.id][0] == 'params'):
+                    return ast.Name(inl.local('O', n.attr), ast.Load())
+                if isinstance(v, ast.Name) and locals_.get(v.id, ('',))[0] == 'ops':
+                    return ast.Name(inl.local('O', n.attr), ast.Load())
+                return self.generic_visit(n)
+
+            def visit_Call(self, n):
+                if inl.model_callee(n, env, locals_) is not None:
+                    raise _NotFusable('model call inside an expression')
+                return self.generic_visit(n)
+
+            def visit_Lambda(self, n):
+                raise _NotFusable('lambda')
+
+            visit_NamedExpr = visit_ListComp = visit_GeneratorExp = visit_Lambda
+            visit_SetComp = visit_DictComp = visit_Await = visit_Yield = visit_Lambda
+
+        return T().visit(copy.deepcopy(node))
+
+
+def _fused_source(f, n, m):
+    """
+    Source of the RK4 of ``f`` fused with its body, for ``n`` states and ``m`` inputs.
+    """
+    names, _ = _model_ast(f)
+    if len(names) != 4:
+        raise _NotFusable('not f(t, x, u, p)')
+    inl = _Inliner(f.__globals__)
+
+    def nm(prefix, count):
+        return ['%s%s%d' % (_PRE, prefix, i) for i in range(count)]
+
+    x, s, uu = nm('x', n), nm('s', n), nm('u', m)
+    ks = [nm('a', n), nm('b', n), nm('c', n), nm('d', n)]
+    load = lambda v: ast.Name(v, ast.Load())  # noqa: E731
+    stages = []
+    for j, (tname, incr) in enumerate(((None, None), ('h2', 0), ('h2', 1), ('h', 2))):
+        inl.out = []
+        if incr is None:
+            elems = [load(v) for v in x]
+        else:
+            for xi, si, ki in zip(x, s, ks[incr]):
+                line = '%s = %s + %s%s * %s' % (si, xi, _PRE, tname, ki)
+                inl.out.append(ast.parse(line).body[0])
+            elems = [load(v) for v in s]
+        t = ast.parse(_PRE + 't' if tname is None else '%st + %s%s' % (_PRE, _PRE, tname),
+                      mode='eval').body
+        env = [('expr', t), ('vec', elems), ('vec', [load(v) for v in uu]), ('params',)]
+        ret = inl.inline(f, env)
+        if not isinstance(ret, ast.Tuple) or len(ret.elts) != n:
+            raise _NotFusable('result is not a tuple of the state length')
+        for k, e in zip(ks[j], ret.elts):
+            inl.out.append(ast.Assign([ast.Name(k, ast.Store())], e))
+        stages.append(inl.out)
+    pre = ['def fused(t0, x, u, params, dt, substeps):',
+           '    %sh = dt / substeps' % _PRE,
+           '    %sh2 = 0.5 * %sh' % (_PRE, _PRE),
+           '    %sh6 = %sh / 6.0' % (_PRE, _PRE),
+           '    %s = x' % ', '.join(x + ['']),
+           '    %s = u' % ', '.join(uu + [''])]
+    for (kind, attr), local in sorted(inl.attrs.items()):
+        pre.append('    %s = params.%s%s' % (local, 'ops.' if kind == 'O' else '', attr))
+    pre.append('    for %si in range(substeps):' % _PRE)
+    pre.append('        %st = t0 + %si * %sh' % (_PRE, _PRE, _PRE))
+    for st in stages:
+        for a in st:
+            pre.append('        ' + ast.unparse(ast.fix_missing_locations(a)))
+    for i in range(n):
+        pre.append('        {p}x{0} = {p}x{0} + {p}h6 * ({p}a{0} + 2.0 * {p}b{0} + 2.0 * '
+                   '{p}c{0} + {p}d{0})'.format(i, p=_PRE))
+    pre.append('    return (%s)' % ', '.join(x + ['']))
+    return '\n'.join(pre)
+
+
+def _fused_for(f, n, m):
+    key = (f, n, m)
+    try:
+        return _FUSED[key]
+    except KeyError:
+        pass
+    try:
+        src = _fused_source(f, n, m)
+        namespace = dict(f.__globals__)
+        exec(compile(src, '<rk4 %s>' % getattr(f, '__qualname__', '?'), 'exec'), namespace)
+        fn = namespace['fused']
+    except (_NotFusable, SyntaxError):
+        fn = None
+    _FUSED[key] = fn
+    return fn

@@ -1,0 +1,74 @@
+"""
+The fused RK4 of the models against the generic RK4 (the oracle): identical floats.
+"""
+import math
+import random
+
+import numpy as np
+import pytest
+
+from rosmotor.core import ekf, integrate, models
+from rosmotor.core.ops import ARRAY
+
+CASES = [
+    (models.plant_f, 2, 1, models.PlantParams(0.4, 1.0, 100.0)),
+    (models.ii_f, 3, 2, models.IIParams(1.0, 100.0)),
+    (models.sm_f, 7, 3, models.SMParams(0.5, 25.0, 0.2, 0.5, 100.0, True)),
+    (models.sm_f, 7, 3, models.SMParams(0.5, 25.0, 0.2, 0.5, 100.0, False)),
+    (ekf.ekf_f, 4, 1, ekf.EKFParams((0.0, 1e-4, 1e-3, 1e-3), 3e-8, 100.0, 1e-3)),
+]
+
+
+@pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
+def test_fused_equals_generic(f, n, m, p):
+    fused = integrate._fused_for(f, n, m)
+    assert fused is not None, 'the model is on the generic path'
+    generic = integrate._rk4_for(n)
+    rnd = random.Random(7)
+    for _ in range(300):
+        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
+        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
+        t0 = rnd.uniform(0.0, 150.0)
+        assert fused(t0, x, u, p, 1e-3, 10) == generic(f, t0, x, u, p, 1e-3, 10)
+    # e = 0 exactly (the SM observer's sign) and a state of zeros
+    x, u = (0.0,) * n, (0.0,) * m
+    assert fused(0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
+    assert integrate.rk4(f, 0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
+
+
+def test_fused_on_arrays():
+    # The same generated code runs on numpy arrays (ops=ARRAY).
+    p = models.IIParams(np.array([0.5, 1.0, 2.0]), 100.0, ops=ARRAY)
+    x = tuple(np.array([0.1, -0.2, 0.3]) for _ in range(3))
+    u = (np.array([1.0, 0.9, 1.1]), np.array([0.2, 0.1, -0.3]))
+    a = integrate.rk4(models.ii_f, 0.0, x, u, p, 1e-3, 10)
+    b = integrate._rk4_for(3)(models.ii_f, 0.0, x, u, p, 1e-3, 10)
+    for ai, bi in zip(a, b):
+        assert np.array_equal(ai, bi)
+
+
+def _tuple_params(t, x, u, p):
+    eps, vt = p
+    return (x[1], -math.tanh(vt * x[1]) / eps + u[0])
+
+
+def _loop_model(t, x, u, p):
+    out = []
+    for xi in x:
+        out.append(-p.k * xi)
+    return tuple(out)
+
+
+class _K:
+    k = 2.0
+
+
+def test_plain_python_models_take_the_generic_path():
+    # Parameters unpacked as a tuple, or a loop: not fused, and still integrated.
+    assert integrate._fused_for(_tuple_params, 2, 1) is None
+    assert integrate._fused_for(_loop_model, 3, 0) is None
+    x = integrate.rk4(_tuple_params, 0.0, (0.0, 1.0), (0.5,), (0.05, 100.0), 1e-3, 10)
+    assert x == integrate._rk4_for(2)(_tuple_params, 0.0, (0.0, 1.0), (0.5,), (0.05, 100.0),
+                                      1e-3, 10)
+    x = integrate.rk4(_loop_model, 0.0, (1.0, 2.0, 3.0), (), _K(), 1e-3, 10)
+    assert abs(x[0] - math.exp(-2e-3)) < 1e-12
