@@ -16,6 +16,8 @@ ROW_LABELS = (
 RATIO_LABELS = (
     'product / skeleton, multi-process', 'product / skeleton, composed',
     'composed / multi-process, product', 'core per tick [us]', 'scalar loop',
+    'python-control (RK45) / `rosmotor reference` (bag), wall',
+    'python-control (RK45) / rosmotor loop alone (no bag), wall',
     'steady ticks/s', 'wall time ratio', 'peak RSS', '`rosmotor paper` estimate, multi-process',
     '`rosmotor paper` estimate, composed',
 )

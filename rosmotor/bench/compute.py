@@ -92,6 +92,102 @@ def reference_loop(duration):
     return {'ticks': n, 'wall': wall, 'ticks_per_s': rate, 'wall_150s': 150000.0 / rate}
 
 
+def _ii_scenario(duration):
+    # The paper scenario with the I&I observer alone.
+    return paper_config(duration, [('controller.observers', ['ii_observer']),
+                                   ('controller.active_observer', 'ii_observer')])
+
+
+def _loop_alone(cfg):
+    # rosmotor.sim.reference.simulate with nothing done per tick: the loop without a bag.
+    from rosmotor.sim.reference import simulate
+    t0 = time.perf_counter()
+    n = simulate(cfg, lambda k, v: None)
+    return n, time.perf_counter() - t0
+
+
+def python_control(duration):
+    """
+    The I&I loop by python-control's ``nlsys`` + ``input_output_response`` (RK45).
+
+    This is what a control engineer would pick to see how the loop behaves, so
+    rosmotor is timed against it on the paper scenario with one observer
+    (I&I), in one run of the bench: ``rosmotor reference`` (the bag written)
+    and the same loop alone (:func:`rosmotor.sim.reference.simulate`, no bag).
+
+    The problems differ. python-control integrates the *continuous* closed
+    loop (plant, I&I observer and controller as one 5-state ODE, y = x1 and
+    u(t) evaluated inside every RK45 stage, adaptive steps at scipy's default
+    tolerances, the output at the 1 ms ticks only). rosmotor simulates the
+    *sampled-data* loop of the SPEC: u and y held over each 1 ms control
+    period (zero-order hold), plant and observer each by 10 fixed RK4
+    substeps per period, every tick's nine messages encoded as CDR and, for
+    ``rosmotor reference``, written to an MCAP bag. The right-hand sides are
+    the same functions of :mod:`rosmotor.core.models` in both.
+
+    Returns
+    -------
+    dict
+        ``duration``, ``python_control_wall``, ``reference_wall`` (bag
+        written), ``loop_wall`` (no bag), the ratios ``reference_ratio`` and
+        ``loop_ratio`` (python-control's wall over rosmotor's, > 1: rosmotor is
+        faster), each wall also extrapolated to 150 s (``*_150s``), the
+        ``version`` of python-control and ``rms`` (r - x1 over the last 10 s of
+        the python-control run; None if not covered).
+    """
+    import control as ct
+    import numpy as np
+
+    from rosmotor.core import reference as reference_mod
+    from rosmotor.core.models import control as control_law
+    from rosmotor.core.models import ControlParams, ii_f, ii_output, IIParams
+    from rosmotor.core.models import plant_f, PlantParams
+    from rosmotor.sim.reference import run_to_bag
+    cfg = _ii_scenario(duration)
+    pc, oc, cc = cfg['plant'], cfg['ii_observer'], cfg['controller']
+    pp = PlantParams(pc['theta1'], pc['theta2'], pc['vartheta'])
+    ip = IIParams(oc['k1'], oc['vartheta'])
+    cp = ControlParams(cc['alpha1'], cc['alpha2'], cc['vartheta'])
+    profile = reference_mod.make(cc['reference'], cc['reference_value'],
+                                 cc['sines_amplitudes'], cc['sines_frequencies'])
+
+    def closed_loop(t, x, u_in, params):
+        y = x[0]
+        xh2, th1, th2 = ii_output(x[2:], y, ip)
+        r, dr, ddr = profile(t)
+        u = control_law(y, xh2, th1, th2, r, dr, ddr, cp)
+        return plant_f(t, x[:2], (u,), pp) + ii_f(t, x[2:], (y, u), ip)
+
+    sys_ = ct.nlsys(closed_loop, None, inputs=0, states=5, name='ii_loop')
+    dt = cfg['sim_clock']['dt']
+    n = int(round(duration / dt))
+    T = np.arange(n) * dt
+    x0 = [pc['x1_0'], pc['x2_0'], oc['x2I_0'], oc['theta1I_0'], oc['theta2I_0']]
+    t0 = time.perf_counter()
+    resp = ct.input_output_response(sys_, T, 0, x0, solve_ivp_method='RK45')
+    pc_wall = time.perf_counter() - t0
+    x1 = resp.states[0]
+    window = T >= T[-1] - 10.0
+    rms = None
+    if T[-1] >= 10.0:
+        r = np.array([profile(t)[0] for t in T[window]])
+        rms = float(np.sqrt(np.mean((r - x1[window]) ** 2)))
+    tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
+    try:
+        t0 = time.perf_counter()
+        run_to_bag(cfg, os.path.join(tmp, 'bag'))
+        ref_wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _, loop_wall = _loop_alone(cfg)
+    scale = 150.0 / duration
+    return {'duration': duration, 'version': ct.__version__, 'rms': rms,
+            'python_control_wall': pc_wall, 'reference_wall': ref_wall, 'loop_wall': loop_wall,
+            'reference_ratio': pc_wall / ref_wall, 'loop_ratio': pc_wall / loop_wall,
+            'python_control_150s': pc_wall * scale, 'reference_150s': ref_wall * scale,
+            'loop_150s': loop_wall * scale}
+
+
 # -- the scalar baseline: one run, plain floats, the math module -------------
 
 def _plant(x, u, th1, th2, vt):

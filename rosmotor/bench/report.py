@@ -68,8 +68,18 @@ def ratios(r):
          rate['composed'] / rate['multi'], '>= 3', rate['composed'] / rate['multi'] >= 3),
         ('composed_multi_skeleton', 'composed / multi-process, skeleton',
          srate['composed'] / srate['multi'], '', None),
-        ('core_us', 'core per tick [us]', r['core']['us_per_tick'], '<= 100',
-         r['core']['us_per_tick'] <= 100),
+        ('core_us', 'core per tick [us]', r['core']['us_per_tick'], '<= 10',
+         r['core']['us_per_tick'] <= 10),
+    ]
+    pe = r.get('peer')
+    if pe:
+        out += [
+            ('peer_reference', 'python-control (RK45) / `rosmotor reference` (bag), wall',
+             pe['reference_ratio'], '>= 1', pe['reference_ratio'] >= 1),
+            ('peer_loop', 'python-control (RK45) / rosmotor loop alone (no bag), wall',
+             pe['loop_ratio'], '>= 10', pe['loop_ratio'] >= 10),
+        ]
+    out += [
         ('batch_scalar', 'batch (%d runs) / scalar loop' % big['runs'],
          big['run_s_per_s'] / scalar, '>= 100', big['run_s_per_s'] / scalar >= 100),
         ('batch_scalar_jobs', 'batch (%d runs, jobs=%d) / scalar loop (1 core)'
@@ -149,6 +159,17 @@ def rows(r):
     out.append(('reference loop (`rosmotor reference`, bag written)', 'in process',
                 '%.0f ticks/s; 150 s run in %.0f s' % (ref['ticks_per_s'], ref['wall_150s']),
                 '%.0f us' % (1e6 / ref['ticks_per_s'])))
+    pe = r.get('peer')
+    if pe:
+        out.append(('python-control %s nlsys + input_output_response (RK45), continuous I&I '
+                    'loop, %g s' % (pe['version'], pe['duration']), 'in process',
+                    '%.2f s -> %.1f s at 150 s' % (pe['python_control_wall'],
+                                                   pe['python_control_150s']), ''))
+        out.append(('rosmotor reference, I&I only, bag written, same run', 'in process',
+                    '%.2f s -> %.1f s at 150 s' % (pe['reference_wall'], pe['reference_150s']),
+                    ''))
+        out.append(('rosmotor loop alone (simulate, no bag), I&I only, same run', 'in process',
+                    '%.2f s -> %.1f s at 150 s' % (pe['loop_wall'], pe['loop_150s']), ''))
     sc = r['scalar']
     out.append(('plain-Python scalar loop (baseline)', '1 run',
                 '%.2f run-s per wall s' % sc['run_s_per_s'],

@@ -97,6 +97,13 @@ def run(plan, say=print):
     say('reference', 'reference loop (bag included): %.0f ticks/s, 150 s run in %.0f s'
         % (r['reference']['ticks_per_s'], r['reference']['wall_150s']))
 
+    r['peer'] = best(lambda: compute.python_control(plan.peer_s), rep, 'loop_ratio')
+    pe = r['peer']
+    say('peer', 'python-control %s (nlsys, RK45), I&I loop, %g s: %.2f s; rosmotor reference '
+        '%.2f s (%.2fx), loop alone %.2f s (%.2fx)' % (
+            pe['version'], pe['duration'], pe['python_control_wall'], pe['reference_wall'],
+            pe['reference_ratio'], pe['loop_wall'], pe['loop_ratio']))
+
     r['scalar'] = best(lambda: compute.scalar_loop(plan.scalar_s), rep, 'run_s_per_s')
     say('scalar', 'plain-Python scalar loop: %.2f run-s per wall s'
         % r['scalar']['run_s_per_s'])
