@@ -72,3 +72,38 @@ def test_plain_python_models_take_the_generic_path():
                                       1e-3, 10)
     x = integrate.rk4(_loop_model, 0.0, (1.0, 2.0, 3.0), (), _K(), 1e-3, 10)
     assert abs(x[0] - math.exp(-2e-3)) < 1e-12
+
+
+@pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
+def test_compiled_equals_generic(f, n, m, p):
+    pytest.importorskip('numba')
+    compiled = integrate._jit_for(f, n, m)
+    assert compiled is not None, 'the model is not compiled'
+    generic = integrate._rk4_for(n)
+    rnd = random.Random(11)
+    for _ in range(300):
+        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
+        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
+        t0 = rnd.uniform(0.0, 150.0)
+        assert compiled(t0, x, u, p, 1e-3, 10) == generic(f, t0, x, u, p, 1e-3, 10)
+    x, u = (0.0,) * n, (0.0,) * m
+    assert compiled(0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
+    # diverging states stay non-finite (the nodes' divergence check sees them)
+    x = (float('inf'),) + (1.0,) * (n - 1)
+    a, b = compiled(0.0, x, u, p, 1e-3, 1), generic(f, 0.0, x, u, p, 1e-3, 1)
+    assert [repr(v) for v in a] == [repr(v) for v in b]
+
+
+def test_compiled_path_can_be_switched_off(monkeypatch):
+    monkeypatch.setenv('ROSMOTOR_JIT', '0')
+    assert not integrate._jit_enabled()
+    assert integrate._jit_for(_tuple_params, 2, 1) is None
+
+
+def test_compiled_needs_scalar_ops():
+    # Array parameters never reach the compiled path.
+    p = models.PlantParams(np.array([0.4, 0.5]), 1.0, 100.0, ops=ARRAY)
+    x = (np.zeros(2), np.ones(2))
+    a = integrate.rk4(models.plant_f, 0.0, x, (np.zeros(2),), p, 1e-3, 10)
+    b = integrate._rk4_for(2)(models.plant_f, 0.0, x, (np.zeros(2),), p, 1e-3, 10)
+    assert all(np.array_equal(ai, bi) for ai, bi in zip(a, b))

@@ -7,9 +7,16 @@ tuple elements may be floats or numpy arrays of one shape (a batch).
 """
 import ast
 import copy
+import hashlib
 import inspect
+import math
+import operator
+import os
+import sys
 import textwrap
 import types
+
+from rosmotor.core.ops import SCALAR
 
 _RK4 = {}
 
@@ -92,7 +99,15 @@ def rk4(f, t0, x, u, params, dt, substeps):
     tuple
         State at ``t0 + dt``.
     """
-    fused = _fused_for(f, len(x), len(u))
+    n, m = len(x), len(u)
+    if getattr(params, 'ops', None) is SCALAR:
+        fast = _jit_for(f, n, m)
+        if fast is not None:
+            try:
+                return fast(t0, x, u, params, dt, substeps)
+            except _jit_errors():
+                _JIT[(f, n, m)] = None
+    fused = _fused_for(f, n, m)
     if fused is not None:
         return fused(t0, x, u, params, dt, substeps)
     return _rk4_for(len(x))(f, t0, tuple(x), u, params, dt, substeps)
@@ -340,10 +355,8 @@ class _Inliner:
         return T().visit(copy.deepcopy(node))
 
 
-def _fused_source(f, n, m):
-    """
-    Source of the RK4 of ``f`` fused with its body, for ``n`` states and ``m`` inputs.
-    """
+def _fused_parts(f, n, m):
+    # ((kind, attr), local) pairs read from the parameters, the preamble, the loop.
     names, _ = _model_ast(f)
     if len(names) != 4:
         raise _NotFusable('not f(t, x, u, p)')
@@ -374,24 +387,35 @@ def _fused_source(f, n, m):
         for k, e in zip(ks[j], ret.elts):
             inl.out.append(ast.Assign([ast.Name(k, ast.Store())], e))
         stages.append(inl.out)
-    pre = ['def fused(t0, x, u, params, dt, substeps):',
-           '    %sh = dt / substeps' % _PRE,
-           '    %sh2 = 0.5 * %sh' % (_PRE, _PRE),
-           '    %sh6 = %sh / 6.0' % (_PRE, _PRE),
-           '    %s = x' % ', '.join(x + ['']),
-           '    %s = u' % ', '.join(uu + [''])]
-    for (kind, attr), local in sorted(inl.attrs.items()):
-        pre.append('    %s = params.%s%s' % (local, 'ops.' if kind == 'O' else '', attr))
-    pre.append('    for %si in range(substeps):' % _PRE)
-    pre.append('        %st = t0 + %si * %sh' % (_PRE, _PRE, _PRE))
+    attrs = sorted(inl.attrs.items())
+    body = ['    for %si in range(substeps):' % _PRE,
+            '        %st = t0 + %si * %sh' % (_PRE, _PRE, _PRE)]
     for st in stages:
         for a in st:
-            pre.append('        ' + ast.unparse(ast.fix_missing_locations(a)))
+            body.append('        ' + ast.unparse(ast.fix_missing_locations(a)))
     for i in range(n):
-        pre.append('        {p}x{0} = {p}x{0} + {p}h6 * ({p}a{0} + 2.0 * {p}b{0} + 2.0 * '
-                   '{p}c{0} + {p}d{0})'.format(i, p=_PRE))
-    pre.append('    return (%s)' % ', '.join(x + ['']))
-    return '\n'.join(pre)
+        body.append('        {p}x{0} = {p}x{0} + {p}h6 * ({p}a{0} + 2.0 * {p}b{0} + 2.0 * '
+                    '{p}c{0} + {p}d{0})'.format(i, p=_PRE))
+    body.append('    return (%s)' % ', '.join(x + ['']))
+    head = ['    %sh = dt / substeps' % _PRE,
+            '    %sh2 = 0.5 * %sh' % (_PRE, _PRE),
+            '    %sh6 = %sh / 6.0' % (_PRE, _PRE),
+            '    %s = x' % ', '.join(x + ['']),
+            '    %s = u' % ', '.join(uu + [''])]
+    return attrs, head, body
+
+
+def _fused_source(f, n, m):
+    """
+    Source of the RK4 of ``f`` fused with its body, for ``n`` states and ``m`` inputs.
+
+    The parameters and the ops are read from ``params`` once per call.
+    """
+    attrs, head, body = _fused_parts(f, n, m)
+    src = ['def fused(t0, x, u, params, dt, substeps):'] + head
+    for (kind, attr), local in attrs:
+        src.append('    %s = params.%s%s' % (local, 'ops.' if kind == 'O' else '', attr))
+    return '\n'.join(src + body)
 
 
 def _fused_for(f, n, m):
@@ -408,4 +432,135 @@ def _fused_for(f, n, m):
     except (_NotFusable, SyntaxError):
         fn = None
     _FUSED[key] = fn
+    return fn
+
+
+# -- the compiled path: the same fused source, compiled by numba -------------
+#
+# With parameters of the scalar ops (``params.ops is SCALAR``), the fused
+# source above is compiled by numba when numba is installed: the parameters
+# become arguments, the ops their numba equivalents (``math`` functions, and
+# rosmotor.core.ops' own functions compiled). The source is written to a cache
+# directory and imported from there, so numba caches the machine code next to
+# it and a process that finds the cache starts without compiling. Set
+# ROSMOTOR_JIT=0 to stay on the Python paths.
+
+_JIT = {}
+
+
+def _jit_errors():
+    # What a first call may raise when numba cannot type or compile the model.
+    import numba.core.errors
+    return (numba.core.errors.NumbaError,)
+
+
+_JIT_BUILTINS = {'range', 'abs'}
+
+
+def _jit_enabled():
+    if os.environ.get('ROSMOTOR_JIT', '1').strip().lower() in ('0', 'no', 'off', 'false'):
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _jit_cache_dir():
+    base = os.environ.get('ROSMOTOR_CACHE_DIR') or os.path.join(
+        os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache'),
+        'rosmotor')
+    return os.path.join(base, 'jit')
+
+
+def _jit_op(name, fn):
+    # The numba spelling of one function of SCALAR.
+    if fn is abs:
+        return 'abs'
+    mod = getattr(fn, '__module__', None)
+    if mod == 'math' and getattr(math, fn.__name__, None) is fn:
+        return 'math.' + fn.__name__
+    if isinstance(fn, types.FunctionType) and fn.__closure__ is None:
+        return 'numba.njit(cache=True)(importlib.import_module(%r).%s)' % (mod, fn.__qualname__)
+    raise _NotFusable('op %s' % name)
+
+
+def _jit_source(f, n, m):
+    attrs, head, body = _fused_parts(f, n, m)
+    p_locals = [local for (kind, _), local in attrs if kind == 'P']
+    src = ['def fused(t0, x, u, %sdt, substeps):' % ''.join(v + ', ' for v in p_locals)]
+    src += head + body
+    tree = ast.parse('\n'.join(src))
+    stored = {a.arg for a in tree.body[0].args.args}
+    loaded = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            (stored if isinstance(node.ctx, ast.Store) else loaded).add(node.id)
+    o_locals = {local: attr for (kind, attr), local in attrs if kind == 'O'}
+    free = loaded - stored - set(o_locals)
+    if not free <= _JIT_BUILTINS:
+        raise _NotFusable('globals %s' % sorted(free))
+    pre = ['"""RK4 of %s.%s, generated by rosmotor.core.integrate: do not edit."""'
+           % (f.__module__, f.__qualname__),
+           'import importlib', 'import math', '', 'import numba', '']
+    for local, attr in sorted(o_locals.items()):
+        pre.append('%s = %s' % (local, _jit_op(attr, getattr(SCALAR, attr))))
+    pre += ['', '', '@numba.njit(cache=True)']
+    return [attr for (kind, attr), _ in attrs if kind == 'P'], '\n'.join(pre + src) + '\n'
+
+
+def _jit_load(src):
+    import importlib.util
+    import numba
+    digest = hashlib.sha1((numba.__version__ + '\n' + src).encode()).hexdigest()[:16]
+    folder = _jit_cache_dir()
+    path = os.path.join(folder, 'rk4_%s.py' % digest)
+    if not os.path.exists(path):
+        os.makedirs(folder, exist_ok=True)
+        tmp = '%s.%d.tmp' % (path, os.getpid())
+        with open(tmp, 'w') as out:
+            out.write(src)
+        os.replace(tmp, path)
+    name = '_rosmotor_jit_rk4_' + digest
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    # Registered before it runs: numba's cache finds the module by its name.
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod.fused
+
+
+def _jit_wrapper(compiled, names):
+    # rk4's call, with the parameters the model reads passed as numbers.
+    if not names:
+        def fn(t0, x, u, params, dt, substeps):
+            return compiled(t0, tuple(x), tuple(u), dt, substeps)
+    elif len(names) == 1:
+        get = operator.attrgetter(names[0])
+
+        def fn(t0, x, u, params, dt, substeps):
+            return compiled(t0, tuple(x), tuple(u), get(params), dt, substeps)
+    else:
+        get = operator.attrgetter(*names)
+
+        def fn(t0, x, u, params, dt, substeps):
+            return compiled(t0, tuple(x), tuple(u), *get(params), dt, substeps)
+    return fn
+
+
+def _jit_for(f, n, m):
+    key = (f, n, m)
+    try:
+        return _JIT[key]
+    except KeyError:
+        pass
+    fn = None
+    if _jit_enabled():
+        try:
+            names, src = _jit_source(f, n, m)
+            fn = _jit_wrapper(_jit_load(src), names)
+        except (_NotFusable, SyntaxError, OSError):
+            fn = None
+    _JIT[key] = fn
     return fn
