@@ -9,13 +9,16 @@ import pytest
 
 ROW_LABELS = (
     'ping-pong round trip', 'lockstep skeleton', 'lockstep skeleton + recorder sink',
-    'product graph', 'core compute', 'reference loop', 'plain-Python scalar loop',
+    'product graph', 'core compute', 'first run of the loop', 'reference loop',
+    'python-control', 'rosmotor loop alone', 'plain-Python scalar loop',
     'batch sweep', 'linearity', 'paper report: comparison', 'paper report: batch runs',
     '`rosmotor paper` estimate',
 )
 RATIO_LABELS = (
     'product / skeleton, multi-process', 'product / skeleton, composed',
     'composed / multi-process, product', 'core per tick [us]', 'scalar loop',
+    'python-control (RK45) / `rosmotor reference` (bag), wall',
+    'python-control (RK45) / rosmotor loop alone (no bag), wall',
     'python-control (RK45) / `rosmotor reference` (bag), wall',
     'python-control (RK45) / rosmotor loop alone (no bag), wall',
     'steady ticks/s', 'wall time ratio', 'peak RSS', '`rosmotor paper` estimate, multi-process',

@@ -31,11 +31,18 @@ def core_per_tick(ticks=10000):
     Returns
     -------
     dict
-        ``ticks``, ``substeps``, ``us_per_tick`` and ``us`` ``{component: us per tick}``.
+        ``ticks``, ``substeps``, ``us_per_tick``, ``us`` ``{component: us per tick}``
+        and ``warmup_s``, the first two ticks of a loop run before (in this
+        process: loading the compiled RK4 from its cache).
     """
     from rosmotor.core.loop import Controller, Plant
     from rosmotor.observers import registry
+    from rosmotor.sim.reference import simulate
     cfg = paper_config(ticks * 1e-3)
+    # The first ticks load (or compile) the compiled RK4: timed apart.
+    t_warm = time.perf_counter()
+    simulate(paper_config(0.002), lambda k, v: None)
+    warmup = time.perf_counter() - t_warm
     plant = Plant(cfg['plant'])
     names = list(cfg['controller']['observers'])
     observers = [(name, registry.make(name, cfg[name])) for name in names]
@@ -65,8 +72,50 @@ def core_per_tick(ticks=10000):
         y_prev, x2_prev = y, x2
     total = clock() - t_start
     return {'ticks': ticks, 'substeps': cfg['plant']['substeps'],
-            'us_per_tick': 1e6 * total / ticks,
+            'us_per_tick': 1e6 * total / ticks, 'warmup_s': warmup,
             'us': {k: 1e6 * v / ticks for k, v in spent.items()}}
+
+
+_FIRST_RUN = r"""
+import sys, time
+t0 = time.perf_counter()
+from rosmotor import config
+from rosmotor.sim.reference import simulate
+t1 = time.perf_counter()
+simulate(config.load(None, [('sim_clock.duration', 0.002)]), lambda k, v: None)
+t2 = time.perf_counter()
+print(t1 - t0, t2 - t1)
+"""
+
+
+def first_run():
+    """
+    Start-up cost of the compiled RK4, each in a fresh process: cold and warm cache.
+
+    Times the import of the loop and its first two ticks (plant, every
+    observer, controller) with an empty numba cache (compilation), again with
+    that cache (what a node pays at start), and with ROSMOTOR_JIT=0 (the
+    Python path, no numba).
+
+    Returns
+    -------
+    dict
+        ``{case: (import_s, first_ticks_s)}`` for ``cold``, ``warm``, ``python``.
+    """
+    import subprocess
+    import sys
+    out = {}
+    tmp = tempfile.mkdtemp(prefix='rosmotor-bench-jit-')
+    try:
+        for case, extra in (('cold', {}), ('warm', {}), ('python', {'ROSMOTOR_JIT': '0'})):
+            env = dict(os.environ, ROSMOTOR_CACHE_DIR=tmp, **extra)
+            r = subprocess.run([sys.executable, '-c', _FIRST_RUN], env=env, check=True,
+                               capture_output=True, text=True, timeout=600)
+            imp, first = (float(v) for v in r.stdout.split())
+            out[case] = (imp, first)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
 
 
 def reference_loop(duration):

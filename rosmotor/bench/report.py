@@ -155,6 +155,11 @@ def rows(r):
                 'in process', '%.1f us/tick: %s' % (c['us_per_tick'], ', '.join(
                     '%s %.1f' % (k, v) for k, v in c['us'].items())),
                 '%.1f us' % c['us_per_tick']))
+    fr = r.get('first_run')
+    if fr:
+        out.append(('first run of the loop, fresh process (import + 2 ticks)', 'in process',
+                    'cold numba cache %.2f s, warm cache %.2f s, Python path %.2f s' % tuple(
+                        sum(fr[k]) for k in ('cold', 'warm', 'python')), ''))
     ref = r['reference']
     out.append(('reference loop (`rosmotor reference`, bag written)', 'in process',
                 '%.0f ticks/s; 150 s run in %.0f s' % (ref['ticks_per_s'], ref['wall_150s']),

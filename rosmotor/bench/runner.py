@@ -92,6 +92,12 @@ def run(plan, say=print):
     say('core', 'core per tick (plant + 2 observers + controller, %d substeps): %.1f us'
         % (r['core']['substeps'], r['core']['us_per_tick']))
 
+    r['first_run'] = compute.first_run()
+    fr = r['first_run']
+    say('first_run', 'first run of the loop, fresh process: cold cache %.2f s, warm cache '
+        '%.2f s, Python path %.2f s (import + 2 ticks)' % tuple(
+            sum(fr[k]) for k in ('cold', 'warm', 'python')))
+
     r['reference'] = best(lambda: compute.reference_loop(plan.reference_s), rep,
                           'ticks_per_s')
     say('reference', 'reference loop (bag included): %.0f ticks/s, 150 s run in %.0f s'
