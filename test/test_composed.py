@@ -23,8 +23,13 @@ def test_shared_time_source_drives_every_node_clock(tmp_path, domain, monkeypatc
                       ['--ros-args', '--params-file', str(params)])
         share_time_source(nodes)
         subs = sum(1 for n in nodes for s in n.subscriptions if s.topic_name == '/clock')
-        # One /clock subscription for the clocks, plus the plant's and the recorder's.
-        assert subs == 3
+        # One /clock subscription for the clocks (the recorder's time source),
+        # plus the plant's; the recorder is fed by the publishers directly and
+        # subscribes to no lockstep topic.
+        assert subs == 2
+        rec_subs = {s.topic_name for s in nodes[0].subscriptions}
+        assert not rec_subs & {'/controller/torque', '/plant/measurement',
+                               '/controller/active_observer'}
         spin(nodes, until=lambda: nodes[0].done)
         for n in nodes:
             assert n.get_parameter('use_sim_time').value is True

@@ -86,6 +86,9 @@ class RosmotorNode(Node):
 
     # Set when any node of this process stops on an error (composed runs end then).
     failed = False
+    # {topic: callback} while a composed graph is built: what the nodes publish
+    # on these topics is also handed to the callback directly (the recorder).
+    local_sinks = None
 
     def __init__(self, name, **kwargs):
         super().__init__(name, **kwargs)
@@ -148,8 +151,15 @@ class RosmotorNode(Node):
     def raw_pub(self, topic, msgtype, qos=LOCKSTEP_QOS):
         """
         A publisher of raw CDR bytes on ``topic``.
+
+        While a composed graph is built with a sink for ``topic``
+        (:attr:`local_sinks`), every message published is also handed to
+        that sink, in this process, after it is published.
         """
-        return self.create_publisher(MSG_TYPES[msgtype], topic, qos)
+        pub = self.create_publisher(MSG_TYPES[msgtype], topic, qos)
+        sinks = RosmotorNode.local_sinks
+        sink = sinks.get(topic) if sinks else None
+        return pub if sink is None else _Tee(pub, sink)
 
     def raw_sub(self, topic, msgtype, callback, qos=LOCKSTEP_QOS):
         """
@@ -223,6 +233,23 @@ def run_node(factory, name, doc, args=None):
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+class _Tee:
+    """
+    A publisher that also hands each message to a sink in the same process.
+    """
+
+    def __init__(self, pub, sink):
+        self._pub = pub
+
+        def publish(data):
+            pub.publish(data)
+            sink(data)
+        self.publish = publish
+
+    def __getattr__(self, name):
+        return getattr(self._pub, name)
 
 
 def spin(nodes, until=None, executor=None):

@@ -20,16 +20,24 @@ from rosmotor.wire.bag import BagError
 def build(observers, cli_args, with_recorder=True):
     """
     Create the graph's nodes (recorder first, clock last).
+
+    The recorder is fed by the other nodes directly (their publishers hand it
+    each message they publish) instead of by its subscriptions; the bag is the
+    same.
     """
     from rosmotor.nodes.controller import ControllerNode
     from rosmotor.nodes.observer import ObserverNode
     from rosmotor.nodes.plant import PlantNode
     from rosmotor.nodes.recorder import RecorderNode
     from rosmotor.nodes.sim_clock import SimClockNode
-    nodes = [RecorderNode(cli_args=cli_args)] if with_recorder else []
-    nodes.append(ControllerNode(cli_args=cli_args))
-    nodes += [ObserverNode(name, cli_args=cli_args) for name in observers]
-    nodes += [PlantNode(cli_args=cli_args), SimClockNode(cli_args=cli_args)]
+    RosmotorNode.local_sinks = {} if with_recorder else None
+    try:
+        nodes = [RecorderNode(cli_args=cli_args)] if with_recorder else []
+        nodes.append(ControllerNode(cli_args=cli_args))
+        nodes += [ObserverNode(name, cli_args=cli_args) for name in observers]
+        nodes += [PlantNode(cli_args=cli_args), SimClockNode(cli_args=cli_args)]
+    finally:
+        RosmotorNode.local_sinks = None
     return nodes
 
 

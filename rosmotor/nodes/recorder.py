@@ -66,9 +66,17 @@ class RecorderNode(RosmotorNode):
         self.active = None
         self.progress_file = cfg['progress_file']
         self.pub = self.raw_pub(PROGRESS_TOPIC, msgs.CLOCK)
-        for i, name in enumerate(self.lockstep):
-            self.raw_sub(name, self.topics[i].msgtype, self._storer(i))
-        self.raw_sub('/controller/active_observer', msgs.STRING, self._on_string, LATCHED_QOS)
+        sinks = RosmotorNode.local_sinks
+        if sinks is not None:
+            # Composed: the nodes built after us hand us what they publish.
+            for i, name in enumerate(self.lockstep):
+                sinks[name] = self._storer(i)
+            sinks['/controller/active_observer'] = self._on_string
+        else:
+            for i, name in enumerate(self.lockstep):
+                self.raw_sub(name, self.topics[i].msgtype, self._storer(i))
+            self.raw_sub('/controller/active_observer', msgs.STRING, self._on_string,
+                         LATCHED_QOS)
         self.expected = [True] * len(self.lockstep)
         self.on_node_exit(self._on_node_exit)
 
