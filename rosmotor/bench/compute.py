@@ -31,11 +31,18 @@ def core_per_tick(ticks=10000):
     Returns
     -------
     dict
-        ``ticks``, ``substeps``, ``us_per_tick`` and ``us`` ``{component: us per tick}``.
+        ``ticks``, ``substeps``, ``us_per_tick``, ``us`` ``{component: us per tick}``
+        and ``warmup_s``, the first two ticks of a loop run before (in this
+        process: loading the compiled RK4 from its cache).
     """
     from rosmotor.core.loop import Controller, Plant
     from rosmotor.observers import registry
+    from rosmotor.sim.reference import simulate
     cfg = paper_config(ticks * 1e-3)
+    # The first ticks load (or compile) the compiled RK4: timed apart.
+    t_warm = time.perf_counter()
+    simulate(paper_config(0.002), lambda k, v: None)
+    warmup = time.perf_counter() - t_warm
     plant = Plant(cfg['plant'])
     names = list(cfg['controller']['observers'])
     observers = [(name, registry.make(name, cfg[name])) for name in names]
@@ -65,8 +72,50 @@ def core_per_tick(ticks=10000):
         y_prev, x2_prev = y, x2
     total = clock() - t_start
     return {'ticks': ticks, 'substeps': cfg['plant']['substeps'],
-            'us_per_tick': 1e6 * total / ticks,
+            'us_per_tick': 1e6 * total / ticks, 'warmup_s': warmup,
             'us': {k: 1e6 * v / ticks for k, v in spent.items()}}
+
+
+_FIRST_RUN = r"""
+import sys, time
+t0 = time.perf_counter()
+from rosmotor import config
+from rosmotor.sim.reference import simulate
+t1 = time.perf_counter()
+simulate(config.load(None, [('sim_clock.duration', 0.002)]), lambda k, v: None)
+t2 = time.perf_counter()
+print(t1 - t0, t2 - t1)
+"""
+
+
+def first_run():
+    """
+    Start-up cost of the compiled RK4, each in a fresh process: cold and warm cache.
+
+    Times the import of the loop and its first two ticks (plant, every
+    observer, controller) with an empty numba cache (compilation), again with
+    that cache (what a node pays at start), and with ROSMOTOR_JIT=0 (the
+    Python path, no numba).
+
+    Returns
+    -------
+    dict
+        ``{case: (import_s, first_ticks_s)}`` for ``cold``, ``warm``, ``python``.
+    """
+    import subprocess
+    import sys
+    out = {}
+    tmp = tempfile.mkdtemp(prefix='rosmotor-bench-jit-')
+    try:
+        for case, extra in (('cold', {}), ('warm', {}), ('python', {'ROSMOTOR_JIT': '0'})):
+            env = dict(os.environ, ROSMOTOR_CACHE_DIR=tmp, **extra)
+            r = subprocess.run([sys.executable, '-c', _FIRST_RUN], env=env, check=True,
+                               capture_output=True, text=True, timeout=600)
+            imp, first = (float(v) for v in r.stdout.split())
+            out[case] = (imp, first)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
 
 
 def reference_loop(duration):
@@ -90,6 +139,102 @@ def reference_loop(duration):
         shutil.rmtree(tmp, ignore_errors=True)
     rate = n / wall
     return {'ticks': n, 'wall': wall, 'ticks_per_s': rate, 'wall_150s': 150000.0 / rate}
+
+
+def _ii_scenario(duration):
+    # The paper scenario with the I&I observer alone.
+    return paper_config(duration, [('controller.observers', ['ii_observer']),
+                                   ('controller.active_observer', 'ii_observer')])
+
+
+def _loop_alone(cfg):
+    # rosmotor.sim.reference.simulate with nothing done per tick: the loop without a bag.
+    from rosmotor.sim.reference import simulate
+    t0 = time.perf_counter()
+    n = simulate(cfg, lambda k, v: None)
+    return n, time.perf_counter() - t0
+
+
+def python_control(duration):
+    """
+    The I&I loop by python-control's ``nlsys`` + ``input_output_response`` (RK45).
+
+    This is what a control engineer would pick to see how the loop behaves, so
+    rosmotor is timed against it on the paper scenario with one observer
+    (I&I), in one run of the bench: ``rosmotor reference`` (the bag written)
+    and the same loop alone (:func:`rosmotor.sim.reference.simulate`, no bag).
+
+    The problems differ. python-control integrates the *continuous* closed
+    loop (plant, I&I observer and controller as one 5-state ODE, y = x1 and
+    u(t) evaluated inside every RK45 stage, adaptive steps at scipy's default
+    tolerances, the output at the 1 ms ticks only). rosmotor simulates the
+    *sampled-data* loop of the SPEC: u and y held over each 1 ms control
+    period (zero-order hold), plant and observer each by 10 fixed RK4
+    substeps per period, every tick's nine messages encoded as CDR and, for
+    ``rosmotor reference``, written to an MCAP bag. The right-hand sides are
+    the same functions of :mod:`rosmotor.core.models` in both.
+
+    Returns
+    -------
+    dict
+        ``duration``, ``python_control_wall``, ``reference_wall`` (bag
+        written), ``loop_wall`` (no bag), the ratios ``reference_ratio`` and
+        ``loop_ratio`` (python-control's wall over rosmotor's, > 1: rosmotor is
+        faster), each wall also extrapolated to 150 s (``*_150s``), the
+        ``version`` of python-control and ``rms`` (r - x1 over the last 10 s of
+        the python-control run; None if not covered).
+    """
+    import control as ct
+    import numpy as np
+
+    from rosmotor.core import reference as reference_mod
+    from rosmotor.core.models import control as control_law
+    from rosmotor.core.models import ControlParams, ii_f, ii_output, IIParams
+    from rosmotor.core.models import plant_f, PlantParams
+    from rosmotor.sim.reference import run_to_bag
+    cfg = _ii_scenario(duration)
+    pc, oc, cc = cfg['plant'], cfg['ii_observer'], cfg['controller']
+    pp = PlantParams(pc['theta1'], pc['theta2'], pc['vartheta'])
+    ip = IIParams(oc['k1'], oc['vartheta'])
+    cp = ControlParams(cc['alpha1'], cc['alpha2'], cc['vartheta'])
+    profile = reference_mod.make(cc['reference'], cc['reference_value'],
+                                 cc['sines_amplitudes'], cc['sines_frequencies'])
+
+    def closed_loop(t, x, u_in, params):
+        y = x[0]
+        xh2, th1, th2 = ii_output(x[2:], y, ip)
+        r, dr, ddr = profile(t)
+        u = control_law(y, xh2, th1, th2, r, dr, ddr, cp)
+        return plant_f(t, x[:2], (u,), pp) + ii_f(t, x[2:], (y, u), ip)
+
+    sys_ = ct.nlsys(closed_loop, None, inputs=0, states=5, name='ii_loop')
+    dt = cfg['sim_clock']['dt']
+    n = int(round(duration / dt))
+    T = np.arange(n) * dt
+    x0 = [pc['x1_0'], pc['x2_0'], oc['x2I_0'], oc['theta1I_0'], oc['theta2I_0']]
+    t0 = time.perf_counter()
+    resp = ct.input_output_response(sys_, T, 0, x0, solve_ivp_method='RK45')
+    pc_wall = time.perf_counter() - t0
+    x1 = resp.states[0]
+    window = T >= T[-1] - 10.0
+    rms = None
+    if T[-1] >= 10.0:
+        r = np.array([profile(t)[0] for t in T[window]])
+        rms = float(np.sqrt(np.mean((r - x1[window]) ** 2)))
+    tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
+    try:
+        t0 = time.perf_counter()
+        run_to_bag(cfg, os.path.join(tmp, 'bag'))
+        ref_wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _, loop_wall = _loop_alone(cfg)
+    scale = 150.0 / duration
+    return {'duration': duration, 'version': ct.__version__, 'rms': rms,
+            'python_control_wall': pc_wall, 'reference_wall': ref_wall, 'loop_wall': loop_wall,
+            'reference_ratio': pc_wall / ref_wall, 'loop_ratio': pc_wall / loop_wall,
+            'python_control_150s': pc_wall * scale, 'reference_150s': ref_wall * scale,
+            'loop_150s': loop_wall * scale}
 
 
 # -- the scalar baseline: one run, plain floats, the math module -------------

@@ -92,10 +92,23 @@ def run(plan, say=print):
     say('core', 'core per tick (plant + 2 observers + controller, %d substeps): %.1f us'
         % (r['core']['substeps'], r['core']['us_per_tick']))
 
+    r['first_run'] = compute.first_run()
+    fr = r['first_run']
+    say('first_run', 'first run of the loop, fresh process: cold cache %.2f s, warm cache '
+        '%.2f s, Python path %.2f s (import + 2 ticks)' % tuple(
+            sum(fr[k]) for k in ('cold', 'warm', 'python')))
+
     r['reference'] = best(lambda: compute.reference_loop(plan.reference_s), rep,
                           'ticks_per_s')
     say('reference', 'reference loop (bag included): %.0f ticks/s, 150 s run in %.0f s'
         % (r['reference']['ticks_per_s'], r['reference']['wall_150s']))
+
+    r['peer'] = best(lambda: compute.python_control(plan.peer_s), rep, 'loop_ratio')
+    pe = r['peer']
+    say('peer', 'python-control %s (nlsys, RK45), I&I loop, %g s: %.2f s; rosmotor reference '
+        '%.2f s (%.2fx), loop alone %.2f s (%.2fx)' % (
+            pe['version'], pe['duration'], pe['python_control_wall'], pe['reference_wall'],
+            pe['reference_ratio'], pe['loop_wall'], pe['loop_ratio']))
 
     r['scalar'] = best(lambda: compute.scalar_loop(plan.scalar_s), rep, 'run_s_per_s')
     say('scalar', 'plain-Python scalar loop: %.2f run-s per wall s'
