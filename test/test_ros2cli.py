@@ -283,7 +283,11 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
         while sorted(names) != sorted('/' + n for n in NODES) and time.monotonic() < deadline:
             names = ros2('node', 'list', '--no-daemon', '--spin-time', '3').stdout.split()
         assert sorted(names) == sorted('/' + n for n in NODES), names
-        echo = ros2('topic', 'echo', '--once', '--no-daemon', '/controller/active_observer')
+        # Typed and with the latched QoS: without the daemon, discovery may not have found
+        # the publisher yet, and the message is transient-local.
+        echo = ros2('topic', 'echo', '--once', '--no-daemon', '--spin-time', '5',
+                    '--qos-durability', 'transient_local', '--qos-reliability', 'reliable',
+                    '/controller/active_observer', 'std_msgs/msg/String')
         assert 'ii_observer' in echo.stdout, echo.stdout + echo.stderr
         desc = param('describe', '/ii_observer', 'k1')
         assert 'Min value' in desc.stdout and 'Max value' in desc.stdout, desc.stdout

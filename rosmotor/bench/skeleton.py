@@ -12,7 +12,6 @@ process with ``python -m rosmotor.bench.skeleton``.
 import argparse
 import json
 import os
-import struct
 import sys
 import tempfile
 import time
@@ -27,20 +26,6 @@ _PAPER = config_mod.load()
 OBSERVERS = tuple(_PAPER['controller']['observers'])
 NODES = ('sim_clock', 'plant') + OBSERVERS + ('controller',)
 RECORDER_WINDOW = 64
-_STAMP = struct.Struct('<iI')
-_NS = 1000000000
-
-
-def _stamper(template):
-    """
-    ``f(stamp_ns) -> bytes``: the message ``template`` with another header stamp.
-    """
-    head, tail = template[:4], template[12:]
-    pack = _STAMP.pack
-
-    def stamped(ns):
-        return head + pack(ns // _NS, ns % _NS) + tail
-    return stamped
 
 
 def build(names, ticks, warm, recorder, sim_time):
@@ -69,7 +54,7 @@ def build(names, ticks, warm, recorder, sim_time):
 
         def pub(self, topic, template, msgtype=msgs.JOINT_STATE):
             p = self.raw_pub(topic, msgtype)
-            stamped, publish = _stamper(template), p.publish
+            stamped, publish = msgs.restamper(template), p.publish
             self.pubs.append(p)
 
             def send(k):
