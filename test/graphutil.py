@@ -104,3 +104,19 @@ class running:
         if self.p.poll() is None:
             self.p.kill()
             self.p.wait()
+
+
+def scalar_rows(cfg):
+    """
+    ``(y, x1, x2, u, r, xh1, xh2, th1, th2)`` every tick of the reference loop (active observer).
+    """
+    import numpy as np
+    from rosmotor.sim.reference import simulate
+    rows = []
+
+    def on_tick(k, v):
+        e = v['estimates'][v['active']]
+        rows.append((v['y'], v['x1'], v['x2'], v['u'], v['r'], e[0], e[1], e[2], e[3]))
+
+    simulate(cfg, on_tick)
+    return np.array(rows)

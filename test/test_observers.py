@@ -11,13 +11,12 @@ import os
 import numpy as np
 import pytest
 
-from graphutil import assert_same_bag, rosmotor
+from graphutil import assert_same_bag, rosmotor, scalar_rows as _scalar
 from rosmotor import config
 from rosmotor.observers import registry
 from rosmotor.observers.base import Observer, ObserverError
 from rosmotor.sim import batch as batch_mod
 from rosmotor.sim.batch import simulate_batch
-from rosmotor.sim.reference import simulate
 from rosmotor.wire.bag import Run
 
 SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
@@ -27,17 +26,6 @@ THREE = ['ii_observer', 'sm_observer', 'ekf_observer']
 def _cfg(duration, *over):
     return config.load(None, [('sim_clock.duration', duration),
                               ('controller.observers', THREE)] + list(over))
-
-
-def _scalar(cfg):
-    rows = []
-
-    def on_tick(k, v):
-        e = v['estimates'][v['active']]
-        rows.append((v['y'], v['x1'], v['x2'], v['u'], v['r'], e[0], e[1], e[2], e[3]))
-
-    simulate(cfg, on_tick)
-    return np.array(rows)
 
 
 @pytest.mark.timeout(60)

@@ -6,6 +6,7 @@ import subprocess
 import numpy as np
 import pytest
 
+from graphutil import scalar_rows as _scalar
 from rosmotor import config
 from rosmotor.analysis import sweep
 from rosmotor.core.loop import DivergenceError
@@ -15,17 +16,6 @@ from rosmotor.sim.reference import simulate
 
 def _cfg(duration, *over):
     return config.load(None, [('sim_clock.duration', duration)] + list(over))
-
-
-def _scalar(cfg):
-    rows = []
-
-    def on_tick(k, v):
-        e = v['estimates'][v['active']]
-        rows.append((v['y'], v['x1'], v['x2'], v['u'], v['r'], e[0], e[1], e[2], e[3]))
-
-    simulate(cfg, on_tick)
-    return np.array(rows)
 
 
 SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
