@@ -174,7 +174,7 @@ def _launch_of(worker_pids, min_ticks, name):
 @pytest.mark.timeout(420)
 def test_worker_killed_mid_grid_run_is_retried(cluster, tmp_path):
     """SIGKILL the worker running a graph run: it runs again elsewhere, the grid completes."""
-    from rosmotor.graph.launch import bag_holds
+    from rosmotor.wire.bag import bag_holds
     cluster.add_worker()   # so that two workers remain
     grid = tmp_path / 'grid.yaml'
     grid.write_text(GRID % {'d1': 1, 'd2': 8})
@@ -277,7 +277,7 @@ def test_bad_grid_file_is_one_line(tmp_path, text, words):
 @pytest.mark.timeout(240)
 def test_ctrl_c_stops_the_grid_and_keeps_finished_bags(tmp_path):
     """Ctrl-C on the client: the running run stops, the finished bag stays whole."""
-    from rosmotor.graph.launch import bag_holds
+    from rosmotor.wire.bag import bag_holds
     grid = tmp_path / 'grid.yaml'
     grid.write_text(GRID % {'d1': 1, 'd2': 60})
     out = tmp_path / 'out'

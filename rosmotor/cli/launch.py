@@ -1,12 +1,14 @@
 """
 ``rosmotor launch``: the node graph, one process per node (or composed), to a bag.
 """
+import os
 import signal
 import sys
 
 from rosmotor.cli.common import add_run_flags, default_bag, run_config
 from rosmotor.graph import processes
-from rosmotor.graph.launch import bag_holds, describe_bag, Graph
+from rosmotor.graph.launch import describe_bag, Graph
+from rosmotor.wire.bag import bag_holds
 
 
 def cmd_launch(args):
@@ -28,9 +30,11 @@ def cmd_launch(args):
         g.cleanup()
         raise
     observers = cfg['controller']['observers']
-    held = describe_bag(bag, observers)
+    # Read once: scanning an unclosed bag takes a while.
+    holds = bag_holds(bag, observers) if os.path.isdir(bag) else None
+    held = describe_bag(bag, holds)
     if code == 0:
-        closed, n = bag_holds(bag, observers)
+        closed, n = holds or (False, 0)
         print('launch: %d ticks in %.1f s wall (%.0f ticks/s%s) -> %s'
               % (n, g.wall, n / max(g.wall, 1e-9), ', composed' if args.composed else '', bag))
         if not closed:

@@ -8,7 +8,6 @@ stops the clock first, lets the recorder close the bag, then stops the rest.
 Exits non-zero naming any node that died or failed to start.
 """
 import copy
-import glob
 import os
 import shutil
 import signal
@@ -16,8 +15,6 @@ import subprocess
 import sys
 import tempfile
 import time
-
-import yaml
 
 from rosmotor import config as config_mod
 from rosmotor.errors import RosmotorError
@@ -80,36 +77,6 @@ def executable(node, ros2_prefix=False):
                 return [candidate] + extra
     raise LaunchError('node %s: no executable found (is rosmotor installed? looked in %s)'
                       % (node, ', '.join(dirs)))
-
-
-def bag_holds(path, observers):
-    """
-    What a bag holds, read as ``bag info`` reads it: ``(closed, complete ticks)``.
-
-    A closed bag is counted from its metadata.yaml, an unclosed one by scanning
-    its MCAP stream up to the first unreadable record.
-    """
-    from rosmotor.wire import msgs
-    lockstep = [t.name for t in msgs.topics(observers) if t.lockstep
-                and not t.name.endswith(('/estimate', '/parameters'))]
-    meta = os.path.join(path, 'metadata.yaml')
-    counts = None
-    closed = os.path.isfile(meta)
-    if closed:
-        try:
-            with open(meta, encoding='utf-8') as f:
-                info = yaml.safe_load(f)['rosbag2_bagfile_information']
-            counts = {t['topic_metadata']['name']: t['message_count']
-                      for t in info['topics_with_message_count']}
-        except (OSError, yaml.YAMLError, KeyError, TypeError):
-            closed = False
-    if counts is None:
-        from rosmotor.wire.baginfo import scan_mcap
-        files = sorted(glob.glob(os.path.join(path, '*.mcap')))
-        if not files:
-            return False, 0
-        counts = scan_mcap(files[0])[0]
-    return closed, min((counts.get(t, 0) for t in lockstep), default=0)
 
 
 class Graph:
@@ -425,13 +392,14 @@ class Graph:
             self.workdir = None
 
 
-def describe_bag(bag, observers):
+def describe_bag(bag, held):
     """
-    One phrase saying what ``bag`` holds, as ``bag info`` would find it.
+    One phrase saying what ``bag`` holds; ``held`` is :func:`rosmotor.wire.bag.bag_holds`'s
+    answer, or None where no bag was written.
     """
-    if not os.path.isdir(bag):
+    if held is None:
         return 'no bag was written at %s' % bag
-    closed, n = bag_holds(bag, observers)
+    closed, n = held
     if closed:
         return 'bag %s holds %d complete ticks' % (bag, n)
     return ('bag %s was not closed; %d complete ticks are readable (rosmotor bag info %s)'

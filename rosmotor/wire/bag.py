@@ -253,6 +253,34 @@ class BagWriter:
         self.close()
 
 
+def bag_holds(path, observers):
+    """
+    What a bag holds, read as ``bag info`` reads it: ``(closed, complete ticks)``.
+
+    A closed bag is counted from its metadata.yaml, an unclosed one by scanning
+    its MCAP stream up to the first unreadable record.
+    """
+    lockstep = [t.name for t in msgs.topics(observers) if t.lockstep
+                and not t.name.endswith(('/estimate', '/parameters'))]
+    meta = os.path.join(path, 'metadata.yaml')
+    counts = None
+    closed = os.path.isfile(meta)
+    if closed:
+        try:
+            with open(meta, encoding='utf-8') as f:
+                info = yaml.safe_load(f)['rosbag2_bagfile_information']
+            counts = {t['topic_metadata']['name']: t['message_count']
+                      for t in info['topics_with_message_count']}
+        except (OSError, yaml.YAMLError, KeyError, TypeError):
+            closed = False
+    if counts is None:
+        files = sorted(glob.glob(os.path.join(glob.escape(path), '*.mcap')))
+        if not files:
+            return False, 0
+        counts = scan_stream(files[0])[0]
+    return closed, min((counts.get(t, 0) for t in lockstep), default=0)
+
+
 def _reader(path):
     from rosbags.rosbag2 import Reader
     if not os.path.exists(path):

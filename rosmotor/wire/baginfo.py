@@ -18,15 +18,6 @@ from rosmotor.wire import msgs
 from rosmotor.wire.bag import BagError, read_raw, run_info, scan_stream, write_error
 
 
-def scan_mcap(path):
-    """
-    Count the readable messages of an MCAP file, tolerating a truncated tail.
-
-    Returns ``(counts {topic: n}, last_log_time {topic: ns}, problem or None)``.
-    """
-    return scan_stream(path)
-
-
 def _mcap_file(path):
     files = sorted(glob.glob(os.path.join(path, '*.mcap')))
     if not files:
@@ -120,7 +111,7 @@ def bag_info(path, stream=sys.stdout, err=None):
             w('integrity: every lockstep topic holds ticks 0..%d, no gaps\n' % (n - 1))
     else:
         code = 1
-        counts, last, problem = scan_mcap(_mcap_file(path))
+        counts, last, problem = scan_stream(_mcap_file(path))
         n = min((counts.get(t, 0) for t in lockstep), default=0)
         failed = write_error(path)
         if damage is not None:
