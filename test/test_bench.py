@@ -75,6 +75,7 @@ def test_steady_rate_skips_the_start():
 
 def test_profile_breakdown_charges_builtins_to_callers(tmp_path):
     import cProfile
+    import pstats
 
     from rosmotor.bench import profiling
     from rosmotor.wire import msgs
@@ -84,5 +85,15 @@ def test_profile_breakdown_charges_builtins_to_callers(tmp_path):
     prof.runcall(lambda: [msgs.decode_joint_state(data) for _ in range(2000)])
     prof.dump_stats(path)
     b = profiling.breakdown(path)
-    assert max(b, key=b.get) == 'CDR decode (rosmotor.wire.msgs)'
-    assert b[max(b, key=b.get)] > 0
+    decode = 'CDR decode (rosmotor.wire.msgs)'
+    # Expected from the raw statistics: the decoder's own time, plus the time
+    # of the uncategorised callees (struct.unpack_from, ...) spent under it.
+    st = pstats.Stats(path).stats
+    cat = profiling._category
+    own = sum(v[2] for f, v in st.items() if cat(f) == decode)
+    under = sum(c[2] for f, v in st.items() if cat(f) is None
+                for caller, c in v[4].items() if cat(caller) == decode)
+    assert any(f[0] == '~' and cat(f) is None and any(cat(c) == decode for c in v[4])
+               for f, v in st.items())
+    assert under > 0.0
+    assert b[decode] == pytest.approx(own + under)

@@ -14,7 +14,8 @@ import sys
 import pytest
 
 from graphutil import assert_same_bag, rosmotor, running, start, wait_for_ticks
-from rosmotor.wire.bag import Run
+from rosmotor.graph.domains import EXIT_FOREIGN_GRAPH
+from rosmotor.wire.bag import read_raw, Run
 
 pytestmark = pytest.mark.graph
 RUN = ['--noise', '3e-4', '--duration', '3', '--quiet']
@@ -44,41 +45,75 @@ def test_second_launch_in_a_user_set_domain_is_refused(mode, tmp_path, ros_env):
 def _foreign(env, tmp_path, what):
     """
     Start a foreign graph by hand in the same domain (no launcher, no domain lock).
+
+    Its noise differs from the launched graph's, so any of its messages in the
+    launched graph's bag would show.
     """
     from rosmotor import config
     params = tmp_path / 'foreign.yaml'
-    cfg = config.load(None, [('sim_clock.duration', 60.0)])
+    cfg = config.load(None, [('sim_clock.duration', 60.0), ('plant.noise', 1e-3)])
     cfg['recorder'].update(bag=str(tmp_path / 'foreign_bag'))
     params.write_text(config.to_params_yaml(cfg))
     if what == 'composed':
         cmd = [sys.executable, '-m', 'rosmotor.nodes.composed']
     else:
         cmd = [os.path.join(BIN, what)]
-    return subprocess.Popen(cmd + ['--ros-args', '--params-file', str(params)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    log = open(tmp_path / 'foreign.log', 'w')
+    with log:
+        return subprocess.Popen(cmd + ['--ros-args', '--params-file', str(params)], env=env,
+                                stdout=subprocess.DEVNULL, stderr=log,
+                                start_new_session=True)
+
+
+def _assert_prefix_of(ref, bag, n):
+    """
+    The first ``n`` ticks of every lockstep topic of ``bag`` are those of ``ref``.
+    """
+    ra, rb = read_raw(ref), read_raw(bag)
+    for topic in ('/clock', '/plant/state', '/plant/measurement', '/controller/torque'):
+        assert len(rb[topic]) == n, topic
+        assert rb[topic] == ra[topic][:n], '%s holds a message of another graph' % topic
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize('mode,foreign', [([], 'plant'), (['--composed'], 'composed')],
                          ids=['multi-process', 'composed'])
 def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path, ros_env):
-    bag = str(tmp_path / 'g')
-    p = start(['launch', '--bag', bag, '--duration', '60', '--quiet'] + mode, ros_env)
+    """
+    A foreign graph never reaches the bag: the run stops, or the foreign graph refuses.
+
+    A lone node started by hand (multi-process case) is seen by the clock and
+    the run stops. A whole foreign graph (composed case) has its own clock,
+    which also looks for another graph before its first tick: whichever clock
+    sees the other first stops. Either way the bag holds only this graph's ticks.
+    """
+    ref, bag = str(tmp_path / 'ref'), str(tmp_path / 'g')
+    rosmotor(['reference', '--bag', ref, '--duration', '30', '--quiet'], ros_env)
+    p = start(['launch', '--bag', bag, '--duration', '30', '--quiet'] + mode, ros_env)
     intruder = None
     try:
         wait_for_ticks(p, 1000)
         intruder = _foreign(ros_env, tmp_path, foreign)
         out, err = p.communicate(timeout=120)
+        if p.returncode == 0 and foreign == 'composed':
+            intruder.wait(timeout=60)
     finally:
         for q in (p, intruder):
             if q is not None and q.poll() is None:
                 os.killpg(q.pid, signal.SIGKILL)
                 q.wait()
-    assert p.returncode == 1, err
-    assert 'another graph runs in ROS_DOMAIN_ID=%s' % ros_env['ROS_DOMAIN_ID'] in err, err
     assert 'Traceback' not in err
     run = Run(bag)   # closed, and what it holds is said
     n = len(run.raw['/clock'])
-    assert 1000 <= n < 60000
+    _assert_prefix_of(ref, bag, n)
+    found = 'another graph runs in ROS_DOMAIN_ID=%s' % ros_env['ROS_DOMAIN_ID']
+    if p.returncode == 0 and foreign == 'composed':
+        # The foreign clock saw this graph before its first tick and refused to start.
+        assert intruder.returncode == EXIT_FOREIGN_GRAPH
+        assert found in (tmp_path / 'foreign.log').read_text()
+        assert n == 30000
+        return
+    assert p.returncode == 1, err
+    assert found in err, err
+    assert 1000 <= n < 30000
     assert 'holds %d complete ticks' % n in err, err
