@@ -107,3 +107,28 @@ def test_compiled_needs_scalar_ops():
     a = integrate.rk4(models.plant_f, 0.0, x, (np.zeros(2),), p, 1e-3, 10)
     b = integrate._rk4_for(2)(models.plant_f, 0.0, x, (np.zeros(2),), p, 1e-3, 10)
     assert all(np.array_equal(ai, bi) for ai, bi in zip(a, b))
+
+
+@pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
+def test_stepper_equals_rk4(f, n, m, p):
+    # A node's bound step gives rk4's floats, whatever path it took.
+    step = integrate.stepper(f, p, 1e-3, 10, n, m)
+    rnd = random.Random(11)
+    for _ in range(100):
+        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
+        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
+        t0 = rnd.uniform(0.0, 150.0)
+        assert step(t0, x, u) == integrate.rk4(f, t0, x, u, p, 1e-3, 10)
+
+
+def test_stepper_off_the_compiled_path(monkeypatch):
+    # Without the compiler (or for parameters it cannot read) the stepper is rk4 itself.
+    p = models.PlantParams(0.4, 1.0, 100.0)
+    x, u = (0.1, -0.2), (0.3,)
+    want = integrate._rk4_for(2)(models.plant_f, 0.0, x, u, p, 1e-3, 10)
+    monkeypatch.setattr(integrate, '_JIT', {})
+    monkeypatch.setenv('ROSMOTOR_JIT', '0')
+    assert integrate.stepper(models.plant_f, p, 1e-3, 10, 2, 1)(0.0, x, u) == want
+    q = (0.05, 100.0)
+    step = integrate.stepper(_tuple_params, q, 1e-3, 10, 2, 1)
+    assert step(0.0, x, u) == integrate._rk4_for(2)(_tuple_params, 0.0, x, u, q, 1e-3, 10)

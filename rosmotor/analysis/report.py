@@ -289,7 +289,7 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
 
 def paper_configs(config=None, overrides=(), noise=PAPER_NOISE):
     """
-    The four paper runs: ``[(name, cfg), ...]`` for I&I and SM, noise-free and noisy.
+    The paper runs: ``[(name, cfg), ...]``, each paper observer noise-free and noisy.
 
     Parameters
     ----------
@@ -316,7 +316,7 @@ def paper_configs(config=None, overrides=(), noise=PAPER_NOISE):
 
 def reference_bags(out_dir, config=None, overrides=(), progress=None):
     """
-    Record the four paper runs with the in-process reference loop; returns the bag paths.
+    Record the paper runs with the in-process reference loop; returns the bag paths.
     """
     from rosmotor.sim.reference import run_to_bag
     os.makedirs(out_dir, exist_ok=True)

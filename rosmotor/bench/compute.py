@@ -362,17 +362,14 @@ def batch_sweep(runs, duration, jobs=1):
 
 def paper_bags(out_dir, duration):
     """
-    The four paper runs (I&I and SM, noise-free and noisy) by the reference loop.
+    The paper runs (each paper observer, noise-free and noisy) by the reference loop.
     """
+    from rosmotor.analysis.report import paper_configs
     from rosmotor.sim.reference import run_to_bag
     bags = []
-    from rosmotor import config as config_mod
-    for obs in registry.in_paper():
-        for noise in (0.0, 3e-4):
-            over = [('sim_clock.duration', duration), ('plant.noise', noise)]
-            cfg = config_mod.load(None, config_mod.with_observer(None, over, obs))
-            bags.append(os.path.join(out_dir, '%s-noise%g' % (obs, noise)))
-            run_to_bag(cfg, bags[-1])
+    for name, cfg in paper_configs(overrides=[('sim_clock.duration', duration)]):
+        bags.append(os.path.join(out_dir, name))
+        run_to_bag(cfg, bags[-1])
     return bags
 
 

@@ -7,7 +7,6 @@ import platform
 import time
 
 PAPER_TICKS = 150000
-PAPER_RUNS = 4
 
 
 def _cpu():
@@ -29,12 +28,21 @@ def _rclpy_version():
         return 'unknown'
 
 
+def paper_runs():
+    """
+    How many graph runs ``rosmotor paper`` makes: each paper observer, noise-free and noisy.
+    """
+    from rosmotor.observers import registry
+    return 2 * len(registry.in_paper())
+
+
 def paper_estimate(product, report_s):
     """
-    Seconds of ``rosmotor paper``: four 150 s graph runs (start-up each) and the report.
+    Seconds of ``rosmotor paper``: its 150 s graph runs one at a time (start-up each)
+    and the report.
     """
     run = product['startup_s'] + PAPER_TICKS / product['steady_ticks_per_s']
-    return PAPER_RUNS * run + report_s
+    return paper_runs() * run + report_s
 
 
 def ratios(r):
@@ -195,7 +203,8 @@ def rows(r):
                     '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
     from rosmotor.analysis.report import PAPER_EXTRAS_DURATION
     rp = r['report']
-    out.append(('paper report: comparison of the 4 bags (read, metrics, figures)',
+    out.append(('paper report: comparison of the %d bags (read, metrics, figures)'
+                % paper_runs(),
                 'in process', '%s -> %.0f s at 150 s' % (
                     ', '.join('%g s runs: %.1f s' % p for p in rp['points']),
                     rp['compare_150s']), ''))
@@ -206,7 +215,8 @@ def rows(r):
                 % (d, w, rp['extras_150s'], PAPER_EXTRAS_DURATION), ''))
     for key, layout in (('multi', 'multi-process'), ('composed', 'composed')):
         est = paper_estimate(pr[key], rp['wall_150s'])
-        out.append(('`rosmotor paper` estimate (4 x 150 s + report)', layout,
+        out.append(('`rosmotor paper` estimate (%d x 150 s one at a time + report)'
+                    % paper_runs(), layout,
                     '%.1f min' % (est / 60.0), ''))
     return out
 

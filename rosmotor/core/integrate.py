@@ -113,6 +113,54 @@ def rk4(f, t0, x, u, params, dt, substeps):
     return _rk4_for(len(x))(f, t0, tuple(x), u, params, dt, substeps)
 
 
+def stepper(f, params, dt, substeps, n, m):
+    """
+    ``step(t0, x, u)``, equal to ``rk4(f, t0, x, u, params, dt, substeps)``.
+
+    For a component that integrates the same model with the same parameters
+    every tick (a node's hot path): the path (compiled, fused or generic) and
+    the parameters the compiled code reads are looked up once, here, instead
+    of at each call. ``params`` must not change afterwards.
+
+    Parameters
+    ----------
+    f : callable
+        Model ``f(t, x, u, params)``.
+    params : object
+        Passed to ``f``; fixed for the life of the stepper.
+    dt : float
+        Length of each interval.
+    substeps : int
+        RK4 steps per interval.
+    n, m : int
+        Lengths of the state and of the inputs.
+
+    Returns
+    -------
+    callable
+        ``step(t0, x, u) -> x`` with ``x`` and ``u`` tuples.
+    """
+    if getattr(params, 'ops', None) is SCALAR and _jit_for(f, n, m) is not None:
+        compiled, names = _JIT_COMPILED[(f, n, m)]
+        args = tuple(getattr(params, a) for a in names)
+        errors = _jit_errors()
+        live = [compiled]
+
+        def step(t0, x, u):
+            c = live[0]
+            if c is not None:
+                try:
+                    return c(t0, x, u, *args, dt, substeps)
+                except errors:
+                    live[0] = None   # rk4 now takes the Python path
+            return rk4(f, t0, x, u, params, dt, substeps)
+        return step
+
+    def step(t0, x, u):
+        return rk4(f, t0, x, u, params, dt, substeps)
+    return step
+
+
 # -- the fused path: the model's own body inlined into the RK4 stages --------
 #
 # For a model written as straight-line code (assignments and one return of a
@@ -446,6 +494,8 @@ def _fused_for(f, n, m):
 # ROSMOTOR_JIT=0 to stay on the Python paths.
 
 _JIT = {}
+# (compiled function, names of the parameters it reads) of each wrapper in _JIT.
+_JIT_COMPILED = {}
 
 
 def _jit_errors():
@@ -559,7 +609,9 @@ def _jit_for(f, n, m):
     if _jit_enabled():
         try:
             names, src = _jit_source(f, n, m)
-            fn = _jit_wrapper(_jit_load(src), names)
+            compiled = _jit_load(src)
+            fn = _jit_wrapper(compiled, names)
+            _JIT_COMPILED[key] = compiled, names
         except (_NotFusable, SyntaxError, OSError):
             fn = None
     _JIT[key] = fn

@@ -9,7 +9,7 @@ observers are plugins (:mod:`rosmotor.observers`) with the same two calls.
 import math
 
 from rosmotor.core import reference as reference_mod
-from rosmotor.core.integrate import rk4
+from rosmotor.core.integrate import stepper
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.noise import Noise
 from rosmotor.errors import RosmotorError
@@ -46,6 +46,10 @@ def check_finite(node, tick, names, values, dt=None):
     """
     Raise :class:`DivergenceError` naming the first non-finite value of ``values``.
     """
+    # One C-level test for the usual case: a sum is finite only if every term is
+    # (a finite sum that overflows falls through to the search below, which finds none).
+    if math.isfinite(sum(values)):
+        return
     for n, v in zip(names, values):
         if not math.isfinite(v):
             raise DivergenceError(node, tick, n, v, dt)
@@ -93,13 +97,13 @@ class Plant:
         self.x = (c['x1_0'], c['x2_0'])
         self.noise = Noise(c['noise_model'], c['noise'], c['seed'])
         self.k = 0
+        self._step = stepper(plant_f, self.p, self.dt, self.substeps, 2, 1)
 
     def advance(self, u_prev):
         """
         Integrate from t_{k} to t_{k+1} with the held torque; returns the new tick.
         """
-        self.x = rk4(plant_f, self.k * self.dt, self.x, (u_prev,), self.p, self.dt,
-                     self.substeps)
+        self.x = self._step(self.k * self.dt, self.x, (u_prev,))
         self.k += 1
         check_finite('plant', self.k, self.NAMES, self.x, self.dt)
         return self.k

@@ -6,7 +6,7 @@ parameter estimates from the measurement y_k, so xh1 = y_k.
 """
 import numpy as np
 
-from rosmotor.core.integrate import rk4
+from rosmotor.core.integrate import stepper
 from rosmotor.core.loop import check_finite
 from rosmotor.core.models import ii_f, ii_output, IIParams
 from rosmotor.core.ops import ARRAY
@@ -34,13 +34,13 @@ class IIObserver(Observer):
         super().__init__(c)
         self.p = IIParams(c['k1'], c['vartheta'])
         self.x = (c['x2I_0'], c['theta1I_0'], c['theta2I_0'])
+        self._step = stepper(ii_f, self.p, self.dt, self.substeps, 3, 2)
 
     def advance(self, y_prev, u_prev, x2_prev=None):
         """
         Integrate over one control period with y, u held at their tick-(k-1) values.
         """
-        self.x = rk4(ii_f, self.k * self.dt, self.x, (y_prev, u_prev), self.p, self.dt,
-                     self.substeps)
+        self.x = self._step(self.k * self.dt, self.x, (y_prev, u_prev))
         self.k += 1
         check_finite(self.name, self.k, self.states, self.x, self.dt)
         return self.k

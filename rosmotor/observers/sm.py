@@ -7,7 +7,7 @@ the true state (the paper's comment C1) or from its own estimate.
 """
 import numpy as np
 
-from rosmotor.core.integrate import rk4
+from rosmotor.core.integrate import stepper
 from rosmotor.core.loop import check_finite
 from rosmotor.core.models import sm_f, SMParams
 from rosmotor.core.ops import ARRAY
@@ -46,6 +46,7 @@ class SMObserver(Observer):
         self.p = SMParams(c['c1'], c['c2'], tb[0], tb[1], c['vartheta'], self.needs_state)
         th0, g0 = c['theta_hat_0'], c['gamma_0']
         self.x = (c['xh1_0'], c['xh2_0'], th0[0] - tb[0], th0[1] - tb[1], g0[0], 0.0, g0[1])
+        self._step = stepper(sm_f, self.p, self.dt, self.substeps, 7, 3)
 
     @classmethod
     def uses_true_state(cls, c):
@@ -58,9 +59,8 @@ class SMObserver(Observer):
         """
         Integrate over one control period with y, u (and the true x2) held.
         """
-        self.x = rk4(sm_f, self.k * self.dt, self.x,
-                     (y_prev, u_prev, 0.0 if x2_prev is None else x2_prev), self.p, self.dt,
-                     self.substeps)
+        self.x = self._step(self.k * self.dt, self.x,
+                            (y_prev, u_prev, 0.0 if x2_prev is None else x2_prev))
         self.k += 1
         check_finite(self.name, self.k, self.states, self.x, self.dt)
         return self.k
