@@ -10,6 +10,7 @@ from graphutil import scalar_rows as _scalar
 from rosmotor import config
 from rosmotor.analysis import sweep
 from rosmotor.core.loop import DivergenceError
+from rosmotor.sim import batch as batch_mod
 from rosmotor.sim.batch import BatchError, simulate_batch
 from rosmotor.sim.reference import simulate
 
@@ -126,13 +127,41 @@ def test_batch_rejects_mixed_structure():
 
 
 @pytest.mark.timeout(60)
-def test_parallel_batches_equal_one_batch():
+@pytest.mark.parametrize('vectorise', [True, False], ids=['vectorised', 'one-at-a-time'])
+def test_parallel_batches_equal_one_batch(vectorise):
     """Splitting a batch over two processes changes nothing."""
     cfgs = [_cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', s)) for s in range(4)]
-    one, _ = sweep.run_configs(cfgs, jobs=1)
-    two, stats = sweep.run_configs(cfgs, jobs=2)
+    one, _ = sweep.run_configs(cfgs, jobs=1, vectorise=vectorise)
+    two, stats = sweep.run_configs(cfgs, jobs=2, vectorise=vectorise)
     assert stats['jobs'] == 2
     assert one == two
+
+
+@pytest.mark.timeout(120)
+def test_small_batches_run_one_at_a_time_with_the_nodes_floats(monkeypatch):
+    """
+    Below VECTORISE_FROM runs a batch takes the reference loop's floats, bit for bit.
+
+    The choice is made for the whole batch before it is split, so a split
+    batch gives the numbers of the unsplit one.
+    """
+    cfgs = [_cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
+    assert not batch_mod.vectorise_for(len(cfgs))
+    assert batch_mod.vectorise_for(batch_mod.VECTORISE_FROM)
+    [res] = batch_mod.simulate_parallel(cfgs, record=SIGNALS)
+    vec = simulate_batch(cfgs, record=SIGNALS)
+    for i, cfg in enumerate(cfgs):
+        ref = _scalar(cfg)
+        for j, name in enumerate(SIGNALS):
+            assert np.array_equal(res.series[name][:, i], ref[:, j]), (i, name)
+            np.testing.assert_allclose(vec.series[name][:, i], ref[:, j], rtol=1e-9, atol=1e-9)
+    for name, v in res.metrics.items():
+        np.testing.assert_allclose(v, vec.metrics[name], rtol=1e-9, atol=1e-12, err_msg=name)
+    monkeypatch.setattr(batch_mod, 'VECTORISE_FROM', 2)
+    halves = batch_mod.simulate_parallel(cfgs, jobs=2, record=SIGNALS)
+    for i, half in enumerate(halves):
+        for name in SIGNALS:
+            assert np.array_equal(half.series[name][:, 0], vec.series[name][:, i]), (i, name)
 
 
 @pytest.mark.timeout(30)

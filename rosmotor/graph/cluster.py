@@ -178,7 +178,8 @@ def simulate_on(client, cfgs, progress=None, chunks=None, **kw):
     chunks : int, optional
         Number of chunks (default: one per worker thread).
     **kw
-        Passed to :func:`simulate_batch`.
+        Passed to :func:`simulate_batch`; ``vectorise`` defaults to
+        :func:`rosmotor.sim.batch.vectorise_for` of the whole batch, as on this machine.
 
     Returns
     -------
@@ -187,7 +188,8 @@ def simulate_on(client, cfgs, progress=None, chunks=None, **kw):
         :func:`rosmotor.sim.batch.simulate_parallel` returns them).
     """
     from distributed import as_completed
-    from rosmotor.sim.batch import simulate_batch
+    from rosmotor.sim.batch import simulate_batch, vectorise_for
+    kw.setdefault('vectorise', vectorise_for(len(cfgs)))
     n = max(1, min(int(chunks or worker_threads(client)), len(cfgs)))
     bounds = np.linspace(0, len(cfgs), n + 1).round().astype(int)
     futures = [client.submit(simulate_batch, cfgs[a:b], pure=False, retries=1, **kw)

@@ -19,6 +19,12 @@ integrations compute.
 A run diverges when a state or an output is non-finite or exceeds
 :data:`LIMIT` in magnitude; it is then dropped from the batch (its metrics
 keep the tick and the variable) and the other runs go on undisturbed.
+
+Below :data:`VECTORISE_FROM` runs the numpy operations cost more than they
+share, and a batch runs one run at a time on the reference loop (the nodes'
+compiled path) instead: :func:`vectorise_for` decides from the size of the
+whole batch, before it is split into chunks, so that a batch gives the same
+numbers however it is split.
 """
 import time
 
@@ -35,6 +41,9 @@ from rosmotor.observers.base import ArrayModel
 
 #: Magnitude beyond which a state or output counts as diverged.
 LIMIT = 1e10
+#: Batches of this many runs or more are vectorised; smaller ones run one at a time
+#: (BENCHMARKS.md: where the two paths cost the same per run).
+VECTORISE_FROM = 256
 #: Noise draws taken per generator at a time (any block size gives the same sequence).
 _BLOCK = 1024
 
@@ -288,8 +297,15 @@ def array_models(cfgs):
     return models
 
 
+def vectorise_for(runs):
+    """
+    Whether a batch of ``runs`` runs in all is vectorised (see :data:`VECTORISE_FROM`).
+    """
+    return runs >= VECTORISE_FROM
+
+
 def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIMIT,
-                   progress=None):
+                   progress=None, vectorise=True):
     """
     Run every configuration of ``cfgs`` as one batch.
 
@@ -310,6 +326,9 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
         Divergence threshold on the magnitude of states and outputs.
     progress : callable, optional
         ``progress(ticks_done, ticks_total)``, called every few hundred ticks.
+    vectorise : bool
+        False: run by run on the reference loop (same metrics and series, the
+        floats of the nodes); observers without an array model always are.
 
     Returns
     -------
@@ -334,7 +353,7 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
     k_window = int(np.ceil(window_start / dt - 1e-9))
     result = BatchResult(cfgs, observers, n_ticks, dt, window_start)
 
-    models = array_models(cfgs)
+    models = array_models(cfgs) if vectorise else None
     if models is None:
         return _one_at_a_time(cfgs, record, record_every, window_start, limit, progress)
     params = _Params(cfgs, models)
@@ -465,7 +484,8 @@ class _Diverged(Exception):
 
 def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
     """
-    The batch for observers without an array model: each run by the reference loop.
+    The batch run by run on the reference loop (small batches, or observers without
+    an array model).
 
     The metrics, the recorded series and the divergence rule (non-finite, or
     beyond ``limit``) are those of the vectorised path.
@@ -493,23 +513,22 @@ def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
         p = cfg['plant']
         cp = ControlParams(cfg['controller']['alpha1'], cfg['controller']['alpha2'],
                            cfg['controller']['vartheta'])
-        rows = {key: np.full(n_ticks, np.nan) for key in SIGNALS}
-        vel = {o: np.full(n_ticks, np.nan) for o in observers}
+        # One tuple per tick, in the order of SIGNALS then each observer's velocity
+        # error; columns at the end (appending beats numpy item assignment).
+        ticks = []
+        append = ticks.append
+        th1, th2 = p['theta1'], p['theta2']
 
         def on_tick(k, v):
-            act = v['estimates'][v['active']]
-            big = [abs(x) for x in (v['x1'], v['x2'], v['u'], act[1])]
-            if not all(x <= limit for x in big):
-                raise _Diverged(k, 'u' if not abs(v['u']) <= limit else 'x2')
-            u_star = control(v['x1'], v['x2'], p['theta1'], p['theta2'], v['r'], v['dr'],
-                             v['ddr'], cp)
-            for key, val in (('y', v['y']), ('x1', v['x1']), ('x2', v['x2']), ('r', v['r']),
-                             ('dr', v['dr']), ('ddr', v['ddr']), ('u', v['u']),
-                             ('u_star', u_star), ('xh1', act[0]), ('xh2', act[1]),
-                             ('th1', act[2]), ('th2', act[3])):
-                rows[key][k] = val
-            for o in observers:
-                vel[o][k] = v['x2'] - v['estimates'][o][1]
+            est = v['estimates']
+            act = est[v['active']]
+            x1, x2, u = v['x1'], v['x2'], v['u']
+            if not (abs(x1) <= limit and abs(x2) <= limit and abs(u) <= limit
+                    and abs(act[1]) <= limit):
+                raise _Diverged(k, 'u' if not abs(u) <= limit else 'x2')
+            r, dr, ddr = v['r'], v['dr'], v['ddr']
+            append((v['y'], x1, x2, r, dr, ddr, u, control(x1, x2, th1, th2, r, dr, ddr, cp))
+                   + tuple(act) + tuple(x2 - est[o][1] for o in observers))
         try:
             simulate(cfg, on_tick)
             ok = True
@@ -520,6 +539,11 @@ def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
             result.diverged[i] = True
             result.diverge_time[i] = tick * dt
             result.diverge_variable[i] = var
+        table = np.full((n_ticks, len(SIGNALS) + len(observers)), np.nan)
+        if ticks:
+            table[:len(ticks)] = ticks
+        rows = {key: table[:, j] for j, key in enumerate(SIGNALS)}
+        vel = {o: table[:, len(SIGNALS) + j] for j, o in enumerate(observers)}
         for name, arr in series.items():
             arr[:, i] = rows[name][rec_ticks]
         if ok:
@@ -689,13 +713,15 @@ def simulate_parallel(cfgs, jobs=1, progress=None, **kw):
     progress : callable, optional
         Progress callback, in-process runs only.
     **kw
-        Passed to :func:`simulate_batch`.
+        Passed to :func:`simulate_batch`; ``vectorise`` defaults to
+        :func:`vectorise_for` of the whole batch.
 
     Returns
     -------
     list of BatchResult
         One per chunk, in the order of ``cfgs``.
     """
+    kw.setdefault('vectorise', vectorise_for(len(cfgs)))
     jobs = max(1, min(int(jobs), len(cfgs)))
     if jobs == 1:
         return [simulate_batch(cfgs, progress=progress, **kw)]
