@@ -161,6 +161,8 @@ class Controller:
         """
         The observer used at tick k (applies due swaps); returns (name, changed).
         """
+        if self.pending is None and not self.schedule:
+            return self.active, False   # the usual tick: nothing to apply
         new = self.peek(k)
         del self.schedule[:self._due(k)]
         self.pending = None

@@ -43,7 +43,7 @@ from rosmotor.observers.base import ArrayModel
 LIMIT = 1e10
 #: Batches of this many runs or more are vectorised; smaller ones run one at a time
 #: (BENCHMARKS.md: where the two paths cost the same per run).
-VECTORISE_FROM = 256
+VECTORISE_FROM = 100
 #: Noise draws taken per generator at a time (any block size gives the same sequence).
 _BLOCK = 1024
 
