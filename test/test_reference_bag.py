@@ -387,3 +387,33 @@ def test_bag_errors_name_the_problem(tmp_path):
         BagWriter(str(tmp_path / 'empty'), OBSERVERS, {'config': {}})
     with pytest.raises(BagError, match='parent directory'):
         BagWriter(str(tmp_path / 'no' / 'such' / 'bag'), OBSERVERS, {'config': {}})
+
+
+@pytest.mark.timeout(120)
+def test_fast_message_path_writes_the_librarys_bytes(tmp_path, monkeypatch):
+    """
+    BagWriter's own message records give the bag rosbags' Writer.write gives, byte for byte.
+
+    Long enough for several 1 MiB chunks; the file names (inside metadata
+    records) are of equal length so that every byte can be compared.
+    """
+    from rosmotor.sim.reference import run_to_bag
+    from rosmotor.wire import bag as bag_mod
+    cfg = config.load(None, [('sim_clock.duration', 4.0), ('plant.noise', 3e-4),
+                             ('controller.swap_schedule', '1.5:sm_observer')])
+    fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
+    run_to_bag(cfg, fast)
+    real = bag_mod._appender
+    seen = []
+    monkeypatch.setattr(bag_mod, '_appender', lambda w: seen.append(real(w)))
+    run_to_bag(cfg, lib)
+    assert seen and seen[0] is not None, 'the fast path was not available'
+
+    def files(d):
+        name = os.path.basename(d)
+        return {f.replace(name + '.mcap', '*.mcap'): open(os.path.join(d, f), 'rb').read()
+                .replace(name.encode() + b'.mcap', b'*.mcap') for f in os.listdir(d)}
+    a, b = files(fast), files(lib)
+    assert sorted(a) == ['*.mcap', 'metadata.yaml', RUN_FILE]
+    assert len(a['*.mcap']) > 3 * 2 ** 20 / 4   # several chunks (zstd takes about 4x)
+    assert a == b

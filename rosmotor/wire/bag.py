@@ -10,6 +10,7 @@ import errno
 import glob
 import os
 import shutil
+import struct
 
 import numpy as np
 import yaml
@@ -146,6 +147,60 @@ def check_bag_path(bag):
         raise BagError('bag %s: parent directory %s does not exist' % (bag, parent))
 
 
+# Message records go into rosbags' own MCAP writer with one struct pack each.
+_MESSAGE = struct.Struct('<BQHIQQ')   # opcode, length, channel id, sequence, log/publish time
+_MESSAGE_OP = 0x05
+_MESSAGE_FIXED = 2 + 4 + 8 + 8        # the record's fields before the data
+_CHUNK_BYTES = 2 ** 20                # rosbags closes a chunk beyond this many bytes
+
+
+def _appender(writer):
+    """
+    ``append(channel_id, log_time_ns, data)`` into the open rosbags ``writer``, or None.
+
+    Per message it does exactly what ``Writer.write`` and its ``McapWriter.write``
+    do in the pinned rosbags (counts, time bounds, chunk index, the record, the
+    chunk closed beyond 1 MiB) with one struct pack for the record's header
+    instead of a record built field by field, so the bag's bytes are the same
+    (tested against the library's own write). None, and the library's write is
+    used, when the writer is not that one.
+    """
+    from rosbags.rosbag2.enums import CompressionMode
+    from rosbags.rosbag2.storage_mcap import McapWriter
+    st = getattr(writer, 'storage', None)
+    if type(st) is not McapWriter or writer.compression_mode == CompressionMode.MESSAGE:
+        return None
+    needed = ('chunk', 'channel_stats', 'message_start_time', 'message_end_time', 'close_chunk')
+    if not all(hasattr(st, a) for a in needed) or not all(
+            hasattr(writer, a) for a in ('counts', 'min_timestamp', 'max_timestamp')):
+        return None
+    pack, stats, counts = _MESSAGE.pack, st.channel_stats, writer.counts
+
+    def append(cid, t, data):
+        if t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        stats[cid] += 1
+        chunk = st.chunk
+        if t < chunk.message_start_time:
+            chunk.message_start_time = t
+        if t > chunk.message_end_time:
+            chunk.message_end_time = t
+        bio = chunk.bio
+        chunk.msgs[cid].append((t, bio.tell()))
+        bio.write(pack(_MESSAGE_OP, _MESSAGE_FIXED + len(data), cid, 0, t, t))
+        bio.write(data)
+        if bio.tell() > _CHUNK_BYTES:
+            st.close_chunk()
+        counts[cid] += 1
+        if t < writer.min_timestamp:
+            writer.min_timestamp = t
+        if t > writer.max_timestamp:
+            writer.max_timestamp = t
+    return append
+
+
 class BagWriter:
     """
     Streams messages into a new rosbag2/MCAP bag (chunked, zstd-compressed).
@@ -193,6 +248,8 @@ class BagWriter:
         for t in msgs.topics(observers):
             self.conn[t.name] = self._w.add_connection(
                 t.name, t.msgtype, typestore=ts, offered_qos_profiles=[_qos(t.latched)])
+        self._append = _appender(self._w)
+        self._cid = {topic: c.id for topic, c in self.conn.items()}
 
     def write(self, topic, log_time_ns, data):
         """
@@ -207,7 +264,10 @@ class BagWriter:
         if self._w is None:
             raise BagError('bag %s: is closed' % self.path)
         try:
-            self._w.write(self.conn[topic], log_time_ns, data)
+            if self._append is not None:
+                self._append(self._cid[topic], log_time_ns, data)
+            else:
+                self._w.write(self.conn[topic], log_time_ns, data)
         except OSError as e:
             raise self._give_up(e) from None
 
