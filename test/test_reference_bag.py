@@ -390,18 +390,24 @@ def test_bag_errors_name_the_problem(tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_fast_message_path_writes_the_librarys_bytes(tmp_path, monkeypatch):
+@pytest.mark.parametrize('path', ['tick', 'message'])
+def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
     """
-    BagWriter's own message records give the bag rosbags' Writer.write gives, byte for byte.
+    BagWriter's own records give the bag rosbags' Writer.write gives, byte for byte.
 
-    Long enough for several 1 MiB chunks; the file names (inside metadata
-    records) are of equal length so that every byte can be compared.
+    ``tick``: the reference loop's packed ticks (a swap changes the torque's
+    layout); ``message``: one record per write, as the recorder node writes.
+    Long enough for several 1 MiB chunks, so chunks close within packed ticks;
+    the file names (inside metadata records) are of equal length so that every
+    byte can be compared.
     """
     from rosmotor.sim.reference import run_to_bag
     from rosmotor.wire import bag as bag_mod
     cfg = config.load(None, [('sim_clock.duration', 4.0), ('plant.noise', 3e-4),
                              ('controller.swap_schedule', '1.5:sm_observer')])
     fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
+    if path == 'message':
+        monkeypatch.setattr(BagWriter, 'tick_writer', lambda self, layout: None)
     run_to_bag(cfg, fast)
     real = bag_mod._appender
     seen = []

@@ -77,11 +77,29 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
            'ticks': clock.n, 'config': cfg}
     with BagWriter(bag, observers, run) as w:
         write = w.write
+        # The lockstep messages of a tick in one go (one layout per active observer);
+        # the same bytes as tick_messages written message by message.
+        packed = {}
 
         def on_tick(k, v):
             s = clock.stamp(k)
-            for topic, data in tick_messages(clock, k, v, observers):
-                write(topic, s, data)
+            active = v['active']
+            write_tick = packed.get(active, False)
+            if write_tick is False:
+                write_tick = packed[active] = w.tick_writer(
+                    msgs.lockstep_layout(observers, active))
+            if write_tick is None:
+                for topic, data in tick_messages(clock, k, v, observers):
+                    write(topic, s, data)
+            else:
+                doubles = [v['y'], v['x1'], v['x2']]
+                est = v['estimates']
+                for name in observers:
+                    doubles += est[name]
+                doubles += (v['u'], v['r'], v['dr'])
+                write_tick(s, doubles)
+                if v['changed']:
+                    write('/controller/active_observer', s, msgs.encode_string(active))
             if progress is not None:
                 progress(k + 1, clock.n)
 

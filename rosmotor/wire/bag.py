@@ -26,6 +26,7 @@ FORMAT = 'rosmotor-bag-1'
 WRITE_ERROR_MARKER = 'rosmotor_write_error'
 #: Errors that mean the disk (or the user's quota) is full.
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+_NS = 1000000000
 #: Exit code of a command or node stopped because its bag's disk is full.
 EXIT_DISK = 4
 
@@ -154,16 +155,62 @@ _MESSAGE_FIXED = 2 + 4 + 8 + 8        # the record's fields before the data
 _CHUNK_BYTES = 2 ** 20                # rosbags closes a chunk beyond this many bytes
 
 
+def _tick_packer(items):
+    """
+    One struct for the MCAP message records of one tick, every message stamped t.
+
+    Parameters
+    ----------
+    items : list of tuple
+        ``(channel_id, shape)`` per message, ``shape`` a :class:`msgs.Shape`
+        or None for a Clock.
+
+    Returns
+    -------
+    pack : callable
+        ``pack(t, sec, nsec, doubles)``: the records' bytes, ``doubles`` being
+        every message's position, velocity and effort values in turn.
+    sizes : list of int
+        The length of each record.
+    """
+    fmt, args, consts, sizes, n = ['<'], [], {}, [], 0
+
+    def const(value):
+        name = '_k%d' % len(consts)
+        consts[name] = value
+        return name
+
+    for cid, shape in items:
+        if shape is None:
+            body, head = msgs.clock_format()
+            values, size = [const(head), 'sec', 'nsec'], struct.calcsize('<' + body)
+        else:
+            body, size = shape.struct.format.lstrip('<'), shape.struct.size
+            c = [const(v) for v in shape.consts]
+            values = [c[0], 'sec', 'nsec']
+            for k, ck in zip(shape.n, c[1:]):
+                values += [ck] + ['d[%d]' % i for i in range(n, n + k)]
+                n += k
+        fmt.append('BQHIQQ' + body)
+        args += [str(_MESSAGE_OP), str(_MESSAGE_FIXED + size), str(cid), '0', 't', 't'] + values
+        sizes.append(_MESSAGE.size + size)
+    namespace = dict(consts, _pack=struct.Struct(''.join(fmt)).pack)
+    exec('def pack(t, sec, nsec, d):\n    return _pack(%s)\n' % ', '.join(args), namespace)
+    return namespace['pack'], sizes
+
+
 def _appender(writer):
     """
-    ``append(channel_id, log_time_ns, data)`` into the open rosbags ``writer``, or None.
+    ``(append, append_tick)`` into the open rosbags ``writer``, or None.
 
-    Per message it does exactly what ``Writer.write`` and its ``McapWriter.write``
-    do in the pinned rosbags (counts, time bounds, chunk index, the record, the
-    chunk closed beyond 1 MiB) with one struct pack for the record's header
-    instead of a record built field by field, so the bag's bytes are the same
-    (tested against the library's own write). None, and the library's write is
-    used, when the writer is not that one.
+    ``append(channel_id, log_time_ns, data)`` does per message exactly what
+    ``Writer.write`` and its ``McapWriter.write`` do in the pinned rosbags
+    (counts, time bounds, chunk index, the record, the chunk closed beyond
+    1 MiB) with one struct pack for the record's header instead of a record
+    built field by field, so the bag's bytes are the same (tested against the
+    library's own write). ``append_tick(log_time_ns, records, cids, sizes)``
+    does the same for the packed records of one tick (:func:`_tick_packer`).
+    None, and the library's write is used, when the writer is not that one.
     """
     from rosbags.rosbag2.enums import CompressionMode
     from rosbags.rosbag2.storage_mcap import McapWriter
@@ -198,7 +245,35 @@ def _appender(writer):
             writer.min_timestamp = t
         if t > writer.max_timestamp:
             writer.max_timestamp = t
-    return append
+
+    def append_tick(t, records, cids, sizes):
+        chunk = st.chunk
+        bio = chunk.bio
+        at = bio.tell()
+        if at + len(records) > _CHUNK_BYTES:
+            # A chunk closes within this tick: message by message, as the library does.
+            view = memoryview(records)
+            for cid, size in zip(cids, sizes):
+                append(cid, t, view[_MESSAGE.size:size])
+                view = view[size:]
+            return
+        index = chunk.msgs
+        for cid, size in zip(cids, sizes):
+            stats[cid] += 1
+            counts[cid] += 1
+            index[cid].append((t, at))
+            at += size
+        bio.write(records)
+        for obj in (st, chunk):
+            if t < obj.message_start_time:
+                obj.message_start_time = t
+            if t > obj.message_end_time:
+                obj.message_end_time = t
+        if t < writer.min_timestamp:
+            writer.min_timestamp = t
+        if t > writer.max_timestamp:
+            writer.max_timestamp = t
+    return append, append_tick
 
 
 class BagWriter:
@@ -248,7 +323,8 @@ class BagWriter:
         for t in msgs.topics(observers):
             self.conn[t.name] = self._w.add_connection(
                 t.name, t.msgtype, typestore=ts, offered_qos_profiles=[_qos(t.latched)])
-        self._append = _appender(self._w)
+        fast = _appender(self._w)
+        self._append, self._append_tick = fast if fast is not None else (None, None)
         self._cid = {topic: c.id for topic, c in self.conn.items()}
 
     def write(self, topic, log_time_ns, data):
@@ -270,6 +346,39 @@ class BagWriter:
                 self._w.write(self.conn[topic], log_time_ns, data)
         except OSError as e:
             raise self._give_up(e) from None
+
+    def tick_writer(self, layout):
+        """
+        ``write(log_time_ns, doubles)``: a tick's messages of one fixed layout at once, or None.
+
+        Parameters
+        ----------
+        layout : list of tuple
+            ``[(topic, shape), ...]`` (:func:`rosmotor.wire.msgs.lockstep_layout`).
+
+        Returns
+        -------
+        callable or None
+            ``write`` gives the bag what :meth:`write` of each message, in
+            order, gives it (same bytes; tested); ``doubles`` are the
+            messages' values in the layout's order. None where only
+            :meth:`write` is available.
+        """
+        if self._append_tick is None:
+            return None
+        cids = [self._cid[topic] for topic, _ in layout]
+        pack, sizes = _tick_packer([(c, shape) for c, (_, shape) in zip(cids, layout)])
+        append_tick = self._append_tick
+
+        def write(log_time_ns, doubles):
+            if self._w is None:
+                raise BagError('bag %s: is closed' % self.path)
+            sec, nsec = divmod(log_time_ns, _NS)
+            try:
+                append_tick(log_time_ns, pack(log_time_ns, sec, nsec, doubles), cids, sizes)
+            except OSError as e:
+                raise self._give_up(e) from None
+        return write
 
     def close(self):
         """

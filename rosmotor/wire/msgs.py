@@ -295,48 +295,86 @@ def decode_string(data):
 
 # The messages of the loop, one function per topic, shared by nodes and the reference loop.
 THETA_NAMES = ('theta1', 'theta2')
+#: The layout of each message of the loop (the torque's: :func:`torque_shape`).
+MEASUREMENT = Shape(1)
+STATE = ESTIMATE = REFERENCE = Shape(1, 1)
+PARAMETERS = Shape(2, names=THETA_NAMES)
+
+
+def torque_shape(observer):
+    """
+    The layout of /controller/torque when ``observer`` is the active one.
+    """
+    key = (observer, ('joint',), 0, 0, 1)
+    shape = _SHAPES.get(key)
+    if shape is None:
+        shape = _SHAPES[key] = Shape(0, 0, 1, frame_id=observer)
+    return shape
+
+
+def lockstep_layout(observers, active):
+    """
+    Each lockstep message of a tick, in canonical order: ``[(topic, shape), ...]``.
+
+    ``shape`` is the message's :class:`Shape`, None for the Clock. A tick's
+    doubles, message after message, are y; x1, x2; each observer's xh1, xh2
+    and th1, th2; u; r, dr.
+    """
+    out = [('/clock', None), ('/plant/measurement', MEASUREMENT), ('/plant/state', STATE)]
+    for obs in observers:
+        est, par = observer_topics(obs)
+        out += [(est, ESTIMATE), (par, PARAMETERS)]
+    return out + [('/controller/torque', torque_shape(active)),
+                  ('/controller/reference', REFERENCE)]
+
+
+def clock_format():
+    """
+    The Clock's CDR as a struct format (no byte order) and its constant header.
+    """
+    return '4siI', _CDR_LE
 
 
 def measurement(stamp_ns, y):
     """
     /plant/measurement: position [y_k].
     """
-    return encode_joint_state(stamp_ns, position=(y,))
+    return MEASUREMENT.encode(stamp_ns, (y,))
 
 
 def state(stamp_ns, x1, x2):
     """
     /plant/state: position [x1], velocity [x2] (ground truth).
     """
-    return encode_joint_state(stamp_ns, position=(x1,), velocity=(x2,))
+    return STATE.encode(stamp_ns, (x1,), (x2,))
 
 
 def estimate(stamp_ns, xh1, xh2):
     """
     /<observer>/estimate: position [xh1], velocity [xh2].
     """
-    return encode_joint_state(stamp_ns, position=(xh1,), velocity=(xh2,))
+    return ESTIMATE.encode(stamp_ns, (xh1,), (xh2,))
 
 
 def parameters(stamp_ns, th1, th2):
     """
     /<observer>/parameters: name [theta1, theta2], position [th1, th2].
     """
-    return encode_joint_state(stamp_ns, position=(th1, th2), names=THETA_NAMES)
+    return PARAMETERS.encode(stamp_ns, (th1, th2))
 
 
 def torque(stamp_ns, u, observer):
     """
     /controller/torque: effort [u_k]; header.frame_id names the observer used.
     """
-    return encode_joint_state(stamp_ns, effort=(u,), frame_id=observer)
+    return torque_shape(observer).encode(stamp_ns, (), (), (u,))
 
 
 def reference(stamp_ns, r, dr):
     """
     /controller/reference: position [r(t_k)], velocity [r'(t_k)].
     """
-    return encode_joint_state(stamp_ns, position=(r,), velocity=(dr,))
+    return REFERENCE.encode(stamp_ns, (r,), (dr,))
 
 
 # Layouts the nodes exchange, tried first when decoding (a miss falls back to the
