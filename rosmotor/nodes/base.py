@@ -89,6 +89,29 @@ class RosmotorNode(Node):
     # {topic: callback} while a composed graph is built: what the nodes publish
     # on these topics is also handed to the callback directly (the recorder).
     local_sinks = None
+    # Set by spin(): brings its loop back to Python (done flags, poll()).
+    _wake = None
+    _done = False
+
+    @property
+    def done(self):
+        """
+        True once the node has nothing left to do in this run.
+        """
+        return self._done
+
+    @done.setter
+    def done(self, value):
+        self._done = value
+        if value:
+            self.wake()
+
+    def wake(self):
+        """
+        Have the spin loop look at the done flags and call ``poll()`` soon.
+        """
+        if self._wake is not None:
+            self._wake()
 
     def __init__(self, name, **kwargs):
         super().__init__(name, **kwargs)
@@ -252,38 +275,54 @@ class _Tee:
         return getattr(self._pub, name)
 
 
+#: Longest stay of the event loop in C++ between two looks at the done flags and polls.
+POLL_S = 0.5
+
+
 def spin(nodes, until=None, executor=None):
     """
     Spin ``nodes`` on one EventsExecutor until ``until()`` (default: all done).
 
-    Driven by ``spin_once`` with a timeout so the loop always sees the done
-    flags (never stopped by raising from a callback). A node's ``poll()`` may
-    return the seconds until it wants to be polled again.
+    The callbacks drive the graph while the event loop stays in C++
+    (``spin_until_future_complete``); it comes back to Python when a node
+    is done or asks for it (:meth:`RosmotorNode.wake`), and at least every
+    :data:`POLL_S` seconds, so the done flags and the nodes' ``poll()`` are
+    always seen (never stopped by raising from a callback). A node's
+    ``poll()`` may return the seconds until it wants to be polled again.
     """
     from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
     ex = executor or EventsExecutor()
     if until is None:
         def until():
             return all(n.done for n in nodes)
+    pending = [None]
+
+    def wake():
+        f = pending[0]
+        if f is not None and not f.done():
+            f.set_result(None)
     for n in nodes:
+        n._wake = wake
         ex.add_node(n)
     # Only nodes with timed work are polled; the rest act in their callbacks.
     pollers = [n for n in nodes if type(n).poll is not RosmotorNode.poll]
-    timeout = 0.05
     try:
-        while not until():
-            for _ in range(64):
-                ex.spin_once(timeout_sec=timeout)
-                timeout = 0.05
-                for n in pollers:
-                    if not n.done:
-                        wake = n.poll()
-                        if wake is not None:
-                            timeout = max(0.0, min(timeout, wake))
-                if until():
-                    break
-            if not rclpy.ok():
+        while not until() and rclpy.ok():
+            # Polling computes its own timeout: a wake from poll() itself is not needed.
+            pending[0] = None
+            timeout = POLL_S
+            for n in pollers:
+                if not n.done:
+                    due = n.poll()
+                    if due is not None:
+                        timeout = max(0.0, min(timeout, due))
+            if until():
                 break
+            pending[0] = future = Future()
+            ex.spin_until_future_complete(future, timeout_sec=timeout)
     finally:
+        pending[0] = None
         for n in nodes:
+            n._wake = None
             ex.remove_node(n)

@@ -95,6 +95,7 @@ class SimClockNode(RosmotorNode):
             if window and self.recorded < self.k + 1 - window:
                 return
             if self._wait() > 0.0:
+                self.wake()   # paced: poll() says when the tick is due
                 return
             del self.got[self.k]
             self._publish(self.k + 1)
