@@ -66,12 +66,13 @@ def ratios(r):
         ('product_skeleton_multi', 'product / skeleton, multi-process',
          rate['multi'] / srate['multi'], '>= 0.7', rate['multi'] / srate['multi'] >= 0.7),
         ('product_skeleton_composed', 'product / skeleton, composed',
-         rate['composed'] / srate['composed'], '>= 0.7',
-         rate['composed'] / srate['composed'] >= 0.7),
+         rate['composed'] / srate['composed'], '', None),
         ('product_skeleton_rec_multi', 'product / skeleton with recorder sink, multi-process',
          rate['multi'] / srate['multi_rec'], '', None),
+        # The composed product records a bag: its skeleton is the one with a recorder sink.
         ('product_skeleton_rec_composed', 'product / skeleton with recorder sink, composed',
-         rate['composed'] / srate['composed_rec'], '', None),
+         rate['composed'] / srate['composed_rec'], '>= 0.8',
+         rate['composed'] / srate['composed_rec'] >= 0.8),
         ('composed_multi_product', 'composed / multi-process, product',
          rate['composed'] / rate['multi'], '>= 3', rate['composed'] / rate['multi'] >= 3),
         ('composed_multi_skeleton', 'composed / multi-process, skeleton',
@@ -87,7 +88,10 @@ def ratios(r):
             ('peer_loop', 'python-control (RK45) / rosmotor loop alone (no bag), wall',
              pe['loop_ratio'], '>= 10', pe['loop_ratio'] >= 10),
         ]
+    small = [b for b in r['batch'] if b['jobs'] == 1][0]
     out += [
+        ('batch_scalar_small', 'batch (%d runs) / scalar loop' % small['runs'],
+         small['run_s_per_s'] / scalar, '>= 100', small['run_s_per_s'] / scalar >= 100),
         ('batch_scalar', 'batch (%d runs) / scalar loop' % big['runs'],
          big['run_s_per_s'] / scalar, '>= 100', big['run_s_per_s'] / scalar >= 100),
         ('batch_scalar_jobs', 'batch (%d runs, jobs=%d) / scalar loop (1 core)'

@@ -5,9 +5,12 @@ Every bag holds the run's full configuration twice: in metadata.yaml's
 ``custom_data`` (written on close) and in ``rosmotor_run.yaml`` beside the
 MCAP file (written on open, so it survives a killed recorder).
 """
+from collections import defaultdict
 from contextlib import suppress
 import errno
 import glob
+from io import BytesIO
+from itertools import chain
 import os
 import shutil
 import struct
@@ -153,6 +156,8 @@ _MESSAGE = struct.Struct('<BQHIQQ')   # opcode, length, channel id, sequence, lo
 _MESSAGE_OP = 0x05
 _MESSAGE_FIXED = 2 + 4 + 8 + 8        # the record's fields before the data
 _CHUNK_BYTES = 2 ** 20                # rosbags closes a chunk beyond this many bytes
+_INDEX_HEAD = struct.Struct('<BQHI')   # opcode, length, channel id, entries' byte count
+_OFFSET = struct.Struct('<HQ')        # a chunk index's channel id and message index offset
 
 
 def _tick_packer(items):
@@ -199,6 +204,53 @@ def _tick_packer(items):
     return namespace['pack'], sizes
 
 
+def _close_chunk(st):
+    """
+    ``McapWriter.close_chunk`` of the pinned rosbags, its message index packed at once.
+
+    The chunk record, the message index records and the chunk index entry are
+    those of the library (tested byte for byte); only the index entries, one
+    pair of integers per message, are packed by one struct call per channel
+    instead of two writes per message.
+    """
+    from rosbags.rosbag2.storage_mcap import (
+        PendingChunk, write_record, write_string, write_uint32, write_uint64)
+    chunk = st.chunk
+    rec = BytesIO()
+    write_uint64(rec, chunk.message_start_time)
+    write_uint64(rec, chunk.message_end_time)
+    write_uint64(rec, chunk.bio.tell())
+    write_uint32(rec, 0)
+    compressed = st.compressor(chunk.bio.getvalue())
+    write_string(rec, st.compression)
+    write_uint64(rec, len(compressed))
+    rec.write(compressed)
+    bio = st.bio
+    chunk_start = bio.tell()
+    write_record(bio, 0x06, rec)
+    chunk_end = bio.tell()
+    offsets = []
+    for cid, entries in chunk.msgs.items():
+        offsets.append((cid, bio.tell()))
+        n = 16 * len(entries)
+        bio.write(_INDEX_HEAD.pack(0x07, 6 + n, cid, n))
+        bio.write(struct.pack('<%dQ' % (2 * len(entries)), *chain.from_iterable(entries)))
+    rec = BytesIO()
+    write_uint64(rec, chunk.message_start_time)
+    write_uint64(rec, chunk.message_end_time)
+    write_uint64(rec, chunk_start)
+    write_uint64(rec, chunk_end - chunk_start)
+    write_uint32(rec, len(offsets) * 10)
+    for cid, offset in offsets:
+        rec.write(_OFFSET.pack(cid, offset))
+    write_uint64(rec, bio.tell() - chunk_end)
+    write_string(rec, st.compression)
+    write_uint64(rec, len(compressed))
+    write_uint64(rec, chunk.bio.tell())
+    st.chunks.append(rec)
+    st.chunk = PendingChunk(2 ** 63 - 1, 0, BytesIO(), defaultdict(list))
+
+
 def _appender(writer):
     """
     ``(append, append_tick)`` into the open rosbags ``writer``, or None.
@@ -217,7 +269,8 @@ def _appender(writer):
     st = getattr(writer, 'storage', None)
     if type(st) is not McapWriter or writer.compression_mode == CompressionMode.MESSAGE:
         return None
-    needed = ('chunk', 'channel_stats', 'message_start_time', 'message_end_time', 'close_chunk')
+    needed = ('chunk', 'chunks', 'channel_stats', 'message_start_time', 'message_end_time',
+              'bio', 'compressor', 'compression')
     if not all(hasattr(st, a) for a in needed) or not all(
             hasattr(writer, a) for a in ('counts', 'min_timestamp', 'max_timestamp')):
         return None
@@ -239,7 +292,7 @@ def _appender(writer):
         bio.write(pack(_MESSAGE_OP, _MESSAGE_FIXED + len(data), cid, 0, t, t))
         bio.write(data)
         if bio.tell() > _CHUNK_BYTES:
-            st.close_chunk()
+            _close_chunk(st)
         counts[cid] += 1
         if t < writer.min_timestamp:
             writer.min_timestamp = t
