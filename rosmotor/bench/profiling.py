@@ -12,8 +12,9 @@ _TIME_FILES = ('rclpy/time_source.py', 'rclpy/time.py', 'rclpy/clock.py',
 
 # (category, test on (file, function)); the first match wins.
 CATEGORIES = (
-    ('executor: spin_once (C++ event queue, rcl take, dispatch)',
-     lambda f, n: 'spin_once' in n or 'rclpy/context.py' in f or 'rclpy/executors' in f
+    ('executor: spin_until_future_complete (C++ event queue, rcl take, dispatch)',
+     lambda f, n: 'spin_once' in n or 'spin_until_future_complete' in n
+     or 'rclpy/context.py' in f or 'rclpy/executors' in f or 'rclpy/task.py' in f
      or f.endswith('enum.py')),
     ('TimeSource: /clock of use_sim_time (Clock msg, set_ros_time_override)',
      lambda f, n: any(s in f for s in _TIME_FILES)),
