@@ -269,3 +269,11 @@ def test_restamper_gives_the_encoder_bytes_with_another_stamp():
         again = msgs.restamper(make(0))
         for stamp in (0, 1, 999999999, 1000000000, 150 * 10 ** 9 - 10 ** 6):
             assert again(stamp) == make(stamp)
+
+
+def test_frame_id_of_reads_the_header_alone():
+    for name in ('', 'ii_observer', 'ekf_observer', 'x' * 13):
+        data = msgs.torque(1500000000, 0.25, name)
+        assert msgs.frame_id_of(data) == msgs.decode_joint_state(data).frame_id == name
+    with pytest.raises(msgs.DecodeError):
+        msgs.frame_id_of(msgs.torque(0, 0.0, 'abc')[:14])

@@ -60,6 +60,7 @@ class RecorderNode(RosmotorNode):
             _write_failure[0] = EXIT_DISK if e.disk_full else EXIT_WRITE
             raise
         self.write_failed = None
+        # {tick: [row of messages by lockstep topic, expected messages still missing]}
         self.buf = {}
         self.strings = deque()
         self.next = 0
@@ -78,6 +79,7 @@ class RecorderNode(RosmotorNode):
             self.raw_sub('/controller/active_observer', msgs.STRING, self._on_string,
                          LATCHED_QOS)
         self.expected = [True] * len(self.lockstep)
+        self.n_expected = len(self.lockstep)
         self.on_node_exit(self._on_node_exit)
 
     def _on_node_exit(self, name):
@@ -85,6 +87,9 @@ class RecorderNode(RosmotorNode):
             return
         gone = msgs.observer_topics(name)
         self.expected = [e and t not in gone for e, t in zip(self.expected, self.lockstep)]
+        self.n_expected = sum(self.expected)
+        for entry in self.buf.values():
+            entry[1] = sum(1 for d, e in zip(entry[0], self.expected) if d is None and e)
         self.get_logger().warning('%s ended: recording the other topics from tick %d on'
                                   % (name, self.next))
         self._flush()
@@ -96,9 +101,12 @@ class RecorderNode(RosmotorNode):
             k = tick(msgs.stamp_of(data))
             if k < self.next:
                 return  # a transient-local repeat of a tick already written
-            row = self.buf.get(k)
-            if row is None:
-                row = self.buf[k] = [None] * width
+            entry = self.buf.get(k)
+            if entry is None:
+                entry = self.buf[k] = [[None] * width, self.n_expected]
+            row = entry[0]
+            if row[i] is None and self.expected[i]:
+                entry[1] -= 1
             row[i] = data
             if k == self.next:
                 self._flush()
@@ -131,10 +139,11 @@ class RecorderNode(RosmotorNode):
     def _write_ready(self):
         write, names = self.writer.write, self.lockstep
         while not self.done:
-            row = self.buf.get(self.next)
-            if row is None or any(d is None and e for d, e in zip(row, self.expected)):
-                return
-            active = msgs.decode_joint_state(row[self.i_torque]).frame_id
+            entry = self.buf.get(self.next)
+            if entry is None or entry[1] > 0:
+                return   # messages of this tick still missing
+            row = entry[0]
+            active = msgs.frame_id_of(row[self.i_torque])
             latched = None
             if active != self.active:
                 if not self.strings:

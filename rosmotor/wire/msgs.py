@@ -235,6 +235,16 @@ def decode_joint_state(data):
 _STAMP = struct.Struct('<iI')
 
 
+def frame_id_of(data):
+    """
+    The header frame_id of a JointState, without a full decode.
+    """
+    try:
+        return _get_string(_body(data), 8)[0]
+    except (struct.error, UnicodeDecodeError) as e:
+        raise DecodeError(str(e))
+
+
 def stamp_of(data):
     """
     The header stamp [ns] of a JointState or Clock message, without a full decode.
