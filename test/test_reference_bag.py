@@ -423,3 +423,24 @@ def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
     assert sorted(a) == ['*.mcap', 'metadata.yaml', RUN_FILE]
     assert len(a['*.mcap']) > 3 * 2 ** 20 / 4   # several chunks (zstd takes about 4x)
     assert a == b
+
+
+def test_tick_messages_are_the_nodes_messages():
+    """The reference's tick, from the layout, is what each node's own encoder publishes."""
+    from rosmotor.core.loop import Clock
+    from rosmotor.sim.reference import tick_messages
+    clock = Clock(1e-3, 1.0)
+    est = {'ii_observer': (0.1, 0.2, 0.3, 0.4), 'sm_observer': (0.5, 0.6, 0.7, 0.8)}
+    v = {'y': 1.5, 'x1': 1.25, 'x2': -0.5, 'u': 2.0, 'r': 1.0, 'dr': 0.25, 'ddr': 0.0,
+         'active': 'sm_observer', 'changed': True, 'estimates': est}
+    s = clock.stamp(7)
+    want = [('/clock', msgs.encode_clock(s)), ('/plant/measurement', msgs.measurement(s, 1.5)),
+            ('/plant/state', msgs.state(s, 1.25, -0.5))]
+    for name in OBSERVERS:
+        xh1, xh2, th1, th2 = est[name]
+        want += [('/%s/estimate' % name, msgs.estimate(s, xh1, xh2)),
+                 ('/%s/parameters' % name, msgs.parameters(s, th1, th2))]
+    want += [('/controller/torque', msgs.torque(s, 2.0, 'sm_observer')),
+             ('/controller/reference', msgs.reference(s, 1.0, 0.25)),
+             ('/controller/active_observer', msgs.encode_string('sm_observer'))]
+    assert tick_messages(clock, 7, v, OBSERVERS) == want

@@ -47,21 +47,36 @@ def simulate(cfg, on_tick, stop=None):
     return n
 
 
+def tick_doubles(v, observers):
+    """
+    The numbers of a tick's lockstep messages, in the order of
+    :func:`rosmotor.wire.msgs.lockstep_layout`: y; x1, x2; each observer's
+    xh1, xh2, th1, th2; u; r, dr.
+    """
+    doubles = [v['y'], v['x1'], v['x2']]
+    est = v['estimates']
+    for name in observers:
+        doubles += est[name]
+    doubles += (v['u'], v['r'], v['dr'])
+    return doubles
+
+
 def tick_messages(clock, k, v, observers):
     """
     The messages of tick k in canonical topic order: ``[(topic, bytes), ...]``.
     """
     s = clock.stamp(k)
-    out = [('/clock', msgs.encode_clock(s)),
-           ('/plant/measurement', msgs.measurement(s, v['y'])),
-           ('/plant/state', msgs.state(s, v['x1'], v['x2']))]
-    for name in observers:
-        xh1, xh2, th1, th2 = v['estimates'][name]
-        est_topic, par_topic = msgs.observer_topics(name)
-        out.append((est_topic, msgs.estimate(s, xh1, xh2)))
-        out.append((par_topic, msgs.parameters(s, th1, th2)))
-    out.append(('/controller/torque', msgs.torque(s, v['u'], v['active'])))
-    out.append(('/controller/reference', msgs.reference(s, v['r'], v['dr'])))
+    doubles = tick_doubles(v, observers)
+    out, i = [], 0
+    for topic, shape in msgs.lockstep_layout(observers, v['active']):
+        if shape is None:
+            out.append((topic, msgs.encode_clock(s)))
+            continue
+        parts = []
+        for n in shape.n:
+            parts.append(doubles[i:i + n])
+            i += n
+        out.append((topic, shape.encode(s, *parts)))
     if v['changed']:
         out.append(('/controller/active_observer', msgs.encode_string(v['active'])))
     return out
@@ -78,7 +93,7 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
     with BagWriter(bag, observers, run) as w:
         write = w.write
         # The lockstep messages of a tick in one go (one layout per active observer);
-        # the same bytes as tick_messages written message by message.
+        # the same bytes as tick_messages written message by message (tested).
         packed = {}
 
         def on_tick(k, v):
@@ -92,12 +107,7 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
                 for topic, data in tick_messages(clock, k, v, observers):
                     write(topic, s, data)
             else:
-                doubles = [v['y'], v['x1'], v['x2']]
-                est = v['estimates']
-                for name in observers:
-                    doubles += est[name]
-                doubles += (v['u'], v['r'], v['dr'])
-                write_tick(s, doubles)
+                write_tick(s, tick_doubles(v, observers))
                 if v['changed']:
                     write('/controller/active_observer', s, msgs.encode_string(active))
             if progress is not None:
