@@ -19,16 +19,21 @@ CASES = [
 ]
 
 
+def _random_cases(n, m, seed, count):
+    """``count`` random ``(t0, x, u)`` for a model of ``n`` states and ``m`` inputs."""
+    rnd = random.Random(seed)
+    for _ in range(count):
+        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
+        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
+        yield rnd.uniform(0.0, 150.0), x, u
+
+
 @pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
 def test_fused_equals_generic(f, n, m, p):
     fused = integrate._fused_for(f, n, m)
     assert fused is not None, 'the model is on the generic path'
     generic = integrate._rk4_for(n)
-    rnd = random.Random(7)
-    for _ in range(300):
-        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
-        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
-        t0 = rnd.uniform(0.0, 150.0)
+    for t0, x, u in _random_cases(n, m, 7, 300):
         assert fused(t0, x, u, p, 1e-3, 10) == generic(f, t0, x, u, p, 1e-3, 10)
     # e = 0 exactly (the SM observer's sign) and a state of zeros
     x, u = (0.0,) * n, (0.0,) * m
@@ -80,11 +85,7 @@ def test_compiled_equals_generic(f, n, m, p):
     compiled = integrate._jit_for(f, n, m)
     assert compiled is not None, 'the model is not compiled'
     generic = integrate._rk4_for(n)
-    rnd = random.Random(11)
-    for _ in range(300):
-        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
-        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
-        t0 = rnd.uniform(0.0, 150.0)
+    for t0, x, u in _random_cases(n, m, 11, 300):
         assert compiled(t0, x, u, p, 1e-3, 10) == generic(f, t0, x, u, p, 1e-3, 10)
     x, u = (0.0,) * n, (0.0,) * m
     assert compiled(0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
@@ -113,11 +114,7 @@ def test_compiled_needs_scalar_ops():
 def test_stepper_equals_rk4(f, n, m, p):
     # A node's bound step gives rk4's floats, whatever path it took.
     step = integrate.stepper(f, p, 1e-3, 10, n, m)
-    rnd = random.Random(11)
-    for _ in range(100):
-        x = tuple(rnd.uniform(-3.0, 3.0) for _ in range(n))
-        u = tuple(rnd.uniform(-3.0, 3.0) for _ in range(m))
-        t0 = rnd.uniform(0.0, 150.0)
+    for t0, x, u in _random_cases(n, m, 11, 100):
         assert step(t0, x, u) == integrate.rk4(f, t0, x, u, p, 1e-3, 10)
 
 
