@@ -57,9 +57,10 @@ def register(sub):
     Add ``sweep`` to the subcommand parsers ``sub``.
     """
     p = sub.add_parser('sweep', help='batch runs of the reference loop over a parameter grid',
-                       description='Runs the reference loop, vectorised over the batch, for '
-                       'every value and noise seed; writes DIR/sweep.json, sweep.md and '
-                       'sweep.png (observer error and divergence against the parameter).')
+                       description='Runs the reference loop (vectorised over the batch from '
+                       '100 runs) for every value and noise seed; writes DIR/sweep.json, '
+                       'sweep.md and sweep.png (observer error and divergence against the '
+                       'parameter).')
     p.add_argument('--param', required=True, metavar='NODE.NAME',
                    help='numeric parameter to sweep, e.g. %s.k1' % config_mod.OBSERVERS[0])
     p.add_argument('--values', required=True, metavar='V1,V2,...',
