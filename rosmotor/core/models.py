@@ -54,6 +54,14 @@ def ii_output(x, y, p):
     return xh2, th1, th2
 
 
+def ii_estimate(x, y, p):
+    """
+    The I&I estimate ``(xh1, xh2, th1, th2)`` at t_k: xh1 = y, the rest by :func:`ii_output`.
+    """
+    xh2, th1, th2 = ii_output(x, y, p)
+    return y, xh2, th1, th2
+
+
 def ii_f(t, x, u, p):
     """
     I&I adaptive observer (eq. iiobs), ``u = (y, torque)``.
@@ -104,6 +112,13 @@ def sm_f(t, x, u, p):
     gp2 = g12 * phi1 + g22 * phi2
     w = -(phi1 * d1 + phi2 * d2) + c1s
     return (dxh1, dxh2, gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
+
+
+def sm_estimate(x, y, p):
+    """
+    The SM estimate ``(xh1, xh2, th1, th2)``: theta_hat = dtheta + theta_bar.
+    """
+    return x[0], x[1], x[2] + p.theta_bar1, x[3] + p.theta_bar2
 
 
 class ControlParams(NamedTuple):

@@ -11,6 +11,24 @@ MODELS = ('paper', 'gaussian')
 _BLOCK = 4096
 
 
+def paper_measurement(x1, d, a):
+    """
+    y = x1 + a*x1*d, d ~ U[-1, 1]: the paper's multiplicative noise.
+    """
+    return x1 + a * x1 * d
+
+
+def gaussian_measurement(x1, d, a):
+    """
+    y = x1 + a*d, d ~ N(0, 1).
+    """
+    return x1 + a * d
+
+
+#: The measurement of each noise model, from x1, the draw d and the amplitude a.
+MEASUREMENT = {'paper': paper_measurement, 'gaussian': gaussian_measurement}
+
+
 class Noise:
     """
     Noise source ``n_k``; ``paper``: a*x1*U[-1, 1], ``gaussian``: a*N(0, 1).
@@ -33,14 +51,18 @@ class Noise:
         self._rng = np.random.default_rng(int(seed))
         self._block = []
         self._i = 0
+        self._measure = MEASUREMENT[model]
+
+    def _refill(self):
+        if self.model == 'paper':
+            self._block = self._rng.uniform(-1.0, 1.0, size=_BLOCK).tolist()
+        else:
+            self._block = self._rng.standard_normal(size=_BLOCK).tolist()
+        self._i = 0
 
     def _draw(self):
         if self._i == len(self._block):
-            if self.model == 'paper':
-                self._block = self._rng.uniform(-1.0, 1.0, size=_BLOCK).tolist()
-            else:
-                self._block = self._rng.standard_normal(size=_BLOCK).tolist()
-            self._i = 0
+            self._refill()
         v = self._block[self._i]
         self._i += 1
         return v
@@ -49,7 +71,19 @@ class Noise:
         """
         Return the measurement y_k = x1 + n_k (consumes one draw).
         """
-        d = self._draw()
-        if self.model == 'paper':
-            return x1 + self.amplitude * x1 * d
-        return x1 + self.amplitude * d
+        return self._measure(x1, self._draw(), self.amplitude)
+
+    def draws(self, n):
+        """
+        The next ``n`` draws as an array (the ones ``n`` calls of :meth:`sample` consume).
+        """
+        out = np.empty(n)
+        i = 0
+        while i < n:
+            if self._i == len(self._block):
+                self._refill()
+            take = min(n - i, len(self._block) - self._i)
+            out[i:i + take] = self._block[self._i:self._i + take]
+            self._i += take
+            i += take
+        return out

@@ -85,6 +85,40 @@ class ObserverParam(NamedTuple):
         return None
 
 
+#: The names of an estimate's four values.
+ESTIMATE = ('xh1', 'xh2', 'th1', 'th2')
+
+
+class KernelModel(NamedTuple):
+    """
+    An observer as plain model functions, for the compiled whole-run loop.
+
+    The loop integrates ``f`` by the nodes' RK4 and evaluates ``output``, both
+    compiled from their own source (:mod:`rosmotor.core.integrate`), so it
+    computes what ``advance`` and ``estimate`` compute, bit for bit; an
+    observer that declares none runs on the Python loop.
+
+    Attributes
+    ----------
+    f : callable
+        The model ``f(t, x, u, params)``, straight-line code (the form of
+        :mod:`rosmotor.core.models`), over the observer's state ``x``.
+    params : object
+        Its parameters (scalar ops), read once.
+    inputs : tuple of str
+        The held inputs ``f`` takes, in order, each ``'y'``, ``'u'`` or ``'x2'``
+        (y_{k-1}, u_{k-1}, the true x2(t_{k-1})).
+    output : callable
+        ``output(x, y, params) -> (xh1, xh2, th1, th2)``, straight-line code:
+        what ``estimate(y)`` returns.
+    """
+
+    f: Any
+    params: Any
+    inputs: Tuple[str, ...]
+    output: Any
+
+
 class Observer:
     """
     Base class of every observer plugin.
@@ -141,6 +175,14 @@ class Observer:
         The observer over numpy arrays for a batch of configurations, or None.
 
         An observer that returns None is still swept, one run at a time.
+        """
+        return None
+
+    def kernel_model(self):
+        """
+        This observer as a :class:`KernelModel` (its state is ``self.x``), or None.
+
+        With None, runs that include it take the Python loop (slower, same numbers).
         """
         return None
 

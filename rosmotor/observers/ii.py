@@ -8,9 +8,10 @@ import numpy as np
 
 from rosmotor.core.integrate import stepper
 from rosmotor.core.loop import check_finite
-from rosmotor.core.models import ii_f, ii_output, IIParams
+from rosmotor.core.models import ii_estimate, ii_f, IIParams
 from rosmotor.core.ops import ARRAY
-from rosmotor.observers.base import ArrayModel, Observer, ObserverParam, per_run
+from rosmotor.observers.base import ArrayModel, ESTIMATE, KernelModel, Observer, ObserverParam
+from rosmotor.observers.base import per_run
 
 
 class IIObserver(Observer):
@@ -49,9 +50,15 @@ class IIObserver(Observer):
         """
         ``(xh1, xh2, th1, th2)`` at the current tick from the measurement y_k.
         """
-        xh2, th1, th2 = ii_output(self.x, y, self.p)
-        check_finite(self.name, self.k, ('xh2', 'th1', 'th2'), (xh2, th1, th2), self.dt)
-        return y, xh2, th1, th2
+        est = ii_estimate(self.x, y, self.p)
+        check_finite(self.name, self.k, ESTIMATE, est, self.dt)
+        return est
+
+    def kernel_model(self):
+        """
+        The model, its parameters and output map (:class:`~rosmotor.observers.base.KernelModel`).
+        """
+        return KernelModel(ii_f, self.p, ('y', 'u'), ii_estimate)
 
     @classmethod
     def array_model(cls, cfgs):
@@ -64,8 +71,6 @@ class IIObserver(Observer):
             return IIParams(*(v if idx is None or np.ndim(v) == 0 else v[idx]
                               for v in (k1, vt)), ops=ARRAY)
 
-        def output(x, y, p):
-            return (y,) + tuple(ii_output(x, y, p))
         x0 = [np.array([c[cls.name][k] for c in cfgs], dtype=float)
               for k in ('x2I_0', 'theta1I_0', 'theta2I_0')]
-        return ArrayModel(ii_f, x0, params, lambda y, u, x2: (y, u), output)
+        return ArrayModel(ii_f, x0, params, lambda y, u, x2: (y, u), ii_estimate)

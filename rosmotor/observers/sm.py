@@ -9,9 +9,10 @@ import numpy as np
 
 from rosmotor.core.integrate import stepper
 from rosmotor.core.loop import check_finite
-from rosmotor.core.models import sm_f, SMParams
+from rosmotor.core.models import sm_estimate, sm_f, SMParams
 from rosmotor.core.ops import ARRAY
-from rosmotor.observers.base import ArrayModel, Observer, ObserverParam, per_run
+from rosmotor.observers.base import ArrayModel, ESTIMATE, KernelModel, Observer, ObserverParam
+from rosmotor.observers.base import per_run
 
 
 class SMObserver(Observer):
@@ -69,8 +70,15 @@ class SMObserver(Observer):
         """
         ``(xh1, xh2, th1, th2)`` at the current tick.
         """
-        x = self.x
-        return x[0], x[1], x[2] + self.p.theta_bar1, x[3] + self.p.theta_bar2
+        est = sm_estimate(self.x, y, self.p)
+        check_finite(self.name, self.k, ESTIMATE, est, self.dt)
+        return est
+
+    def kernel_model(self):
+        """
+        The model, its parameters and output map (:class:`~rosmotor.observers.base.KernelModel`).
+        """
+        return KernelModel(sm_f, self.p, ('y', 'u', 'x2'), sm_estimate)
 
     @classmethod
     def array_model(cls, cfgs):
@@ -87,13 +95,10 @@ class SMObserver(Observer):
                                     for v in vals)
             return SMParams(c1, c2, tb1, tb2, vt, true_sign, ops=ARRAY)
 
-        def output(x, y, p):
-            return x[0], x[1], x[2] + p.theta_bar1, x[3] + p.theta_bar2
-
         c = [cc[n] for cc in cfgs]
         col = lambda f: np.array([f(x) for x in c], dtype=float)  # noqa: E731
         x0 = [col(lambda x: x['xh1_0']), col(lambda x: x['xh2_0']),
               col(lambda x: x['theta_hat_0'][0] - x['theta_bar'][0]),
               col(lambda x: x['theta_hat_0'][1] - x['theta_bar'][1]),
               col(lambda x: x['gamma_0'][0]), np.zeros(len(c)), col(lambda x: x['gamma_0'][1])]
-        return ArrayModel(sm_f, x0, params, lambda y, u, x2: (y, u, x2), output)
+        return ArrayModel(sm_f, x0, params, lambda y, u, x2: (y, u, x2), sm_estimate)

@@ -12,6 +12,7 @@ import glob
 from io import BytesIO
 from itertools import chain
 import os
+import re
 import shutil
 import struct
 
@@ -160,24 +161,10 @@ _INDEX_HEAD = struct.Struct('<BQHI')   # opcode, length, channel id, entries' by
 _OFFSET = struct.Struct('<HQ')        # a chunk index's channel id and message index offset
 
 
-def _tick_packer(items):
-    """
-    One struct for the MCAP message records of one tick, every message stamped t.
-
-    Parameters
-    ----------
-    items : list of tuple
-        ``(channel_id, shape)`` per message, ``shape`` a :class:`msgs.Shape`
-        or None for a Clock.
-
-    Returns
-    -------
-    pack : callable
-        ``pack(t, sec, nsec, doubles)``: the records' bytes, ``doubles`` being
-        every message's position, velocity and effort values in turn.
-    sizes : list of int
-        The length of each record.
-    """
+def _tick_format(items):
+    # The struct format of a tick's message records, the expression packing each
+    # of its fields ('t', 'sec', 'nsec', 'd[i]' or a constant's name), the
+    # constants, and the length of each record.
     fmt, args, consts, sizes, n = ['<'], [], {}, [], 0
 
     def const(value):
@@ -199,9 +186,87 @@ def _tick_packer(items):
         fmt.append('BQHIQQ' + body)
         args += [str(_MESSAGE_OP), str(_MESSAGE_FIXED + size), str(cid), '0', 't', 't'] + values
         sizes.append(_MESSAGE.size + size)
-    namespace = dict(consts, _pack=struct.Struct(''.join(fmt)).pack)
+    return ''.join(fmt), args, consts, sizes, n
+
+
+def _tick_packer(items):
+    """
+    One struct for the MCAP message records of one tick, every message stamped t.
+
+    Parameters
+    ----------
+    items : list of tuple
+        ``(channel_id, shape)`` per message, ``shape`` a :class:`msgs.Shape`
+        or None for a Clock.
+
+    Returns
+    -------
+    pack : callable
+        ``pack(t, sec, nsec, doubles)``: the records' bytes, ``doubles`` being
+        every message's position, velocity and effort values in turn.
+    sizes : list of int
+        The length of each record.
+    """
+    fmt, args, consts, sizes, _ = _tick_format(items)
+    namespace = dict(consts, _pack=struct.Struct(fmt).pack)
     exec('def pack(t, sec, nsec, d):\n    return _pack(%s)\n' % ', '.join(args), namespace)
     return namespace['pack'], sizes
+
+
+_FIELD = re.compile(r'(\d*)([xbBhHiIqQds])')
+
+
+def _tick_block_packer(items):
+    """
+    The records of many ticks at once: :func:`_tick_packer`'s bytes, tick after tick.
+
+    Returns
+    -------
+    pack : callable
+        ``pack(stamps, doubles)``: the records of ``len(stamps)`` ticks, tick i
+        stamped ``stamps[i]`` (int64 array) with the values ``doubles[i]``.
+    """
+    fmt, args, _, _, n = _tick_format(items)
+    one, _ = _tick_packer(items)
+    template = np.frombuffer(one(0, 0, 0, [0.0] * n), dtype=np.uint8)
+    fields = {'t': [], 'sec': [], 'nsec': []}
+    doubles = []
+    at, i = 0, 0
+    for count, code in _FIELD.findall(fmt[1:]):
+        count = int(count or 1)
+        if code == 'x':
+            at += count
+            continue
+        if code == 's':
+            at, i = at + count, i + 1
+            continue
+        size = struct.calcsize('<' + code)
+        for _ in range(count):
+            a = args[i]
+            if a in fields:
+                fields[a].append((at, '<' + {'t': 'u8', 'sec': 'i4', 'nsec': 'u4'}[a]))
+            elif a.startswith('d['):
+                doubles.append((at, int(a[2:-1])))
+            at, i = at + size, i + 1
+    if at != len(template) or i != len(args):
+        raise ValueError('tick record layout not understood')
+    width = len(template)
+
+    def pack(stamps, values):
+        m = len(stamps)
+        buf = np.empty((m, width), dtype=np.uint8)
+        buf[:] = template
+        stamps = np.asarray(stamps, dtype=np.int64)
+        sec, nsec = np.divmod(stamps, _NS)
+        for name, column in (('t', stamps), ('sec', sec), ('nsec', nsec)):
+            for off, dtype in fields[name]:
+                col = column.astype(dtype)
+                buf[:, off:off + col.itemsize] = col.view(np.uint8).reshape(m, col.itemsize)
+        values = np.asarray(values, dtype='<f8')
+        for off, j in doubles:
+            buf[:, off:off + 8] = np.ascontiguousarray(values[:, j]).view(np.uint8).reshape(m, 8)
+        return buf.tobytes()
+    return pack
 
 
 def _close_chunk(st):
@@ -261,8 +326,11 @@ def _appender(writer):
     1 MiB) with one struct pack for the record's header instead of a record
     built field by field, so the bag's bytes are the same (tested against the
     library's own write). ``append_tick(log_time_ns, records, cids, sizes)``
-    does the same for the packed records of one tick (:func:`_tick_packer`).
-    None, and the library's write is used, when the writer is not that one.
+    does the same for the packed records of one tick (:func:`_tick_packer`),
+    ``append_ticks(stamps, records, cids, sizes, width)`` for the records of
+    whole ticks that fit in the open chunk (:func:`_tick_block_packer`), and
+    ``room()`` is the number of bytes the open chunk still takes. None, and
+    the library's write is used, when the writer is not that one.
     """
     from rosbags.rosbag2.enums import CompressionMode
     from rosbags.rosbag2.storage_mcap import McapWriter
@@ -326,7 +394,35 @@ def _appender(writer):
             writer.min_timestamp = t
         if t > writer.max_timestamp:
             writer.max_timestamp = t
-    return append, append_tick
+
+    def append_ticks(stamps, records, cids, sizes, width):
+        # Whole ticks that all fit in the open chunk (the caller checks).
+        m = len(stamps)
+        bio = st.chunk.bio
+        at = bio.tell()
+        index = st.chunk.msgs
+        starts = (at + width * np.arange(m, dtype=np.int64)).tolist()
+        off = 0
+        for cid, size in zip(cids, sizes):
+            stats[cid] += m
+            counts[cid] += m
+            index[cid].extend(zip(stamps, [a + off for a in starts]))
+            off += size
+        bio.write(records)
+        lo, hi = min(stamps), max(stamps)
+        for obj in (st, st.chunk):
+            if lo < obj.message_start_time:
+                obj.message_start_time = lo
+            if hi > obj.message_end_time:
+                obj.message_end_time = hi
+        if lo < writer.min_timestamp:
+            writer.min_timestamp = lo
+        if hi > writer.max_timestamp:
+            writer.max_timestamp = hi
+
+    def room():
+        return _CHUNK_BYTES - st.chunk.bio.tell()
+    return append, append_tick, append_ticks, room
 
 
 class BagWriter:
@@ -377,7 +473,8 @@ class BagWriter:
             self.conn[t.name] = self._w.add_connection(
                 t.name, t.msgtype, typestore=ts, offered_qos_profiles=[_qos(t.latched)])
         fast = _appender(self._w)
-        self._append, self._append_tick = fast if fast is not None else (None, None)
+        self._append, self._append_tick, self._append_ticks, self._room = (
+            fast if fast is not None else (None,) * 4)
         self._cid = {topic: c.id for topic, c in self.conn.items()}
 
     def write(self, topic, log_time_ns, data):
@@ -431,6 +528,47 @@ class BagWriter:
                 append_tick(log_time_ns, pack(log_time_ns, sec, nsec, doubles), cids, sizes)
             except OSError as e:
                 raise self._give_up(e) from None
+        return write
+
+    def ticks_writer(self, layout):
+        """
+        ``write(stamps, doubles)``: many ticks of one fixed layout at once, or None.
+
+        ``stamps`` are the ticks' log times [ns] (int64 array), ``doubles`` an
+        array with one row of :meth:`tick_writer`'s values per tick. The bag
+        gets the bytes :meth:`tick_writer`'s ``write`` gives it tick by tick
+        (tested): whole ticks go in at once while they fit in the open chunk,
+        and the tick that would overflow it goes in message by message, as
+        the library would write it.
+        """
+        one = self.tick_writer(layout)
+        if one is None:
+            return None
+        cids = [self._cid[topic] for topic, _ in layout]
+        items = [(c, shape) for c, (_, shape) in zip(cids, layout)]
+        pack = _tick_block_packer(items)
+        _, sizes = _tick_packer(items)
+        width = sum(sizes)
+        append_ticks, room = self._append_ticks, self._room
+
+        def write(stamps, doubles):
+            stamps = np.asarray(stamps, dtype=np.int64)
+            i, m = 0, len(stamps)
+            while i < m:
+                if self._w is None:
+                    raise BagError('bag %s: is closed' % self.path)
+                fit = room() // width
+                if fit <= 0:
+                    one(int(stamps[i]), doubles[i].tolist())
+                    i += 1
+                    continue
+                j = min(m, i + fit)
+                try:
+                    append_ticks(stamps[i:j].tolist(), pack(stamps[i:j], doubles[i:j]), cids,
+                                 sizes, width)
+                except OSError as e:
+                    raise self._give_up(e) from None
+                i = j
         return write
 
     def close(self):

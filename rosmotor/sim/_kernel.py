@@ -1,0 +1,202 @@
+"""
+The compiled whole run: the reference loop's ticks in one numba function.
+
+Private: :func:`rosmotor.sim.reference.trace` is its one caller. The loop is
+generated per set of components from their own model functions (the plant's,
+each observer's :class:`~rosmotor.observers.base.KernelModel`, the noise's
+measurement, the control law): their RK4s and output maps are the nodes'
+compiled code (:mod:`rosmotor.core.integrate`), called in the order of SPEC
+section 3 with the same inputs, so a tick computes the floats of the Python
+loop bit for bit (tested). The source is cached with numba's machine code, so
+only the first run of a set of components compiles.
+"""
+from rosmotor.core import integrate
+from rosmotor.core.loop import check_finite, DivergenceError
+from rosmotor.core.models import control, plant_f
+from rosmotor.core.noise import MEASUREMENT
+from rosmotor.observers.base import ESTIMATE
+
+_BUILT = {}
+
+
+class _Unavailable(Exception):
+    pass
+
+
+def _component(prefix, source, parts):
+    # The run function's argument names for one compiled part, and where their
+    # values come from: (source, attribute) with source 'plant', 'controller'
+    # or an observer's index.
+    names, ops, lines = parts
+    return ['%s_%d' % (prefix, i) for i in range(len(names))], \
+        [(source, a) for a in names], ops, lines
+
+
+def _source(models, noise_model):
+    """
+    ``(source, getters)`` of the run function for these observer models.
+    """
+    ops, functions, values = [], [], []
+    pa, pv, o, lines = _component('pp', 'plant', integrate.jit_parts(plant_f, 2, 1, 'rk4_plant'))
+    ops += o
+    functions.append(lines)
+    values += pv
+    m_names, m_ops, m_lines = integrate.jit_function_parts(
+        MEASUREMENT[noise_model], (0, 0, 0), 'measure')
+    if m_names:
+        raise _Unavailable('the measurement reads parameters')
+    ops += m_ops
+    functions.append(m_lines)
+    obs = []
+    for i, (x0, km) in enumerate(models):
+        n, m = len(x0), len(km.inputs)
+        fa, fv, o, lines = _component('f%d' % i, i,
+                                      integrate.jit_parts(km.f, n, m, 'rk4_o%d' % i))
+        ops += o
+        functions.append(lines)
+        ga, gv, o, lines = _component('g%d' % i, i, integrate.jit_function_parts(
+            km.output, (n, 0, None), 'out_o%d' % i))
+        ops += o
+        functions.append(lines)
+        values += fv + gv
+        obs.append((n, km.inputs, fa, ga))
+    ca, cv, o, lines = _component('cp', 'controller', integrate.jit_function_parts(
+        control, (0,) * 7 + (None,), 'control_law'))
+    ops += o
+    functions.append(lines)
+    values += cv
+
+    held = {'y': 'y_prev', 'u': 'u', 'x2': 'x2_prev'}
+    nobs = len(obs)
+    args = ['n', 'dt', 'substeps', 'xp'] + ['xo%d' % i for i in range(nobs)]
+    args += ['a', 'draws', 'r', 'dr', 'ddr', 'active', 'out', 'bad']
+    args += pa + [v for _, _, fa, ga in obs for v in fa + ga] + ca
+
+    def check(vec, width, code, ind):
+        # Non-finite: the values go to ``bad`` and the run ends at this tick.
+        elems = ['%s[%d]' % (vec, j) for j in range(width)] if width else [vec]
+        test = ' and '.join('math.isfinite(%s)' % e for e in elems)
+        body = ['%sif not (%s):' % (ind, test)]
+        body += ['%s    bad[%d] = %s' % (ind, j, e) for j, e in enumerate(elems)]
+        body.append('%s    return k, %d' % (ind, code))
+        return body
+
+    b = ['def run(%s):' % ', '.join(args),
+         '    u = 0.0', '    y_prev = 0.0', '    x2_prev = 0.0',
+         '    for k in range(n):',
+         '        if k:',
+         '            t0 = (k - 1) * dt',
+         '            xp = rk4_plant(t0, xp, (u,), %sdt, substeps)'
+         % ''.join(v + ', ' for v in pa)]
+    b += check('xp', 2, 0, '            ')
+    b += ['        y = measure(xp[0], draws[k], a)']
+    b += check('y', 0, 1, '        ')
+    b += ['        x1 = xp[0]', '        x2 = xp[1]',
+          '        out[k, 0] = y', '        out[k, 1] = x1', '        out[k, 2] = x2']
+    for i, (n, inputs, fa, ga) in enumerate(obs):
+        u_in = '(%s,)' % ', '.join(held[v] for v in inputs)
+        b += ['        if k:',
+              '            xo{0} = rk4_o{0}(t0, xo{0}, {1}, {2}dt, substeps)'.format(
+                  i, u_in, ''.join(v + ', ' for v in fa))]
+        b += check('xo%d' % i, n, 2 + 2 * i, '            ')
+        b += ['        e%d = out_o%d(%s)' % (i, i, ', '.join(
+            ['xo%d[%d]' % (i, j) for j in range(n)] + ['y'] + ga))]
+        b += check('e%d' % i, 4, 3 + 2 * i, '        ')
+        b += ['        out[k, %d] = e%d[%d]' % (4 + 4 * i + j, i, j) for j in range(4)]
+    b += ['        act = active[k]', '        e = e0']
+    for i in range(1, nobs):
+        b += ['        if act == %d:' % i, '            e = e%d' % i]
+    b += ['        u = control_law(y, e[1], e[2], e[3], r[k], dr[k], ddr[k], %s)'
+          % ', '.join(ca)]
+    b += check('u', 0, 2 + 2 * nobs, '        ')
+    b += ['        out[k, 3] = u', '        y_prev = y', '        x2_prev = x2',
+          '    return n, -1']
+    functions.append(b)
+    src = integrate.jit_module('The whole run of plant, %d observer(s) and controller' % nobs,
+                               ops, functions)
+    return src, values
+
+
+def _built(models, noise_model):
+    # (compiled run, getters), once per set of component models.
+    key = (noise_model,) + tuple((km.f, km.output, km.inputs, len(x0), type(km.params))
+                                 for x0, km in models)
+    if key not in _BUILT:
+        try:
+            src, getters = _source(models, noise_model)
+            _BUILT[key] = integrate.load_jit(src, 'run').run, getters
+        except (_Unavailable, ValueError, OSError):
+            _BUILT[key] = None
+    return _BUILT[key]
+
+
+def run(plant, observers, ctl, n, active, refs):
+    """
+    Run ``n`` ticks compiled; None when a component has no compiled form.
+
+    Parameters
+    ----------
+    plant : rosmotor.core.loop.Plant
+        At tick 0 (its state, noise and parameters are read, not advanced).
+    observers : list of (name, Observer)
+        At tick 0.
+    ctl : rosmotor.core.loop.Controller
+        Its parameters.
+    n : int
+        Ticks to run.
+    active : numpy.ndarray
+        Index (into ``observers``) of the active observer at each tick.
+    refs : tuple of numpy.ndarray
+        ``r, dr, ddr`` at each tick.
+
+    Returns
+    -------
+    tuple or None
+        ``(out, ticks, error)``: ``out`` an ``(n, 4 + 4 * len(observers))``
+        array of y, x1, x2, u and each observer's estimate per tick, valid for
+        the first ``ticks`` rows, and the
+        :class:`~rosmotor.core.loop.DivergenceError` that ended the run, or None.
+    """
+    import numpy as np
+    if not integrate.jit_enabled():
+        return None
+    models = []
+    for _, o in observers:
+        km = o.kernel_model()
+        if km is None or getattr(km.params, 'ops', None) is not integrate.SCALAR:
+            return None
+        models.append((tuple(float(v) for v in o.x), km))
+    built = _built(models, plant.noise.model)
+    if built is None:
+        return None
+    fn, getters = built
+    params = {'plant': plant.p, 'controller': ctl.p}
+    params.update((i, km.params) for i, (_, km) in enumerate(models))
+    values = [getattr(params[src], attr) for src, attr in getters]
+    out = np.full((n, 4 + 4 * len(models)), np.nan)
+    bad = np.zeros(max([2, 4] + [len(x0) for x0, _ in models]))
+    draws = plant.noise.draws(n)
+    try:
+        k, code = fn(n, float(plant.dt), int(plant.substeps), tuple(float(v) for v in plant.x),
+                     *[x0 for x0, _ in models], plant.noise.amplitude, draws,
+                     refs[0], refs[1], refs[2], np.ascontiguousarray(active, dtype=np.int64),
+                     out, bad, *values)
+    except integrate.jit_errors():
+        return None
+    if code < 0:
+        return out, n, None
+    out[k:] = np.nan
+    if code == 0:
+        node, names = 'plant', plant.NAMES
+    elif code == 1:
+        node, names = 'plant', ('y',)
+    elif code == 2 + 2 * len(models):
+        node, names = 'controller', ('u',)
+    else:
+        name, o = observers[(code - 2) // 2]
+        node, names = name, (o.states if code % 2 == 0 else ESTIMATE)
+    try:
+        check_finite(node, k, names, tuple(bad[:len(names)].tolist()), plant.dt)
+    except DivergenceError as e:     # the Python path's error, returned
+        return out, k, e
+    raise RuntimeError('compiled run ended at tick %d without a non-finite value' % k)
