@@ -9,14 +9,15 @@ import pytest
 
 ROW_LABELS = (
     'ping-pong round trip', 'lockstep skeleton', 'lockstep skeleton + recorder sink',
-    'product graph', 'core compute', 'first run of the loop', 'reference loop',
+    'product graph', 'core compute', 'first run, fresh process', 'reference loop',
     'python-control', 'rosmotor loop alone', 'plain-Python scalar loop',
     'batch sweep', 'linearity', 'paper report: comparison', 'paper report: batch runs',
     '`rosmotor paper` estimate',
 )
 RATIO_LABELS = (
     'product / skeleton, multi-process', 'product / skeleton, composed',
-    'composed / multi-process, product', 'core per tick [us]', 'scalar loop',
+    'composed / multi-process, product', "core per tick, the nodes' components one by one [us]",
+    'core per tick, whole tick compiled [us]', 'scalar loop',
     'python-control (RK45) / `rosmotor reference` (bag), wall',
     'python-control (RK45) / rosmotor loop alone (no bag), wall',
     'python-control (RK45) / `rosmotor reference` (bag), wall',

@@ -390,13 +390,14 @@ def test_bag_errors_name_the_problem(tmp_path):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize('path', ['tick', 'message'])
+@pytest.mark.parametrize('path', ['block', 'tick', 'message'])
 def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
     """
     BagWriter's own records give the bag rosbags' Writer.write gives, byte for byte.
 
-    ``tick``: the reference loop's packed ticks (a swap changes the torque's
-    layout); ``message``: one record per write, as the recorder node writes.
+    ``block``: the reference loop's blocks of packed ticks (a swap changes the
+    torque's layout); ``tick``: the same ticks packed one at a time;
+    ``message``: one record per write, as the recorder node writes.
     Long enough for several 1 MiB chunks, so chunks close within packed ticks;
     the file names (inside metadata records) are of equal length so that every
     byte can be compared.
@@ -408,6 +409,17 @@ def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
     fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
     if path == 'message':
         monkeypatch.setattr(BagWriter, 'tick_writer', lambda self, layout: None)
+    if path == 'tick':
+        def ticks_writer(self, layout):
+            one = self.tick_writer(layout)
+            if one is None:
+                return None
+
+            def write(stamps, doubles):
+                for s, d in zip(stamps.tolist(), doubles.tolist()):
+                    one(s, d)
+            return write
+        monkeypatch.setattr(BagWriter, 'ticks_writer', ticks_writer)
     run_to_bag(cfg, fast)
     real = bag_mod._appender
     seen = []

@@ -119,32 +119,26 @@ class RunData:
         RunData
             The same series a bag of the run would give.
         """
-        from rosmotor.sim.reference import simulate
-        observers = list(cfg['controller']['observers'])
-        rows, est, active = [], [], []
-
-        def on_tick(k, v):
-            rows.append((v['y'], v['x1'], v['x2'], v['r'], v['dr'], v['u']))
-            e = v['estimates']
-            est.append([x for o in observers for x in e[o]])
-            active.append(v['active'])
-
-        simulate(cfg, on_tick)
+        from rosmotor.sim.reference import trace
+        tr = trace(cfg)
+        if tr.error is not None:
+            raise tr.error
+        observers = list(tr.observers)
         self = cls.__new__(cls)
         self.path, self.label = label, label
         self.info = {'source': 'reference', 'observer': cfg['controller']['active_observer'],
                      'config': cfg}
         self.open_loop, self.estimator = False, None
         self.config = cfg
-        a = np.array(rows, dtype=float)
         dt = float(cfg['sim_clock']['dt'])
-        self.t = np.arange(len(a)) * dt
-        self.y, self.x1, self.x2, self.r, self.dr, self.u = a.T
-        e = np.array(est, dtype=float)
+        self.t = np.arange(tr.ticks) * dt
+        self.y, self.x1, self.x2, self.u = (tr.values[:, j].copy() for j in range(4))
+        self.r, self.dr = tr.refs[:, 0].copy(), tr.refs[:, 1].copy()
         self.observers = observers
-        self.est = {o: {f: e[:, 4 * i + j] for j, f in enumerate(('xh1', 'xh2', 'th1', 'th2'))}
-                    for i, o in enumerate(observers)}
-        self.active = np.array(active, dtype=object)
+        self.est = {o: {f: tr.estimate(o)[:, j].copy()
+                        for j, f in enumerate(('xh1', 'xh2', 'th1', 'th2'))}
+                    for o in observers}
+        self.active = np.array(observers, dtype=object)[tr.active]
         self._derive()
         return self
 

@@ -28,21 +28,30 @@ def core_per_tick(ticks=10000):
     Runs the tick of SPEC section 3 with the paper's 10 RK4 substeps, timing
     each component.
 
+    The same tick compiled as a whole (:func:`rosmotor.sim.reference.trace`,
+    what the reference loop and small batches run) is timed too, over the
+    same ticks.
+
     Returns
     -------
     dict
-        ``ticks``, ``substeps``, ``us_per_tick``, ``us`` ``{component: us per tick}``
-        and ``warmup_s``, the first two ticks of a loop run before (in this
-        process: loading the compiled RK4 from its cache).
+        ``ticks``, ``substeps``, ``us_per_tick`` (the nodes' components, called
+        one by one from Python), ``us`` ``{component: us per tick}``,
+        ``compiled_us_per_tick`` (the whole tick compiled) and ``warmup_s``,
+        the first two ticks of a loop run before (in this process: loading the
+        compiled code from its cache).
     """
     from rosmotor.core.loop import Controller, Plant
     from rosmotor.observers import registry
-    from rosmotor.sim.reference import simulate
+    from rosmotor.sim.reference import simulate, trace
     cfg = paper_config(ticks * 1e-3)
-    # The first ticks load (or compile) the compiled RK4: timed apart.
+    # The first ticks load (or compile) the compiled code: timed apart.
     t_warm = time.perf_counter()
     simulate(paper_config(0.002), lambda k, v: None)
     warmup = time.perf_counter() - t_warm
+    t0 = time.perf_counter()
+    trace(cfg)
+    compiled = time.perf_counter() - t0
     plant = Plant(cfg['plant'])
     names = list(cfg['controller']['observers'])
     observers = [(name, registry.make(name, cfg[name])) for name in names]
@@ -73,6 +82,7 @@ def core_per_tick(ticks=10000):
     total = clock() - t_start
     return {'ticks': ticks, 'substeps': cfg['plant']['substeps'],
             'us_per_tick': 1e6 * total / ticks, 'warmup_s': warmup,
+            'compiled_us_per_tick': 1e6 * compiled / ticks,
             'us': {k: 1e6 * v / ticks for k, v in spent.items()}}
 
 
@@ -80,27 +90,57 @@ _FIRST_RUN = r"""
 import sys, time
 t0 = time.perf_counter()
 from rosmotor import config
-from rosmotor.sim.reference import simulate
+from rosmotor.bench.compute import node_ticks
+from rosmotor.sim.reference import trace
 t1 = time.perf_counter()
-simulate(config.load(None, [('sim_clock.duration', 0.002)]), lambda k, v: None)
+cfg = config.load(None, [('sim_clock.duration', 0.002)])
+node_ticks(cfg)
 t2 = time.perf_counter()
-print(t1 - t0, t2 - t1)
+trace(cfg)
+t3 = time.perf_counter()
+print(t1 - t0, t2 - t1, t3 - t2)
 """
+
+
+def node_ticks(cfg):
+    """
+    The ticks of ``cfg`` by the components one by one, as the nodes step them.
+    """
+    from rosmotor.core.loop import Controller, Plant
+    plant = Plant(cfg['plant'])
+    observers = [registry.make(name, cfg[name]) for name in cfg['controller']['observers']]
+    ctl = Controller(cfg['controller'])
+    u = y_prev = x2_prev = None
+    n = int(round(cfg['sim_clock']['duration'] / cfg['sim_clock']['dt']))
+    for k in range(n):
+        if k:
+            plant.advance(u)
+            for o in observers:
+                o.advance(y_prev, u, x2_prev)
+        y = plant.measure()
+        est = [o.estimate(y) for o in observers]
+        active, _ = ctl.select(k)
+        u = ctl.torque(k, y, est[ctl.observers.index(active)], ctl.reference(k))
+        y_prev, x2_prev = y, plant.x[1]
+    return n
 
 
 def first_run():
     """
-    Start-up cost of the compiled RK4, each in a fresh process: cold and warm cache.
+    Start-up cost of the compiled code, each in a fresh process: cold and warm cache.
 
-    Times the import of the loop and its first two ticks (plant, every
-    observer, controller) with an empty numba cache (compilation), again with
-    that cache (what a node pays at start), and with ROSMOTOR_JIT=0 (the
-    Python path, no numba).
+    Times the import of the loop, its first two ticks by the components one
+    by one (plant, every observer, controller: what a node pays at start, the
+    compiled RK4s loaded) and the same two ticks by the whole run compiled
+    (what ``rosmotor reference`` and a small batch pay at start), with an
+    empty numba cache (compilation), again with that cache, and with
+    ROSMOTOR_JIT=0 (the Python path, no numba).
 
     Returns
     -------
     dict
-        ``{case: (import_s, first_ticks_s)}`` for ``cold``, ``warm``, ``python``.
+        ``{case: (import_s, node_ticks_s, whole_run_s)}`` for ``cold``,
+        ``warm``, ``python``.
     """
     import subprocess
     import sys
@@ -111,8 +151,7 @@ def first_run():
             env = dict(os.environ, ROSMOTOR_CACHE_DIR=tmp, **extra)
             r = subprocess.run([sys.executable, '-c', _FIRST_RUN], env=env, check=True,
                                capture_output=True, text=True, timeout=600)
-            imp, first = (float(v) for v in r.stdout.split())
-            out[case] = (imp, first)
+            out[case] = tuple(float(v) for v in r.stdout.split())
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
@@ -148,10 +187,10 @@ def _ii_scenario(duration):
 
 
 def _loop_alone(cfg):
-    # rosmotor.sim.reference.simulate with nothing done per tick: the loop without a bag.
-    from rosmotor.sim.reference import simulate
+    # rosmotor.sim.reference.trace: the loop's every tick as arrays, without a bag.
+    from rosmotor.sim.reference import trace
     t0 = time.perf_counter()
-    n = simulate(cfg, lambda k, v: None)
+    n = trace(cfg).ticks
     return n, time.perf_counter() - t0
 
 
@@ -162,7 +201,8 @@ def python_control(duration):
     This is what a control engineer would pick to see how the loop behaves, so
     rosmotor is timed against it on the paper scenario with one observer
     (I&I), in one run of the bench: ``rosmotor reference`` (the bag written)
-    and the same loop alone (:func:`rosmotor.sim.reference.simulate`, no bag).
+    and the same loop alone (:func:`rosmotor.sim.reference.trace`, every
+    tick's values as arrays, no bag).
 
     The problems differ. python-control integrates the *continuous* closed
     loop (plant, I&I observer and controller as one 5-state ODE, y = x1 and

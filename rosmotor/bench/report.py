@@ -77,9 +77,13 @@ def ratios(r):
          rate['composed'] / rate['multi'], '>= 3', rate['composed'] / rate['multi'] >= 3),
         ('composed_multi_skeleton', 'composed / multi-process, skeleton',
          srate['composed'] / srate['multi'], '', None),
-        ('core_us', 'core per tick [us]', r['core']['us_per_tick'], '<= 10',
-         r['core']['us_per_tick'] <= 10),
+        ('core_us', "core per tick, the nodes' components one by one [us]",
+         r['core']['us_per_tick'], '<= 10', r['core']['us_per_tick'] <= 10),
     ]
+    if 'compiled_us_per_tick' in r['core']:
+        cu = r['core']['compiled_us_per_tick']
+        out.append(('core_compiled_us', 'core per tick, whole tick compiled [us]', cu, '<= 10',
+                    cu <= 10))
     pe = r.get('peer')
     if pe:
         out += [
@@ -167,11 +171,20 @@ def rows(r):
                 'in process', '%.1f us/tick: %s' % (c['us_per_tick'], ', '.join(
                     '%s %.1f' % (k, v) for k, v in c['us'].items())),
                 '%.1f us' % c['us_per_tick']))
+    if 'compiled_us_per_tick' in c:
+        out.append(('core compute, the whole tick compiled (reference loop, small batches)',
+                    'in process', '%.1f us/tick' % c['compiled_us_per_tick'],
+                    '%.1f us' % c['compiled_us_per_tick']))
     fr = r.get('first_run')
     if fr:
-        out.append(('first run of the loop, fresh process (import + 2 ticks)', 'in process',
-                    'cold numba cache %.2f s, warm cache %.2f s, Python path %.2f s' % tuple(
-                        sum(fr[k]) for k in ('cold', 'warm', 'python')), ''))
+        cases = ('cold', 'warm', 'python')
+        out.append(("first run, fresh process: import + 2 ticks by the nodes' components",
+                    'in process', 'cold numba cache %.2f s, warm cache %.2f s, Python path '
+                    '%.2f s' % tuple(fr[k][0] + fr[k][1] for k in cases), ''))
+        if all(len(fr[k]) > 2 for k in cases):
+            out.append(('first run, fresh process: the same 2 ticks by the whole run '
+                        'compiled', 'in process', 'cold numba cache %.2f s, warm cache '
+                        '%.2f s, Python path %.2f s' % tuple(fr[k][2] for k in cases), ''))
     ref = r['reference']
     out.append(('reference loop (`rosmotor reference`, bag written)', 'in process',
                 '%.0f ticks/s; 150 s run in %.0f s' % (ref['ticks_per_s'], ref['wall_150s']),
@@ -185,7 +198,7 @@ def rows(r):
         out.append(('rosmotor reference, I&I only, bag written, same run', 'in process',
                     '%.2f s -> %.1f s at 150 s' % (pe['reference_wall'], pe['reference_150s']),
                     ''))
-        out.append(('rosmotor loop alone (simulate, no bag), I&I only, same run', 'in process',
+        out.append(('rosmotor loop alone (trace, no bag), I&I only, same run', 'in process',
                     '%.2f s -> %.1f s at 150 s' % (pe['loop_wall'], pe['loop_150s']), ''))
     sc = r['scalar']
     out.append(('plain-Python scalar loop (baseline)', '1 run',

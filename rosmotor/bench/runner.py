@@ -94,8 +94,8 @@ def run(plan, say=print):
 
     r['first_run'] = compute.first_run()
     fr = r['first_run']
-    say('first_run', 'first run of the loop, fresh process: cold cache %.2f s, warm cache '
-        '%.2f s, Python path %.2f s (import + 2 ticks)' % tuple(
+    say('first_run', 'first run, fresh process (import + 2 ticks, node path + whole run): '
+        'cold cache %.2f s, warm cache %.2f s, Python path %.2f s' % tuple(
             sum(fr[k]) for k in ('cold', 'warm', 'python')))
 
     r['reference'] = best(lambda: compute.reference_loop(plan.reference_s), rep,

@@ -58,7 +58,7 @@ def register(sub):
     """
     p = sub.add_parser('sweep', help='batch runs of the reference loop over a parameter grid',
                        description='Runs the reference loop (vectorised over the batch from '
-                       '100 runs) for every value and noise seed; writes DIR/sweep.json, '
+                       '1024 runs) for every value and noise seed; writes DIR/sweep.json, '
                        'sweep.md and sweep.png (observer error and divergence against the '
                        'parameter).')
     p.add_argument('--param', required=True, metavar='NODE.NAME',

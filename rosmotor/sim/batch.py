@@ -21,10 +21,10 @@ A run diverges when a state or an output is non-finite or exceeds
 keep the tick and the variable) and the other runs go on undisturbed.
 
 Below :data:`VECTORISE_FROM` runs the numpy operations cost more than they
-share, and a batch runs one run at a time on the reference loop (the nodes'
-compiled path) instead: :func:`vectorise_for` decides from the size of the
-whole batch, before it is split into chunks, so that a batch gives the same
-numbers however it is split.
+share, and a batch runs one run at a time on the compiled reference loop
+(:func:`rosmotor.sim.reference.trace`, the nodes' floats) instead:
+:func:`vectorise_for` decides from the size of the whole batch, before it is
+split into chunks, so that a batch gives the same numbers however it is split.
 """
 import time
 
@@ -43,7 +43,7 @@ from rosmotor.observers.base import ArrayModel
 LIMIT = 1e10
 #: Batches of this many runs or more are vectorised; smaller ones run one at a time
 #: (BENCHMARKS.md: where the two paths cost the same per run).
-VECTORISE_FROM = 100
+VECTORISE_FROM = 1024
 #: Noise draws taken per generator at a time (any block size gives the same sequence).
 _BLOCK = 1024
 
@@ -478,10 +478,6 @@ def simulate_batch(cfgs, record=(), record_every=1, window_start=10.0, limit=LIM
     return result
 
 
-class _Diverged(Exception):
-    pass
-
-
 def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
     """
     The batch run by run on the reference loop (small batches, or observers without
@@ -490,8 +486,7 @@ def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
     The metrics, the recorded series and the divergence rule (non-finite, or
     beyond ``limit``) are those of the vectorised path.
     """
-    from rosmotor.core.loop import DivergenceError
-    from rosmotor.sim.reference import simulate
+    from rosmotor.sim.reference import trace
     first = cfgs[0]
     b = len(cfgs)
     dt = float(first['sim_clock']['dt'])
@@ -512,36 +507,38 @@ def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
     for i, cfg in enumerate(cfgs):
         p = cfg['plant']
         cp = ControlParams(cfg['controller']['alpha1'], cfg['controller']['alpha2'],
-                           cfg['controller']['vartheta'])
-        # One tuple per tick, in the order of SIGNALS then each observer's velocity
-        # error; columns at the end (appending beats numpy item assignment).
-        ticks = []
-        append = ticks.append
+                           cfg['controller']['vartheta'], ops=ARRAY)
         th1, th2 = p['theta1'], p['theta2']
-
-        def on_tick(k, v):
-            est = v['estimates']
-            act = est[v['active']]
-            x1, x2, u = v['x1'], v['x2'], v['u']
-            if not (abs(x1) <= limit and abs(x2) <= limit and abs(u) <= limit
-                    and abs(act[1]) <= limit):
-                raise _Diverged(k, 'u' if not abs(u) <= limit else 'x2')
-            r, dr, ddr = v['r'], v['dr'], v['ddr']
-            append((v['y'], x1, x2, r, dr, ddr, u, control(x1, x2, th1, th2, r, dr, ddr, cp))
-                   + tuple(act) + tuple(x2 - est[o][1] for o in observers))
-        try:
-            simulate(cfg, on_tick)
-            ok = True
-        except (DivergenceError, _Diverged) as e:
-            ok = False
-            tick, var = (e.tick, '%s.%s' % (e.node, e.variable)) if isinstance(
-                e, DivergenceError) else e.args
+        tr = trace(cfg)
+        v = tr.values
+        x1, x2, u = v[:, 1], v[:, 2], v[:, 3]
+        act = v[np.arange(tr.ticks), 5 + 4 * tr.active]      # the active observer's xh2
+        # Beyond the limit at a tick: the run ends before it, as a non-finite value does.
+        beyond = ~((np.abs(x1) <= limit) & (np.abs(x2) <= limit) & (np.abs(u) <= limit)
+                   & (np.abs(act) <= limit))
+        done, ok = tr.ticks, tr.error is None
+        if beyond.any():
+            done, ok = int(np.argmax(beyond)), False
+            tick, var = done, 'u' if not abs(u[done]) <= limit else 'x2'
+        elif not ok:
+            tick, var = tr.error.tick, '%s.%s' % (tr.error.node, tr.error.variable)
+        if not ok:
             result.diverged[i] = True
             result.diverge_time[i] = tick * dt
             result.diverge_variable[i] = var
         table = np.full((n_ticks, len(SIGNALS) + len(observers)), np.nan)
-        if ticks:
-            table[:len(ticks)] = ticks
+        if done:
+            # The ideal torque over arrays, as the metrics of a bag compute it.
+            r = tr.refs[:done]
+            u_star = control(x1[:done], x2[:done], th1, th2, r[:, 0], r[:, 1], r[:, 2], cp)
+            e_act = np.array([tr.estimate(o)[:done] for o in observers])[
+                tr.active[:done], np.arange(done)]
+            table[:done, :7] = np.column_stack([v[:done, 0], x1[:done], x2[:done],
+                                                tr.refs[:done], u[:done]])
+            table[:done, 7] = u_star
+            table[:done, 8:12] = e_act
+            for j, o in enumerate(observers):
+                table[:done, len(SIGNALS) + j] = x2[:done] - tr.estimate(o)[:done, 1]
         rows = {key: table[:, j] for j, key in enumerate(SIGNALS)}
         vel = {o: table[:, len(SIGNALS) + j] for j, o in enumerate(observers)}
         for name, arr in series.items():

@@ -1,0 +1,134 @@
+"""
+The compiled whole run (rosmotor.sim.reference.trace) against the components stepped in Python.
+"""
+import numpy as np
+import pytest
+
+from rosmotor import config
+from rosmotor.core import reference as reference_mod
+from rosmotor.core.noise import Noise
+from rosmotor.sim import _kernel, reference
+
+ALL = ['ii_observer', 'sm_observer', 'ekf_observer']
+
+
+def _cfg(duration, *overrides):
+    return config.load(None, [('sim_clock.duration', duration)] + list(overrides))
+
+
+def _python(cfg, monkeypatch):
+    # The same loop with the compiled whole run unavailable: the nodes' own path.
+    with monkeypatch.context() as m:
+        m.setattr(_kernel, 'run', lambda *a: None)
+        return reference.trace(cfg)
+
+
+def _same(a, b):
+    assert a.ticks == b.ticks
+    assert np.array_equal(a.values, b.values, equal_nan=True)
+    assert np.array_equal(a.refs, b.refs) and np.array_equal(a.active, b.active)
+    assert np.array_equal(a.changed, b.changed)
+
+
+CASES = {
+    'paper noisy': (('plant.noise', 3e-4),),
+    'gaussian noise': (('plant.noise', 1e-3), ('plant.noise_model', 'gaussian'),
+                       ('plant.seed', 7)),
+    'swaps': (('controller.swap_schedule', '0.4:sm_observer, 1.1:ii_observer'),
+              ('plant.noise', 3e-4)),
+    'sines, SM sign from its estimate': (('controller.reference', 'sines'),
+                                         ('sm_observer.velocity_sign_source', 'estimate'),
+                                         ('controller.active_observer', 'sm_observer')),
+    'one observer': (('controller.observers', ['sm_observer']),
+                     ('controller.active_observer', 'sm_observer')),
+}
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('case', sorted(CASES))
+def test_compiled_run_is_the_python_loop_bit_for_bit(case, monkeypatch):
+    """Every value of every tick equals the Python loop's, the nodes' floats."""
+    cfg = _cfg(1.5, *CASES[case])
+    plant, obs, ctl = reference._components(cfg)
+    assert _kernel.run(plant, obs, ctl, 3, np.zeros(3, dtype=np.int64),
+                       (np.ones(3), np.zeros(3), np.zeros(3))) is not None, 'not compiled'
+    fast, slow = reference.trace(cfg), _python(cfg, monkeypatch)
+    assert fast.error is None and fast.ticks == 1500
+    _same(fast, slow)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('overrides', [
+    (('ii_observer.k1', 3000.0), ('controller.observers', ['ii_observer'])),
+    (('ii_observer.x2I_0', 1e200), ('controller.observers', ['ii_observer'])),
+    (('sm_observer.c1', 1e6), ('sm_observer.c2', 1e7)),
+    (('plant.x2_0', 1e308),),
+    (('controller.alpha1', 1e300), ('plant.x1_0', 1e10)),
+], ids=['I&I state', 'I&I estimate', 'SM', 'plant', 'controller'])
+def test_divergence_is_named_as_the_python_loop_names_it(overrides, monkeypatch):
+    """Same tick, component, variable and value; the ticks before it are kept."""
+    cfg = _cfg(1.0, *overrides)
+    fast, slow = reference.trace(cfg), _python(cfg, monkeypatch)
+    assert fast.error is not None and slow.error is not None
+    assert str(fast.error) == str(slow.error)
+    assert (fast.error.node, fast.error.tick, fast.error.variable) == (
+        slow.error.node, slow.error.tick, slow.error.variable)
+    _same(fast, slow)
+    with pytest.raises(type(slow.error), match='diverged at tick %d' % slow.error.tick):
+        reference.simulate(cfg, lambda k, v: None)
+
+
+@pytest.mark.timeout(300)
+def test_an_observer_without_a_compiled_form_takes_the_python_loop():
+    """The EKF declares no kernel model: the run steps in Python, with the same numbers."""
+    cfg = _cfg(0.5, ('controller.observers', ALL), ('plant.noise', 3e-4))
+    plant, obs, ctl = reference._components(cfg)
+    assert [o.kernel_model() is None for _, o in obs] == [False, False, True]
+    n = 5
+    assert _kernel.run(plant, obs, ctl, n, np.zeros(n, dtype=np.int64),
+                       (np.ones(n), np.zeros(n), np.zeros(n))) is None
+    tr = reference.trace(cfg)
+    two = reference.trace(_cfg(0.5, ('plant.noise', 3e-4)))
+    # The two compiled observers' values are those of the run without the EKF.
+    assert np.array_equal(tr.values[:, :12], two.values)
+    assert np.isfinite(tr.estimate('ekf_observer')).all()
+
+
+@pytest.mark.timeout(120)
+def test_simulate_reports_the_trace_tick_by_tick():
+    """The on_tick dicts carry the trace's values, the active observer and the swaps."""
+    cfg = _cfg(1.0, ('controller.swap_schedule', '0.5:sm_observer'), ('plant.noise', 3e-4))
+    tr = reference.trace(cfg)
+    seen = []
+    n = reference.simulate(cfg, lambda k, v: seen.append((k, v)))
+    assert n == len(seen) == tr.ticks == 1000
+    k, v = seen[700]
+    assert v['active'] == 'sm_observer' and not v['changed']
+    assert [k for k, v in seen if v['changed']] == [0, 500]
+    assert (v['y'], v['x1'], v['x2'], v['u']) == tuple(tr.values[700, :4])
+    assert v['estimates']['ii_observer'] == tuple(tr.estimate('ii_observer')[700])
+    assert (v['r'], v['dr'], v['ddr']) == tuple(tr.refs[700])
+    assert reference.simulate(cfg, lambda k, v: None, stop=lambda: True) == 1
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('profile', [
+    reference_mod.paper, reference_mod.make('sines', 0.5, [0.3, 0.2], [0.7, 2.1]),
+    reference_mod.make('constant', 0.25)], ids=['paper', 'sines', 'constant'])
+def test_profiles_over_arrays_equal_their_calls(profile):
+    """The compiled evaluation gives each time's call, float for float (steps and ramp too)."""
+    t = np.arange(120000) * 1e-3
+    r, dr, ddr = reference_mod.evaluate(profile, t)
+    want = [profile(k * 1e-3) for k in range(len(t))]
+    assert list(zip(r.tolist(), dr.tolist(), ddr.tolist())) == want
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize('model', ['paper', 'gaussian'])
+def test_noise_draws_are_the_samples_draws(model):
+    """draws(n) continues the sequence sample() consumes, across block edges."""
+    a, b = Noise(model, 1e-3, 11), Noise(model, 1e-3, 11)
+    first = [a.sample(2.0) for _ in range(5000)]
+    d = np.concatenate([b.draws(3), b.draws(4093), b.draws(904)])
+    assert first == [b._measure(2.0, x, 1e-3) for x in d.tolist()]
+    assert a.sample(0.5) == b.sample(0.5)
