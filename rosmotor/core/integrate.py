@@ -140,8 +140,9 @@ def stepper(f, params, dt, substeps, n, m):
     callable
         ``step(t0, x, u) -> x`` with ``x`` and ``u`` tuples.
     """
-    if getattr(params, 'ops', None) is SCALAR and _jit_for(f, n, m) is not None:
-        compiled, names = _JIT_COMPILED[(f, n, m)]
+    flags = flags_of(f, n, m, params) if getattr(params, 'ops', None) is SCALAR else ()
+    if getattr(params, 'ops', None) is SCALAR and _jit_for(f, n, m, flags) is not None:
+        compiled, names = _JIT_COMPILED[(f, n, m) + flags]
         args = tuple(getattr(params, a) for a in names)
         errors = _jit_errors()
         live = [compiled]
@@ -550,14 +551,52 @@ def _jit_check(lines, args, allowed=()):
         raise _NotFusable('globals %s' % sorted(free - _JIT_BUILTINS - set(allowed)))
 
 
-def jit_parts(f, n, m, name='fused'):
+def _baked(attrs, flags):
+    # The parameter locals taken as arguments, and the lines that bind the flags
+    # (parameters given as constants: numba then compiles their branches away).
+    flags = dict(flags)
+    args, lines = [], []
+    for (kind, attr), local in attrs:
+        if kind != 'P':
+            continue
+        if attr in flags:
+            lines.append('    %s = %r' % (local, bool(flags[attr])))
+        else:
+            args.append((attr, local))
+    return args, lines
+
+
+def flags_of(f, n, m, params):
+    """
+    The flags (boolean parameters) of ``params`` that the RK4 of ``f`` reads.
+
+    Given to :func:`jit_parts` as constants, they specialise the compiled
+    code: a branch on a flag is compiled away, and with it, say, a
+    transcendental call whose argument the branch made stage-dependent.
+    """
+    key = (f, n, m)
+    if key not in _PARAM_NAMES:
+        try:
+            _PARAM_NAMES[key] = jit_parts(f, n, m)[0]
+        except ValueError:
+            _PARAM_NAMES[key] = ()
+    return tuple((a, getattr(params, a)) for a in _PARAM_NAMES[key]
+                 if isinstance(getattr(params, a, None), bool))
+
+
+# The parameter attributes each model's RK4 reads, by (model, n, m).
+_PARAM_NAMES = {}
+
+
+def jit_parts(f, n, m, name='fused', flags=()):
     """
     The compiled RK4 of ``f`` as source parts, for code that calls it compiled.
 
     Returns ``(params, ops, lines)``: the parameter attributes the function
     takes as arguments (after ``t0, x, u`` and before ``dt, substeps``), the
     module-level lines that bind the ops it uses, and the lines of ``def
-    name(t0, x, u, *params, dt, substeps)``.
+    name(t0, x, u, *params, dt, substeps)``. ``flags`` are ``(attribute,
+    bool)`` pairs compiled in as constants instead of taken as arguments.
 
     Raises
     ------
@@ -566,14 +605,15 @@ def jit_parts(f, n, m, name='fused'):
     """
     try:
         attrs, head, body = _fused_parts(f, n, m)
-        p_locals = [local for (kind, _), local in attrs if kind == 'P']
+        args, consts = _baked(attrs, flags)
+        p_locals = [local for _, local in args]
         lines = ['def %s(t0, x, u, %sdt, substeps):' % (name, ''.join(v + ', ' for v in p_locals))]
-        lines += head + body
+        lines += consts + head + body
         _jit_check(lines, ['t0', 'x', 'u', 'dt', 'substeps'] + p_locals)
         ops = _jit_ops(attrs)
     except (_NotFusable, SyntaxError) as e:
         raise ValueError(str(e))
-    return [attr for (kind, attr), _ in attrs if kind == 'P'], ops, lines
+    return [attr for attr, _ in args], ops, lines
 
 
 def jit_function_parts(fn, arity, name):
@@ -656,8 +696,8 @@ def jit_errors():
     return _jit_errors()
 
 
-def _jit_source(f, n, m):
-    names, ops, lines = jit_parts(f, n, m)
+def _jit_source(f, n, m, flags=()):
+    names, ops, lines = jit_parts(f, n, m, flags=flags)
     return names, jit_module('RK4 of %s.%s' % (f.__module__, f.__qualname__), ops, [lines])
 
 
@@ -710,8 +750,8 @@ def _jit_wrapper(compiled, names):
     return fn
 
 
-def _jit_for(f, n, m):
-    key = (f, n, m)
+def _jit_for(f, n, m, flags=()):
+    key = (f, n, m) + tuple(flags)
     try:
         return _JIT[key]
     except KeyError:
@@ -719,7 +759,7 @@ def _jit_for(f, n, m):
     fn = None
     if _jit_enabled():
         try:
-            names, src = _jit_source(f, n, m)
+            names, src = _jit_source(f, n, m, flags)
             compiled = _jit_load(src)
             fn = _jit_wrapper(compiled, names)
             _JIT_COMPILED[key] = compiled, names

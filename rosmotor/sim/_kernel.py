@@ -32,29 +32,6 @@ def _component(prefix, source, parts):
         [(source, a) for a in names], ops, lines
 
 
-_LITERALS = ('True', 'False')
-
-
-def _bake(names, getters, params):
-    # A flag (SM's velocity sign source) goes into the source as a literal: numba
-    # then compiles the model's branch away, and its other side's tanh, which
-    # the held input makes the same at every stage, is computed once.
-    kept_names, kept = [], []
-    for name, (src, attr) in zip(names, getters):
-        value = getattr(params, attr)
-        if isinstance(value, bool):
-            kept_names.append(repr(value))
-        else:
-            kept_names.append(name)
-            kept.append((src, attr))
-    return kept_names, kept
-
-
-def _flags(params):
-    return tuple(sorted((k, v) for k, v in params._asdict().items() if isinstance(v, bool))) \
-        if hasattr(params, '_asdict') else ()
-
-
 def _source(models, noise_model):
     """
     ``(source, getters)`` of the run function for these observer models.
@@ -73,16 +50,15 @@ def _source(models, noise_model):
     obs = []
     for i, (x0, km) in enumerate(models):
         n, m = len(x0), len(km.inputs)
+        flags = integrate.flags_of(km.f, n, m, km.params)
         fa, fv, o, lines = _component('f%d' % i, i,
-                                      integrate.jit_parts(km.f, n, m, 'rk4_o%d' % i))
+                                      integrate.jit_parts(km.f, n, m, 'rk4_o%d' % i, flags))
         ops += o
         functions.append(lines)
         ga, gv, o, lines = _component('g%d' % i, i, integrate.jit_function_parts(
             km.output, (n, 0, None), 'out_o%d' % i))
         ops += o
         functions.append(lines)
-        fa, fv = _bake(fa, fv, km.params)
-        ga, gv = _bake(ga, gv, km.params)
         values += fv + gv
         obs.append((n, km.inputs, fa, ga))
     ca, cv, o, lines = _component('cp', 'controller', integrate.jit_function_parts(
@@ -95,7 +71,7 @@ def _source(models, noise_model):
     nobs = len(obs)
     args = ['n', 'dt', 'substeps', 'xp'] + ['xo%d' % i for i in range(nobs)]
     args += ['a', 'draws', 'r', 'dr', 'ddr', 'active', 'out', 'bad']
-    args += pa + [v for _, _, fa, ga in obs for v in fa + ga if v not in _LITERALS] + ca
+    args += pa + [v for _, _, fa, ga in obs for v in fa + ga] + ca
 
     def check(vec, width, code, ind):
         # Non-finite: the values go to ``bad`` and the run ends at this tick.
@@ -144,8 +120,9 @@ def _source(models, noise_model):
 
 def _built(models, noise_model):
     # (compiled run, getters), once per set of component models.
-    key = (noise_model,) + tuple((km.f, km.output, km.inputs, len(x0), type(km.params),
-                                  _flags(km.params)) for x0, km in models)
+    key = (noise_model,) + tuple(
+        (km.f, km.output, km.inputs, len(x0), type(km.params),
+         integrate.flags_of(km.f, len(x0), len(km.inputs), km.params)) for x0, km in models)
     if key not in _BUILT:
         try:
             src, getters = _source(models, noise_model)
