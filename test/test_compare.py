@@ -295,8 +295,10 @@ def test_fast_decoding_equals_the_bag_reader(bags):
         for key in ('t', 'stamp_ns', 'position', 'velocity', 'effort'):
             np.testing.assert_array_equal(fast[key], slow[key], err_msg=topic)
         assert fast['frame_id'] == slow['frame_id']
-    # Messages of different layouts are left to the bag reader.
-    mixed = [(0, msgs.torque(0, 1.0, 'ii_observer')), (1, msgs.torque(1, 2.0, 'other'))]
+    # Messages of one size but another layout are left to the bag reader.
+    odd = bytearray(msgs.torque(1, 2.0, 'ii_observer'))
+    odd[-9] = 1                                   # a padding byte, not zero
+    mixed = [(0, msgs.torque(0, 1.0, 'ii_observer')), (1, bytes(odd))]
     assert msgs.decode_joint_states(mixed) is None
 
 

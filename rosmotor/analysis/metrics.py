@@ -34,7 +34,8 @@ SETTLING_BAND = 0.02
 def _series(run, topic):
     if topic not in run.raw:
         raise BagError('bag %s: has no topic %s' % (run.path, topic))
-    s = msgs.decode_joint_states(run.raw[topic])
+    m = run.raw[topic]
+    s = msgs.decode_joint_state_payloads(m.data, m.bounds)
     return s if s is not None else run.series(topic)
 
 

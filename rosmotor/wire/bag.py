@@ -6,6 +6,7 @@ Every bag holds the run's full configuration twice: in metadata.yaml's
 MCAP file (written on open, so it survives a killed recorder).
 """
 from collections import defaultdict
+from collections.abc import Sequence
 from contextlib import suppress
 import errno
 import glob
@@ -551,24 +552,308 @@ def run_info(path):
     return run
 
 
+class Messages(Sequence):
+    """
+    The messages of one topic, ``(log_time_ns, bytes)`` in log-time order, kept packed.
+
+    A sequence like the list :func:`read_raw` gives (equal to it, item for
+    item), held as one array of log times and one buffer of the payloads end
+    to end, so a topic of a million messages is three arrays, not a million
+    objects.
+
+    Parameters
+    ----------
+    times : numpy.ndarray
+        Log times [ns], int64.
+    data : numpy.ndarray
+        The payloads one after the other, uint8.
+    bounds : numpy.ndarray
+        ``len(times) + 1`` int64 offsets in ``data``: message i is
+        ``data[bounds[i]:bounds[i + 1]]``.
+    """
+
+    __slots__ = ('times', 'data', 'bounds')
+
+    def __init__(self, times, data, bounds):
+        self.times, self.data, self.bounds = times, data, bounds
+
+    @classmethod
+    def of(cls, items):
+        """
+        The packed form of ``[(log_time_ns, bytes), ...]``.
+        """
+        items = list(items)
+        sizes = np.fromiter((len(d) for _, d in items), dtype=np.int64, count=len(items))
+        return cls(np.fromiter((t for t, _ in items), dtype=np.int64, count=len(items)),
+                   np.frombuffer(b''.join(d for _, d in items), dtype=np.uint8),
+                   np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+
+    def __len__(self):
+        return len(self.times)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        t = int(self.times[i])     # IndexError beyond the end, as a list
+        i = i % len(self)
+        return t, self.data[self.bounds[i]:self.bounds[i + 1]].tobytes()
+
+    def __iter__(self):
+        blob = self.data.tobytes()
+        b = self.bounds.tolist()
+        return zip(self.times.tolist(), (blob[b[k]:b[k + 1]] for k in range(len(self))))
+
+    def __eq__(self, other):
+        if isinstance(other, Messages):
+            return (np.array_equal(self.times, other.times)
+                    and np.array_equal(self.bounds - self.bounds[0],
+                                       other.bounds - other.bounds[0])
+                    and np.array_equal(self.data[self.bounds[0]:self.bounds[-1]],
+                                       other.data[other.bounds[0]:other.bounds[-1]]))
+        if isinstance(other, (list, tuple)):
+            return list(self) == list(other)
+        return NotImplemented
+
+    __hash__ = None
+
+    def __repr__(self):
+        return 'Messages(%d)' % len(self)
+
+
+def _storage_conns(r, conns):
+    """
+    ``{storage channel id: topic}`` of the MCAP channels ``r.messages(conns)`` reads.
+
+    The pinned rosbags' DirectoryReader matching of the bag's topics to the
+    file's channels (topic, type, QoS and digest).
+    """
+    storage = r.storage.storages[0]
+    out = {}
+    for x in storage.connections:
+        for y in conns:
+            if y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext and (
+                    not x.digest or not y.digest or y.digest == x.digest):
+                out[x.id] = y.topic
+                break
+    return out
+
+
+def _message_index(st, chunk):
+    """
+    ``(channel ids, log times, offsets)`` of a chunk's message index records, or None.
+    """
+    from rosbags.rosbag2.storage_mcap import read_exact
+    st.bio.seek(chunk.chunk_start_offset + chunk.chunk_length)
+    region = read_exact(st.bio, chunk.message_index_length)
+    cids, entries, pos = [], [], 0
+    while pos < len(region):
+        op, length, cid, n = _INDEX_HEAD.unpack_from(region, pos)
+        if op != 0x07 or length != 6 + n or n % 16 or pos + 9 + length > len(region):
+            return None
+        e = np.frombuffer(region, dtype='<u8', count=n // 8, offset=pos + 15).reshape(-1, 2)
+        cids.append(np.full(len(e), cid, dtype=np.int64))
+        entries.append(e)
+        pos += 9 + length
+    if not entries:
+        return None
+    e = np.concatenate(entries)
+    return np.concatenate(cids), e[:, 0], e[:, 1]
+
+
+def _other_records(raw, a, b):
+    """
+    True when ``raw[a:b]`` is whole records none of which is a message (schemas, channels).
+    """
+    while a < b:
+        if raw[a] == _MESSAGE_OP or a + 9 > b:
+            return False
+        a += 9 + struct.unpack_from('<Q', raw, a + 1)[0]
+    return a == b
+
+
+def _chunk_messages(st, chunk, wanted):
+    """
+    The messages of one MCAP chunk that rosbags' reader yields, found through its index.
+
+    Returns
+    -------
+    list or None
+        ``[(topic number, log times, payload sizes, payloads end to end), ...]``
+        (the numbers of ``wanted``), each topic's messages in record order;
+        None when the index does not describe every message record of the
+        chunk (then the library reads the bag).
+    """
+    from rosbags.rosbag2.storage_mcap import decompress, deserialize_uint32, read_exact
+    index = _message_index(st, chunk)
+    if index is None:
+        return None
+    bio = st.bio
+    bio.seek(chunk.chunk_start_offset + 9 + 24)
+    crc = deserialize_uint32(read_exact(bio, 4))[0]
+    bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+    raw = decompress(read_exact(bio, chunk.compressed_size), chunk.compression,
+                     chunk.uncompressed_size, crc)
+    size = len(raw)
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    cids, times, offs = index
+    order = np.argsort(offs, kind='stable')
+    cids, times, offs = cids[order], times[order], offs[order]
+    # Every message record of the chunk must be indexed and the records must follow one
+    # another to the chunk's end, as a scan of the chunk (what rosbags does) finds them.
+    if size < _MESSAGE.size or offs[-1] > size - _MESSAGE.size:
+        return None
+    o = offs.astype(np.int64)
+    head = buf[o[:, None] + np.arange(_MESSAGE.size)]
+    length = np.ascontiguousarray(head[:, 1:9]).view('<u8')[:, 0]
+    if (head[:, 0] != _MESSAGE_OP).any() or (length < _MESSAGE_FIXED).any() or \
+            (length > size).any():
+        return None
+    ends = o + 9 + length.astype(np.int64)
+    gap_start, gap_end = np.r_[0, ends], np.r_[o, size]
+    for a, b in zip(gap_start[gap_start != gap_end], gap_end[gap_start != gap_end]):
+        if not _other_records(raw, int(a), int(b)):
+            return None
+    if (np.ascontiguousarray(head[:, 9:11]).view('<u2')[:, 0] != cids).any() or \
+            (np.ascontiguousarray(head[:, 15:23]).view('<u8')[:, 0] != times).any():
+        return None
+    number = np.full(int(cids.max()) + 1, -1, dtype=np.int64)
+    for cid, k in wanted.items():
+        if cid < len(number):
+            number[cid] = k
+    topic = number[cids]
+    keep = (topic >= 0) & (times >= chunk.message_start_time) & \
+        (times < chunk.message_end_time + 1)
+    by = np.flatnonzero(keep)
+    by = by[np.argsort(topic[by], kind='stable')]
+    topic = topic[by]
+    cut = np.flatnonzero(np.r_[True, topic[1:] != topic[:-1], True])
+    out = []
+    for a, b in zip(cut[:-1], cut[1:]):
+        k = by[a:b]
+        sizes = (length[k] - _MESSAGE_FIXED).astype(np.int64)
+        out.append((int(topic[a]), times[k], sizes, _cut(buf, o[k] + _MESSAGE.size, sizes)))
+    return out
+
+
+def _cut(buf, starts, sizes):
+    # A topic's messages in a chunk of a lockstep bag are one tick apart: one strided copy.
+    n, size = len(starts), int(sizes[0])
+    if n > 1 and (sizes == size).all():
+        step = np.diff(starts)
+        if (step == step[0]).all() and step[0] >= size:
+            rows = np.lib.stride_tricks.as_strided(buf[starts[0]:], (n, size),
+                                                   (int(step[0]), 1), writeable=False)
+            return np.ascontiguousarray(rows).reshape(-1)
+    return msgs.gather(buf, starts, sizes)
+
+
+def _read_indexed(r, conns):
+    """
+    What ``r.messages(conns)`` yields, per topic, read a chunk at a time with numpy.
+
+    The pinned rosbags reads an MCAP bag chunk by chunk, each chunk's messages
+    sorted by log time, the chunks merged by log time (ties: the earlier
+    chunk first), one Python object per message. Here each chunk's records are
+    located through the chunk's message index, checked to be every record of
+    the chunk, and cut out in one gather; a stable sort by log time of each
+    topic gives the library's order. Tested against the library's reading.
+
+    Returns
+    -------
+    dict or None
+        ``{topic: Messages}``; None when the bag is not a single chunked,
+        indexed MCAP file of the expected reader (then the library reads it).
+    """
+    from rosbags.rosbag2.reader import DirectoryReader
+    from rosbags.rosbag2.storage_mcap import McapReader
+    d = r.storage
+    if type(d) is not DirectoryReader or len(d.storages) != 1 or \
+            d.metadata.compression_mode == 'message':
+        return None
+    st = d.storages[0]
+    if type(st) is not McapReader or st.bio is None or not st.chunks:
+        return None
+    chans = _storage_conns(r, conns)
+    names = sorted(set(chans.values()))
+    wanted = {cid: names.index(topic) for cid, topic in chans.items()}
+    chunks = sorted(st.chunks, key=lambda c: c.chunk_start_offset)
+    starts = [c.chunk_start_offset for c in chunks]
+    if len(set(starts)) != len(starts):
+        return None
+    parts = [[] for _ in names]
+    for chunk in chunks:
+        if not any(chunk.channel_count.get(cid, 0) for cid in wanted):
+            continue
+        got = _chunk_messages(st, chunk, wanted)
+        if got is None:
+            return None
+        for k, times, sizes, data in got:
+            parts[k].append((times, sizes, data))
+    out = {}
+    for k, topic in enumerate(names):
+        if not parts[k]:
+            out[topic] = Messages(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.uint8),
+                                  np.zeros(1, dtype=np.int64))
+            continue
+        times = np.concatenate([p[0] for p in parts[k]])
+        if times.max() >= 2 ** 63:
+            return None
+        times = times.astype(np.int64)
+        sizes = np.concatenate([p[1] for p in parts[k]])
+        data = np.concatenate([p[2] for p in parts[k]])
+        bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        if (np.diff(times) < 0).any():
+            # Out of log-time order in the file: the library's merge order.
+            order = np.argsort(times, kind='stable')
+            data = msgs.gather(data, bounds[:-1][order], sizes[order])
+            times, sizes = times[order], sizes[order]
+            bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        out[topic] = Messages(times, data, bounds)
+    return out
+
+
+def read_messages(path, topics=None):
+    """
+    All messages of a bag: ``{topic: Messages}`` (see :class:`Messages`), in log-time order.
+
+    What :func:`read_raw` gives, packed; a chunked, indexed MCAP bag (every
+    rosmotor bag) is read a chunk at a time with numpy, any other through
+    rosbags' reader message by message.
+
+    Raises
+    ------
+    BagError
+        When the bag or its message data is unreadable.
+    """
+    r = _reader(path)
+    try:
+        conns = [c for c in r.connections if topics is None or c.topic in topics]
+        out = {c.topic: None for c in conns}
+        if not conns:
+            return {}
+        fast = None
+        with suppress(Exception):
+            # Anything amiss (a broken file included) is left to the library, whose
+            # reading is the reference, and whose errors are reported.
+            fast = _read_indexed(r, conns)
+        if fast is not None:
+            return {topic: fast.get(topic) or Messages.of(()) for topic in out}
+        lists = {topic: [] for topic in out}
+        try:
+            for conn, t, data in r.messages(connections=conns):
+                lists[conn.topic].append((t, bytes(data)))
+        except Exception as e:  # noqa: B902
+            raise BagError('bag %s: unreadable message data (%s)' % (path, e))
+        return {topic: Messages.of(v) for topic, v in lists.items()}
+    finally:
+        r.close()
+
+
 def read_raw(path, topics=None):
     """
     All messages of a bag: ``{topic: [(log_time_ns, bytes), ...]}`` in log-time order.
     """
-    r = _reader(path)
-    out = {}
-    try:
-        conns = [c for c in r.connections if topics is None or c.topic in topics]
-        for c in r.connections:
-            if topics is None or c.topic in topics:
-                out.setdefault(c.topic, [])
-        for conn, t, data in r.messages(connections=conns):
-            out[conn.topic].append((t, bytes(data)))
-    except Exception as e:  # noqa: B902
-        raise BagError('bag %s: unreadable message data (%s)' % (path, e))
-    finally:
-        r.close()
-    return out
+    return {topic: list(m) for topic, m in read_messages(path, topics).items()}
 
 
 class Run:
@@ -584,7 +869,7 @@ class Run:
         self.path = path
         self.info = run_info(path)
         self.config = self.info['config']
-        self.raw = read_raw(path)
+        self.raw = read_messages(path)
         self._cache = {}
 
     def series(self, topic):

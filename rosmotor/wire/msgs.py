@@ -408,19 +408,32 @@ def joint_values(data):
     return m.stamp_ns, m.position, m.velocity, m.effort
 
 
-def _marker(i):
-    return 1.0e-300 * (1.0 + 0.125 * i)
+def gather(data, starts, sizes):
+    """
+    The byte ranges ``data[starts[i]:starts[i] + sizes[i]]`` end to end, in one gather.
+
+    Parameters
+    ----------
+    data : numpy.ndarray
+        uint8 buffer.
+    starts, sizes : numpy.ndarray
+        int64 start offsets and lengths of the ranges.
+
+    Returns
+    -------
+    numpy.ndarray
+        uint8, ``sizes.sum()`` bytes.
+    """
+    total = int(sizes.sum())
+    if not total:
+        return np.zeros(0, dtype=np.uint8)
+    ends = np.cumsum(sizes)
+    return data[np.repeat(starts - (ends - sizes), sizes) + np.arange(total)]
 
 
 def decode_joint_states(raw):
     """
     Decode the JointState messages of one topic with numpy, or None if they vary in layout.
-
-    The messages of a lockstep topic share one layout (same frame_id length,
-    names and array sizes); then every field sits at the same offset in every
-    message and a column is one strided view. The layout is found by encoding
-    a template of the first message, and every byte that is not a stamp, a
-    frame_id character or a number is checked to be the template's.
 
     Parameters
     ----------
@@ -430,16 +443,100 @@ def decode_joint_states(raw):
     Returns
     -------
     dict or None
-        As :meth:`rosmotor.wire.bag.Run.series`; None sends the caller to
-        :func:`decode_joint_state` message by message (the general path).
+        As :func:`decode_joint_state_payloads`.
     """
     if not raw:
         return None
-    datas = [d for _, d in raw]
-    size = len(datas[0])
-    if any(len(d) != size for d in datas):
+    sizes = np.fromiter((len(d) for _, d in raw), dtype=np.int64, count=len(raw))
+    data = np.frombuffer(b''.join(d for _, d in raw), dtype=np.uint8)
+    return decode_joint_state_payloads(data, np.concatenate([[0], np.cumsum(sizes)]))
+
+
+def decode_joint_state_payloads(data, bounds):
+    """
+    Decode one topic's JointState payloads, held end to end, with numpy; or None.
+
+    Messages of one size are decoded at once (:func:`decode_joint_state_rows`),
+    each size apart (a torque whose observer's name changes length changes
+    size), the results put back in message order.
+
+    Parameters
+    ----------
+    data : numpy.ndarray
+        The payloads one after the other, uint8.
+    bounds : numpy.ndarray
+        ``n + 1`` offsets: message i is ``data[bounds[i]:bounds[i + 1]]``.
+
+    Returns
+    -------
+    dict or None
+        As :meth:`rosmotor.wire.bag.Run.series`; None sends the caller to
+        :func:`decode_joint_state` message by message (the general path):
+        no messages, or a message of a layout other than its size's first,
+        or sizes whose arrays differ in length.
+    """
+    bounds = np.asarray(bounds, dtype=np.int64)
+    n = len(bounds) - 1
+    if n < 1:
         return None
-    m0 = decode_joint_state(datas[0])
+    sizes = np.diff(bounds)
+    size = int(sizes[0])
+    if (sizes == size).all():
+        return decode_joint_state_rows(data[bounds[0]:bounds[-1]].reshape(n, size))
+    groups = []
+    for sz in np.unique(sizes):
+        which = np.flatnonzero(sizes == sz)
+        rows = gather(data, bounds[which], sizes[which]).reshape(len(which), int(sz))
+        s = decode_joint_state_rows(rows)
+        if s is None:
+            return None
+        groups.append((which, s))
+    first = groups[0][1]
+    widths = [first[f].shape[1] for f in ('position', 'velocity', 'effort')]
+    if any([s[f].shape[1] for f in ('position', 'velocity', 'effort')] != widths
+           for _, s in groups):
+        return None
+    out = {'stamp_ns': np.zeros(n, dtype=np.int64)}
+    for f, w in zip(('position', 'velocity', 'effort'), widths):
+        out[f] = np.zeros((n, w))
+    frames = np.empty(n, dtype=object)
+    for which, s in groups:
+        for f in ('stamp_ns', 'position', 'velocity', 'effort'):
+            out[f][which] = s[f]
+        frames[which] = s['frame_id']
+    out['t'] = out['stamp_ns'] * 1e-9
+    out['frame_id'] = list(frames)
+    return out
+
+
+def _marker(i):
+    return 1.0e-300 * (1.0 + 0.125 * i)
+
+
+def decode_joint_state_rows(buf):
+    """
+    Decode JointState messages of one size, one per row, with numpy; or None.
+
+    The messages of a lockstep topic share one layout (same frame_id length,
+    names and array sizes); then every field sits at the same offset in every
+    message and a column is one strided view. The layout is found by encoding
+    a template of the first message, and every byte that is not a stamp, a
+    frame_id character or a number is checked to be the template's.
+
+    Parameters
+    ----------
+    buf : numpy.ndarray
+        ``(n, size)`` uint8, one message a row.
+
+    Returns
+    -------
+    dict or None
+        As :meth:`rosmotor.wire.bag.Run.series`; None when a message has
+        another layout than the first (or a frame_id that is not plain
+        UTF-8 text), which the caller leaves to :func:`decode_joint_state`.
+    """
+    n, size = buf.shape
+    m0 = decode_joint_state(buf[0].tobytes())
     counts = (len(m0.position), len(m0.velocity), len(m0.effort))
     fields, i = [], 0
     for c in counts:
@@ -449,7 +546,6 @@ def decode_joint_states(raw):
                              frame_id=m0.frame_id)
     if len(tpl) != size:
         return None
-    buf = np.frombuffer(b''.join(datas), dtype=np.uint8).reshape(len(datas), size)
     fixed = np.ones(size, dtype=bool)
     fixed[4:12] = False                      # header stamp (after the 4-byte encapsulation)
     nf = len(m0.frame_id.encode('utf-8'))
@@ -473,17 +569,24 @@ def decode_joint_states(raw):
     out = {'t': stamp * 1e-9, 'stamp_ns': stamp}
     for name, off, c in zip(('position', 'velocity', 'effort'), offsets, counts):
         if off is None:
-            out[name] = np.zeros((len(datas), 0))
+            out[name] = np.zeros((n, 0))
         else:
             out[name] = np.ascontiguousarray(buf[:, off:off + 8 * c]).view('<f8').reshape(
-                len(datas), c).astype(float)
+                n, c).astype(float)
     if nf:
-        chars = np.ascontiguousarray(buf[:, 16:16 + nf]).view('S%d' % nf)[:, 0]
+        chars = buf[:, 16:16 + nf]
+        # numpy's bytes type drops trailing NULs, which a frame_id may hold.
+        if not chars.all():
+            return None
+        chars = np.ascontiguousarray(chars).view('S%d' % nf)[:, 0]
         uniq, inv = np.unique(chars, return_inverse=True)
-        names = np.array([u.decode('utf-8') for u in uniq], dtype=object)
+        try:
+            names = np.array([u.decode('utf-8') for u in uniq], dtype=object)
+        except UnicodeDecodeError:
+            return None
         out['frame_id'] = list(names[inv.ravel()])
     else:
-        out['frame_id'] = [''] * len(datas)
+        out['frame_id'] = [''] * n
     return out
 
 
