@@ -456,9 +456,10 @@ def decode_joint_state_payloads(data, bounds):
     """
     Decode one topic's JointState payloads, held end to end, with numpy; or None.
 
-    Messages of one size are decoded at once (:func:`decode_joint_state_rows`),
-    each size apart (a torque whose observer's name changes length changes
-    size), the results put back in message order.
+    Messages of one layout (size and frame_id length) are decoded at once
+    (:func:`decode_joint_state_rows`), each layout apart (the torque's
+    frame_id is the active observer's name, which a swap may lengthen), the
+    results put back in message order.
 
     Parameters
     ----------
@@ -472,21 +473,27 @@ def decode_joint_state_payloads(data, bounds):
     dict or None
         As :meth:`rosmotor.wire.bag.Run.series`; None sends the caller to
         :func:`decode_joint_state` message by message (the general path):
-        no messages, or a message of a layout other than its size's first,
-        or sizes whose arrays differ in length.
+        no messages, a message whose bytes do not fit its layout's first
+        message, or layouts whose arrays differ in length.
     """
     bounds = np.asarray(bounds, dtype=np.int64)
     n = len(bounds) - 1
     if n < 1:
         return None
     sizes = np.diff(bounds)
-    size = int(sizes[0])
-    if (sizes == size).all():
-        return decode_joint_state_rows(data[bounds[0]:bounds[-1]].reshape(n, size))
+    # A layout is a size and a frame_id length (the CDR string length after the stamp).
+    frame_len = np.full(n, -1, dtype=np.int64)
+    has = sizes >= 16
+    at = bounds[:-1][has, None] + np.arange(12, 16)
+    frame_len[has] = np.ascontiguousarray(data[at]).view('<u4')[:, 0]
+    key = sizes * (1 << 33) + frame_len
+    if (key == key[0]).all():
+        return decode_joint_state_rows(data[bounds[0]:bounds[-1]].reshape(n, int(sizes[0])))
     groups = []
-    for sz in np.unique(sizes):
-        which = np.flatnonzero(sizes == sz)
-        rows = gather(data, bounds[which], sizes[which]).reshape(len(which), int(sz))
+    for k in np.unique(key):
+        which = np.flatnonzero(key == k)
+        sz = int(sizes[which[0]])
+        rows = gather(data, bounds[which], sizes[which]).reshape(len(which), sz)
         s = decode_joint_state_rows(rows)
         if s is None:
             return None
@@ -532,11 +539,15 @@ def decode_joint_state_rows(buf):
     -------
     dict or None
         As :meth:`rosmotor.wire.bag.Run.series`; None when a message has
-        another layout than the first (or a frame_id that is not plain
-        UTF-8 text), which the caller leaves to :func:`decode_joint_state`.
+        another layout than the first, or the first is not a JointState (or
+        a frame_id is not plain UTF-8 text): the caller then leaves them to
+        :func:`decode_joint_state`.
     """
     n, size = buf.shape
-    m0 = decode_joint_state(buf[0].tobytes())
+    try:
+        m0 = decode_joint_state(buf[0].tobytes())
+    except DecodeError:
+        return None     # the general path names the first bad message
     counts = (len(m0.position), len(m0.velocity), len(m0.effort))
     fields, i = [], 0
     for c in counts:
