@@ -39,6 +39,17 @@ def _series(run, topic):
     return s if s is not None else run.series(topic)
 
 
+def _ticks(stamps, other, rising):
+    """
+    ``np.searchsorted(stamps, other)``; at once when ``other`` is ``stamps`` itself.
+
+    ``rising``: ``stamps`` strictly increase, so every stamp is found at its own index.
+    """
+    if rising and np.array_equal(stamps, other):
+        return np.arange(len(stamps))
+    return np.searchsorted(stamps, other)
+
+
 def step_segments(ctl, duration):
     """
     The reference's steps: ``[(t_step, t_end), ...]`` within the run.
@@ -163,6 +174,7 @@ class RunData:
         self.x2 = state['velocity'][:, 0]
 
         cache = {}
+        rising = bool((np.diff(stamps) > 0).all())
 
         def aligned(topic, field, col):
             if topic not in cache:
@@ -170,7 +182,7 @@ class RunData:
             s = cache[topic]
             out = np.full(len(stamps), np.nan)
             if len(s['t']) and s[field].shape[1] > col:
-                i = np.searchsorted(stamps, s['stamp_ns'])
+                i = _ticks(stamps, s['stamp_ns'], rising)
                 ok = (i < len(stamps))
                 ok[ok] = stamps[i[ok]] == s['stamp_ns'][ok]
                 out[i[ok]] = s[field][ok, col]
@@ -191,7 +203,7 @@ class RunData:
                            'xh2': aligned('/%s/estimate' % o, 'velocity', 0),
                            'th1': aligned('/%s/parameters' % o, 'position', 0),
                            'th2': aligned('/%s/parameters' % o, 'position', 1)}
-        self.active = self._active(cache['/controller/torque'], run, stamps)
+        self.active = self._active(cache['/controller/torque'], run, stamps, rising)
         self._derive()
 
     def _derive(self):
@@ -208,10 +220,10 @@ class RunData:
         self.noise = float(p['noise'])
         self.dt = float(cfg['sim_clock']['dt'])
 
-    def _active(self, tq, run, stamps):
+    def _active(self, tq, run, stamps, rising=False):
         names = np.array([''] * len(stamps), dtype=object)
         if len(tq['t']):
-            i = np.searchsorted(stamps, tq['stamp_ns'])
+            i = _ticks(stamps, tq['stamp_ns'], rising)
             ok = i < len(stamps)
             ok[ok] = stamps[i[ok]] == tq['stamp_ns'][ok]
             frames = np.array(tq['frame_id'], dtype=object)

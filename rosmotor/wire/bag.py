@@ -660,6 +660,10 @@ def _message_index(st, chunk):
     return np.concatenate(cids), e[:, 0], e[:, 1]
 
 
+#: The bytes of a message record read to check it: opcode, length, channel id, log time.
+_HEAD_BYTES = np.r_[0:11, 15:23]
+
+
 def _other_records(raw, a, b):
     """
     True when ``raw[a:b]`` is whole records none of which is a message (schemas, channels).
@@ -703,7 +707,7 @@ def _chunk_messages(st, chunk, wanted):
     if size < _MESSAGE.size or offs[-1] > size - _MESSAGE.size:
         return None
     o = offs.astype(np.int64)
-    head = buf[o[:, None] + np.arange(_MESSAGE.size)]
+    head = buf[o[:, None] + _HEAD_BYTES]
     length = np.ascontiguousarray(head[:, 1:9]).view('<u8')[:, 0]
     if (head[:, 0] != _MESSAGE_OP).any() or (length < _MESSAGE_FIXED).any() or \
             (length > size).any():
@@ -714,7 +718,7 @@ def _chunk_messages(st, chunk, wanted):
         if not _other_records(raw, int(a), int(b)):
             return None
     if (np.ascontiguousarray(head[:, 9:11]).view('<u2')[:, 0] != cids).any() or \
-            (np.ascontiguousarray(head[:, 15:23]).view('<u8')[:, 0] != times).any():
+            (np.ascontiguousarray(head[:, 11:19]).view('<u8')[:, 0] != times).any():
         return None
     number = np.full(int(cids.max()) + 1, -1, dtype=np.int64)
     for cid, k in wanted.items():

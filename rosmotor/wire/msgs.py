@@ -481,6 +481,10 @@ def decode_joint_state_payloads(data, bounds):
     if n < 1:
         return None
     sizes = np.diff(bounds)
+    if (sizes == sizes[0]).all():
+        s = decode_joint_state_rows(data[bounds[0]:bounds[-1]].reshape(n, int(sizes[0])))
+        if s is not None:
+            return s
     # A layout is a size and a frame_id length (the CDR string length after the stamp).
     frame_len = np.full(n, -1, dtype=np.int64)
     has = sizes >= 16
@@ -488,7 +492,7 @@ def decode_joint_state_payloads(data, bounds):
     frame_len[has] = np.ascontiguousarray(data[at]).view('<u4')[:, 0]
     key = sizes * (1 << 33) + frame_len
     if (key == key[0]).all():
-        return decode_joint_state_rows(data[bounds[0]:bounds[-1]].reshape(n, int(sizes[0])))
+        return None
     groups = []
     for k in np.unique(key):
         which = np.flatnonzero(key == k)
@@ -518,6 +522,20 @@ def decode_joint_state_payloads(data, bounds):
 
 def _marker(i):
     return 1.0e-300 * (1.0 + 0.125 * i)
+
+
+def _fits(buf, tpl, fixed):
+    """
+    True when every row of ``buf`` has the bytes of ``tpl`` where ``fixed`` is set.
+    """
+    mask = np.where(fixed, 0xff, 0).astype(np.uint8)
+    want = tpl & mask
+    # Compared a machine word at a time where the row length allows it.
+    width = next(w for w in (8, 4, 2, 1) if buf.shape[1] % w == 0)
+    if width > 1 and buf.strides[1] == 1:
+        kind = '<u%d' % width
+        buf, mask, want = buf.view(kind), mask.view(kind), want.view(kind)
+    return not ((buf & mask) != want).any()
 
 
 def decode_joint_state_rows(buf):
@@ -571,8 +589,7 @@ def decode_joint_state_rows(buf):
             return None
         fixed[off:off + 8 * len(vals)] = False
         offsets.append(off)
-    tb = np.frombuffer(tpl, dtype=np.uint8)
-    if not (buf[:, fixed] == tb[fixed]).all():
+    if not _fits(buf, np.frombuffer(tpl, dtype=np.uint8), fixed):
         return None
     sec = np.ascontiguousarray(buf[:, 4:8]).view('<i4')[:, 0].astype(np.int64)
     nsec = np.ascontiguousarray(buf[:, 8:12]).view('<u4')[:, 0].astype(np.int64)
@@ -583,12 +600,16 @@ def decode_joint_state_rows(buf):
             out[name] = np.zeros((n, 0))
         else:
             out[name] = np.ascontiguousarray(buf[:, off:off + 8 * c]).view('<f8').reshape(
-                n, c).astype(float)
+                n, c).astype(float, copy=False)
     if nf:
         chars = buf[:, 16:16 + nf]
         # numpy's bytes type drops trailing NULs, which a frame_id may hold.
         if not chars.all():
             return None
+        if (chars == chars[0]).all():
+            # One name throughout (no swap): nothing to sort.
+            out['frame_id'] = [m0.frame_id] * n
+            return out
         chars = np.ascontiguousarray(chars).view('S%d' % nf)[:, 0]
         uniq, inv = np.unique(chars, return_inverse=True)
         try:
