@@ -216,3 +216,21 @@ def test_messages_behave_as_the_list():
     empty = Messages.of([])
     assert len(empty) == 0 and list(empty) == [] and empty == []
     assert np.array_equal(m.bounds, [0, 2, 2, 5, 6])
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('name', sorted(RUNS))
+def test_run_data_equals_the_one_of_the_general_paths(bags, name, monkeypatch):
+    """RunData read by the fast paths holds the arrays the library and the decoder give."""
+    fast = metrics.RunData(bags[name])
+    monkeypatch.setattr(bag_mod, '_read_indexed', lambda r, conns: None)
+    monkeypatch.setattr(msgs, 'decode_joint_state_payloads', lambda data, bounds: None)
+    slow = metrics.RunData(bags[name])
+    for key in ('t', 'y', 'x1', 'x2', 'r', 'dr', 'ddr', 'u', 'u_star'):
+        assert getattr(fast, key).tobytes() == getattr(slow, key).tobytes(), key
+    assert fast.observers == slow.observers
+    for o in fast.observers:
+        for key in ('xh1', 'xh2', 'th1', 'th2'):
+            assert fast.est[o][key].tobytes() == slow.est[o][key].tobytes(), (o, key)
+    assert list(fast.active) == list(slow.active)
+    assert metrics.run_metrics(fast) == metrics.run_metrics(slow)
