@@ -757,10 +757,13 @@ def _read_indexed(r, conns):
 
     The pinned rosbags reads an MCAP bag chunk by chunk, each chunk's messages
     sorted by log time, the chunks merged by log time (ties: the earlier
-    chunk first), one Python object per message. Here each chunk's records are
-    located through the chunk's message index, checked to be every record of
-    the chunk, and cut out in one gather; a stable sort by log time of each
-    topic gives the library's order. Tested against the library's reading.
+    chunk first), one Python object per message. Here each chunk's message
+    records are located through the chunk's message index, checked to be
+    every message record of the chunk (the others, schemas and channels, it
+    skips as the library does), and each topic's payloads are cut out at once
+    (one strided copy when they are evenly spaced, as a lockstep topic's are);
+    a stable sort by log time of each topic gives the library's order.
+    Tested against the library's reading.
 
     Returns
     -------
