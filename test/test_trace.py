@@ -7,6 +7,7 @@ import pytest
 from rosmotor import config
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.noise import Noise
+from rosmotor.observers import registry
 from rosmotor.sim import _kernel, reference
 
 ALL = ['ii_observer', 'sm_observer', 'ekf_observer']
@@ -41,6 +42,12 @@ CASES = {
                                          ('controller.active_observer', 'sm_observer')),
     'one observer': (('controller.observers', ['sm_observer']),
                      ('controller.active_observer', 'sm_observer')),
+    'EKF with the others, swaps': (('controller.observers', ALL), ('plant.noise', 3e-4),
+                                   ('controller.swap_schedule',
+                                    '0.3:ekf_observer, 0.9:sm_observer, 1.2:ekf_observer')),
+    'EKF alone, gaussian noise': (('controller.observers', ['ekf_observer']),
+                                  ('controller.active_observer', 'ekf_observer'),
+                                  ('plant.noise', 1e-3), ('plant.noise_model', 'gaussian')),
 }
 
 
@@ -64,7 +71,11 @@ def test_compiled_run_is_the_python_loop_bit_for_bit(case, monkeypatch):
     (('sm_observer.c1', 1e6), ('sm_observer.c2', 1e7)),
     (('plant.x2_0', 1e308),),
     (('controller.alpha1', 1e300), ('plant.x1_0', 1e10)),
-], ids=['I&I state', 'I&I estimate', 'SM', 'plant', 'controller'])
+    (('controller.observers', ['ekf_observer']), ('controller.active_observer', 'ekf_observer'),
+     ('ekf_observer.xh2_0', 1e200)),
+    (('controller.observers', ALL), ('controller.active_observer', 'ekf_observer'),
+     ('ekf_observer.p0', [1e200, 1e200, 1e200, 1e200]), ('plant.noise', 3e-4)),
+], ids=['I&I state', 'I&I estimate', 'SM', 'plant', 'controller', 'EKF', 'EKF later'])
 def test_divergence_is_named_as_the_python_loop_names_it(overrides, monkeypatch):
     """Same tick, component, variable and value; the ticks before it are kept."""
     cfg = _cfg(1.0, *overrides)
@@ -79,19 +90,16 @@ def test_divergence_is_named_as_the_python_loop_names_it(overrides, monkeypatch)
 
 
 @pytest.mark.timeout(300)
-def test_an_observer_without_a_compiled_form_takes_the_python_loop():
-    """The EKF declares no kernel model: the run steps in Python, with the same numbers."""
-    cfg = _cfg(0.5, ('controller.observers', ALL), ('plant.noise', 3e-4))
+def test_an_observer_without_a_compiled_form_takes_the_python_loop(monkeypatch):
+    """An observer that declares no kernel model (a plain-Python plugin): the same numbers."""
+    cfg = _cfg(0.5, ('plant.noise', 3e-4), ('controller.active_observer', 'sm_observer'))
+    fast = reference.trace(cfg)
+    monkeypatch.setattr(registry.get('sm_observer'), 'kernel_model', lambda self: None)
     plant, obs, ctl = reference._components(cfg)
-    assert [o.kernel_model() is None for _, o in obs] == [False, False, True]
     n = 5
     assert _kernel.run(plant, obs, ctl, n, np.zeros(n, dtype=np.int64),
                        (np.ones(n), np.zeros(n), np.zeros(n))) is None
-    tr = reference.trace(cfg)
-    two = reference.trace(_cfg(0.5, ('plant.noise', 3e-4)))
-    # The two compiled observers' values are those of the run without the EKF.
-    assert np.array_equal(tr.values[:, :12], two.values)
-    assert np.isfinite(tr.estimate('ekf_observer')).all()
+    _same(reference.trace(cfg), fast)
 
 
 @pytest.mark.timeout(120)

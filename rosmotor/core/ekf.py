@@ -180,3 +180,32 @@ def ekf_update(z, P, y, p):
          g34 - g31 * k4 + rk3 * k4,
          g44 - g41 * k4 + rk4_ * k4)
     return (z[0] + k1 * e, z[1] + k2 * e, z[2] + k3 * e, z[3] + k4 * e), P
+
+
+# -- the whole state, as the observer keeps it: x = z + P (14 numbers) -------
+
+
+def ekf_prior_covariance(x, p):
+    """
+    The prior's P over the next control period, from the posterior state ``x = z + P``.
+    """
+    p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = ekf_covariance_predict(
+        (x[0], x[1], x[2], x[3]), (x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12],
+                                   x[13]), p)
+    return p11, p12, p13, p14, p22, p23, p24, p33, p34, p44
+
+
+def ekf_posterior(x, y, p):
+    """
+    The posterior state ``z + P`` after the update of the prior state ``x`` with y.
+    """
+    z, P = ekf_update((x[0], x[1], x[2], x[3]),
+                      (x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12], x[13]), y, p)
+    return z + P
+
+
+def ekf_estimate(x, y, p):
+    """
+    The estimate ``(xh1, xh2, th1, th2)``: the mean of the posterior state ``x``.
+    """
+    return x[0], x[1], x[2], x[3]

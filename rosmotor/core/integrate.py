@@ -334,6 +334,9 @@ class _Inliner:
                 args.append(env[a.id])
             elif isinstance(a, ast.Starred):
                 raise _NotFusable('starred argument')
+            elif isinstance(a, ast.Tuple):
+                # A tuple written out, (x[0], x[1]): the callee sees a vector.
+                args.append(('vec', [self.operand(el, env, locals_) for el in a.elts]))
             else:
                 e = self.expr(a, env, locals_)
                 if isinstance(e, ast.Name):
@@ -344,6 +347,16 @@ class _Inliner:
                 self.out.append(ast.Assign([ast.Name(tmp, ast.Store())], e))
                 args.append(('expr', ast.Name(tmp, ast.Load())))
         return fn, args
+
+    def operand(self, node, env, locals_):
+        # ``node`` as a name or a constant, bound to a new name if it is neither.
+        e = self.expr(node, env, locals_)
+        if isinstance(e, (ast.Name, ast.Constant)):
+            return e
+        self.count += 1
+        tmp = '_a%d_%d' % (self.depth, self.count)
+        self.out.append(ast.Assign([ast.Name(tmp, ast.Store())], e))
+        return ast.Name(tmp, ast.Load())
 
     def expr(self, node, env, locals_):
         inl = self

@@ -111,12 +111,26 @@ class KernelModel(NamedTuple):
     output : callable
         ``output(x, y, params) -> (xh1, xh2, th1, th2)``, straight-line code:
         what ``estimate(y)`` returns.
+    integrated : int, optional
+        How many leading states ``f`` integrates (None: all of them).
+    predict : callable, optional
+        ``predict(x, params)``: the other states at the end of the control
+        period, from the state at its start (a filter's covariance).
+    update : callable, optional
+        ``update(x, y, params) -> x``: the measurement update with y_k, before
+        ``output`` (a filter's posterior); the state keeps it.
+    start : callable, optional
+        ``start(x, y) -> x`` in Python: the state at tick 0 once y_0 is known.
     """
 
     f: Any
     params: Any
     inputs: Tuple[str, ...]
     output: Any
+    integrated: Optional[int] = None
+    predict: Any = None
+    update: Any = None
+    start: Any = None
 
 
 class Observer:

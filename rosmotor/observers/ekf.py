@@ -9,10 +9,11 @@ tuning serves every scenario.
 """
 import numpy as np
 
-from rosmotor.core.ekf import ekf_predict, ekf_update, EKFParams, P_NAMES
+from rosmotor.core.ekf import ekf_estimate, ekf_f, ekf_posterior, ekf_predict
+from rosmotor.core.ekf import ekf_prior_covariance, ekf_update, EKFParams, P_NAMES
 from rosmotor.core.loop import check_finite
 from rosmotor.core.ops import ARRAY
-from rosmotor.observers.base import Observer, ObserverParam
+from rosmotor.observers.base import KernelModel, Observer, ObserverParam
 
 
 class EKFObserver(Observer):
@@ -69,8 +70,7 @@ class EKFObserver(Observer):
         if post is not None and post[0] == y:
             return post[1]
         prior = self.prior if self.k else (y,) + self._rest0
-        z, P = ekf_update(prior[:4], prior[4:], y, self.p)
-        x = z + P
+        x = ekf_posterior(prior, y, self.p)
         check_finite(self.name, self.k, self.states, x, self.dt)
         self._post = (y, x)
         self.x = x
@@ -97,6 +97,22 @@ class EKFObserver(Observer):
         """
         x = self._posterior(y)
         return x[0], x[1], x[2], x[3]
+
+    def kernel_model(self):
+        """
+        The filter for the compiled run (:class:`~rosmotor.observers.base.KernelModel`).
+
+        The mean is the RK4 of :func:`~rosmotor.core.ekf.ekf_f`, the covariance
+        predicted from the posterior, the update with y_k and the estimate as
+        :meth:`advance` and :meth:`estimate` compute them.
+        """
+        return KernelModel(ekf_f, self.p, ('u',), ekf_estimate, integrated=4,
+                           predict=ekf_prior_covariance, update=ekf_posterior,
+                           start=self._start)
+
+    def _start(self, x, y):
+        # Tick 0's prior: x1 from y_0 (SPEC section 1).
+        return (y,) + self._rest0
 
     @classmethod
     def array_model(cls, cfgs):

@@ -50,17 +50,24 @@ def _source(models, noise_model):
     obs = []
     for i, (x0, km) in enumerate(models):
         n, m = len(x0), len(km.inputs)
-        flags = integrate.flags_of(km.f, n, m, km.params)
-        fa, fv, o, lines = _component('f%d' % i, i,
-                                      integrate.jit_parts(km.f, n, m, 'rk4_o%d' % i, flags))
-        ops += o
-        functions.append(lines)
-        ga, gv, o, lines = _component('g%d' % i, i, integrate.jit_function_parts(
-            km.output, (n, 0, None), 'out_o%d' % i))
-        ops += o
-        functions.append(lines)
-        values += fv + gv
-        obs.append((n, km.inputs, fa, ga))
+        nf = n if km.integrated is None else km.integrated
+        flags = integrate.flags_of(km.f, nf, m, km.params)
+        parts = [('f', integrate.jit_parts(km.f, nf, m, 'rk4_o%d' % i, flags)),
+                 ('g', integrate.jit_function_parts(km.output, (n, 0, None), 'out_o%d' % i))]
+        if km.predict is not None:
+            parts.append(('h', integrate.jit_function_parts(km.predict, (n, None),
+                                                            'pred_o%d' % i)))
+        if km.update is not None:
+            parts.append(('w', integrate.jit_function_parts(km.update, (n, 0, None),
+                                                            'upd_o%d' % i)))
+        names = {}
+        for tag, part in parts:
+            a, v, o, lines = _component('%s%d' % (tag, i), i, part)
+            ops += o
+            functions.append(lines)
+            values += v
+            names[tag] = a
+        obs.append((n, nf, km.inputs, names))
     ca, cv, o, lines = _component('cp', 'controller', integrate.jit_function_parts(
         control, (0,) * 7 + (None,), 'control_law'))
     ops += o
@@ -71,7 +78,7 @@ def _source(models, noise_model):
     nobs = len(obs)
     args = ['n', 'dt', 'substeps', 'xp'] + ['xo%d' % i for i in range(nobs)]
     args += ['a', 'draws', 'r', 'dr', 'ddr', 'active', 'out', 'bad']
-    args += pa + [v for _, _, fa, ga in obs for v in fa + ga] + ca
+    args += pa + [v for *_, names in obs for tag in 'fghw' for v in names.get(tag, ())] + ca
 
     def check(vec, width, code, ind):
         # Non-finite: the values go to ``bad`` and the run ends at this tick.
@@ -94,22 +101,31 @@ def _source(models, noise_model):
     b += check('y', 0, 1, '        ')
     b += ['        x1 = xp[0]', '        x2 = xp[1]',
           '        out[k, 0] = y', '        out[k, 1] = x1', '        out[k, 2] = x2']
-    for i, (n, inputs, fa, ga) in enumerate(obs):
+    for i, (n, nf, inputs, names) in enumerate(obs):
         u_in = '(%s,)' % ', '.join(held[v] for v in inputs)
-        b += ['        if k:',
-              '            xo{0} = rk4_o{0}(t0, xo{0}, {1}, {2}dt, substeps)'.format(
-                  i, u_in, ''.join(v + ', ' for v in fa))]
-        b += check('xo%d' % i, n, 2 + 2 * i, '            ')
-        b += ['        e%d = out_o%d(%s)' % (i, i, ', '.join(
-            ['xo%d[%d]' % (i, j) for j in range(n)] + ['y'] + ga))]
-        b += check('e%d' % i, 4, 3 + 2 * i, '        ')
+        xs = ['xo%d[%d]' % (i, j) for j in range(n)]
+        step = 'rk4_o{0}(t0, ({1},), {2}, {3}dt, substeps)'.format(
+            i, ', '.join(xs[:nf]), u_in, ''.join(v + ', ' for v in names['f']))
+        b += ['        if k:']
+        if 'h' in names:
+            # The other states from the state at the period's start, then the integrated ones.
+            b += ['            rest%d = pred_o%d(%s)' % (i, i, ', '.join(xs + names['h'])),
+                  '            xo%d = %s + rest%d' % (i, step, i)]
+        else:
+            b += ['            xo%d = %s' % (i, step)]
+        b += check('xo%d' % i, n, 2 + 3 * i, '            ')
+        if 'w' in names:
+            b += ['        xo%d = upd_o%d(%s)' % (i, i, ', '.join(xs + ['y'] + names['w']))]
+            b += check('xo%d' % i, n, 3 + 3 * i, '        ')
+        b += ['        e%d = out_o%d(%s)' % (i, i, ', '.join(xs + ['y'] + names['g']))]
+        b += check('e%d' % i, 4, 4 + 3 * i, '        ')
         b += ['        out[k, %d] = e%d[%d]' % (4 + 4 * i + j, i, j) for j in range(4)]
     b += ['        act = active[k]', '        e = e0']
     for i in range(1, nobs):
         b += ['        if act == %d:' % i, '            e = e%d' % i]
     b += ['        u = control_law(y, e[1], e[2], e[3], r[k], dr[k], ddr[k], %s)'
           % ', '.join(ca)]
-    b += check('u', 0, 2 + 2 * nobs, '        ')
+    b += check('u', 0, 2 + 3 * nobs, '        ')
     b += ['        out[k, 3] = u', '        y_prev = y', '        x2_prev = x2',
           '    return n, -1']
     functions.append(b)
@@ -121,8 +137,10 @@ def _source(models, noise_model):
 def _built(models, noise_model):
     # (compiled run, getters), once per set of component models.
     key = (noise_model,) + tuple(
-        (km.f, km.output, km.inputs, len(x0), type(km.params),
-         integrate.flags_of(km.f, len(x0), len(km.inputs), km.params)) for x0, km in models)
+        (km.f, km.output, km.predict, km.update, km.inputs, len(x0), km.integrated,
+         type(km.params), integrate.flags_of(km.f, len(x0) if km.integrated is None
+                                             else km.integrated, len(km.inputs), km.params))
+        for x0, km in models)
     if key not in _BUILT:
         try:
             src, getters = _source(models, noise_model)
@@ -167,7 +185,7 @@ def run(plant, observers, ctl, n, active, refs):
         km = o.kernel_model()
         if km is None or getattr(km.params, 'ops', None) is not integrate.SCALAR:
             return None
-        models.append((tuple(float(v) for v in o.x), km))
+        models.append((o.x, km))
     built = _built(models, plant.noise.model)
     if built is None:
         return None
@@ -178,6 +196,11 @@ def run(plant, observers, ctl, n, active, refs):
     out = np.full((n, 4 + 4 * len(models)), np.nan)
     bad = np.zeros(max([2, 4] + [len(x0) for x0, _ in models]))
     draws = plant.noise.draws(n)
+    if n and any(km.start is not None for _, km in models):
+        # y_0 by the measurement the loop compiles: the same floats.
+        y0 = MEASUREMENT[plant.noise.model](plant.x[0], float(draws[0]), plant.noise.amplitude)
+        models = [(x0 if km.start is None else km.start(x0, y0), km) for x0, km in models]
+    models = [(tuple(float(v) for v in x0), km) for x0, km in models]
     try:
         k, code = fn(n, float(plant.dt), int(plant.substeps), tuple(float(v) for v in plant.x),
                      *[x0 for x0, _ in models], plant.noise.amplitude, draws,
@@ -192,11 +215,11 @@ def run(plant, observers, ctl, n, active, refs):
         node, names = 'plant', plant.NAMES
     elif code == 1:
         node, names = 'plant', ('y',)
-    elif code == 2 + 2 * len(models):
+    elif code == 2 + 3 * len(models):
         node, names = 'controller', ('u',)
     else:
-        name, o = observers[(code - 2) // 2]
-        node, names = name, (o.states if code % 2 == 0 else ESTIMATE)
+        name, o = observers[(code - 2) // 3]
+        node, names = name, (ESTIMATE if (code - 2) % 3 == 2 else o.states)
     try:
         check_finite(node, k, names, tuple(bad[:len(names)].tolist()), plant.dt)
     except DivergenceError as e:     # the Python path's error, returned
