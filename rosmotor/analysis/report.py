@@ -410,7 +410,7 @@ def three_way_section(metrics):
 
 def beyond_configs(config=None, seeds=8, duration=None, noise=PAPER_NOISE):
     """
-    The runs beyond the paper: both observers x (paper, sines reference) x noise seeds.
+    The runs beyond the paper: each paper observer x (paper, sines reference) x noise seeds.
 
     Returns
     -------
@@ -532,11 +532,12 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None,
         return '%s (%s .. %s)' % (spec % v[0], spec % v[1], spec % v[2])
 
     md = ['## Beyond the paper', '',
-          'Batch runs of the reference loop (%d runs, %g s each, %.0f s of batch time): both '
-          'observers on the paper\'s reference and on a persistently exciting one (r = %g + '
+          'Batch runs of the reference loop (%d runs, %g s each, %.0f s of batch time): each '
+          'observer (%s) on the paper\'s reference and on a persistently exciting one (r = %g + '
           '%s), noise-free and with the paper\'s noise over %d seeds. Cells: median (min .. '
           'max) over seeds; errors over t >= %g s, parameter errors at the end.'
           % (len(cfgs), cfgs[0]['sim_clock']['duration'], wall,
+             ', '.join(registry.label(o) for o in cfgs[0]['controller']['observers']),
              cfgs[0]['controller']['reference_value'],
              ' + '.join('%g sin(%g t)' % (a, w) for a, w in zip(
                  cfgs[0]['controller']['sines_amplitudes'],
