@@ -386,15 +386,19 @@ def _appender(writer):
             index[cid].append((t, at))
             at += size
         bio.write(records)
+        widen(t, t, chunk)
+
+    def widen(lo, hi, chunk):
+        # The time bounds of the file, the chunk and the writer take [lo, hi] in.
         for obj in (st, chunk):
-            if t < obj.message_start_time:
-                obj.message_start_time = t
-            if t > obj.message_end_time:
-                obj.message_end_time = t
-        if t < writer.min_timestamp:
-            writer.min_timestamp = t
-        if t > writer.max_timestamp:
-            writer.max_timestamp = t
+            if lo < obj.message_start_time:
+                obj.message_start_time = lo
+            if hi > obj.message_end_time:
+                obj.message_end_time = hi
+        if lo < writer.min_timestamp:
+            writer.min_timestamp = lo
+        if hi > writer.max_timestamp:
+            writer.max_timestamp = hi
 
     def append_ticks(stamps, records, cids, sizes, width):
         # Whole ticks that all fit in the open chunk (the caller checks).
@@ -410,16 +414,7 @@ def _appender(writer):
             index[cid].extend(zip(stamps, [a + off for a in starts]))
             off += size
         bio.write(records)
-        lo, hi = min(stamps), max(stamps)
-        for obj in (st, st.chunk):
-            if lo < obj.message_start_time:
-                obj.message_start_time = lo
-            if hi > obj.message_end_time:
-                obj.message_end_time = hi
-        if lo < writer.min_timestamp:
-            writer.min_timestamp = lo
-        if hi > writer.max_timestamp:
-            writer.max_timestamp = hi
+        widen(min(stamps), max(stamps), st.chunk)
 
     def room():
         return _CHUNK_BYTES - st.chunk.bio.tell()
