@@ -140,3 +140,28 @@ def test_noise_draws_are_the_samples_draws(model):
     d = np.concatenate([b.draws(3), b.draws(4093), b.draws(904)])
     assert first == [b._measure(2.0, x, 1e-3) for x in d.tolist()]
     assert a.sample(0.5) == b.sample(0.5)
+
+
+@pytest.mark.timeout(120)
+def test_a_compiled_run_numba_refuses_falls_back_with_the_same_numbers(monkeypatch):
+    """A first call numba cannot compile: the Python loop, from fresh components (noise intact)."""
+    import numba.core.errors
+    cfg = _cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', 3))
+    want = reference.trace(cfg)
+    real = _kernel._built
+    calls = []
+
+    def refusing(models, noise_model):
+        fn, getters, key = real(models, noise_model)
+
+        def fail(*args):
+            calls.append(key)
+            raise numba.core.errors.TypingError('refused')
+        return fail, getters, key
+    monkeypatch.setattr(_kernel, '_built', refusing)
+    _same(reference.trace(cfg), want)
+    assert calls, 'the compiled run was not tried'
+    assert _kernel._BUILT[calls[0]] is None       # not tried again
+    monkeypatch.undo()
+    _kernel._BUILT.pop(calls[0])
+    _same(reference.trace(cfg), want)

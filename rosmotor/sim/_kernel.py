@@ -144,7 +144,7 @@ def _built(models, noise_model):
     if key not in _BUILT:
         try:
             src, getters = _source(models, noise_model)
-            _BUILT[key] = integrate.load_jit(src, 'run').run, getters
+            _BUILT[key] = integrate.load_jit(src, 'run').run, getters, key
         except (_Unavailable, ValueError, OSError):
             _BUILT[key] = None
     return _BUILT[key]
@@ -153,6 +153,9 @@ def _built(models, noise_model):
 def run(plant, observers, ctl, n, active, refs):
     """
     Run ``n`` ticks compiled; None when a component has no compiled form.
+
+    It may consume the plant's noise draws even when it returns None: the
+    caller steps fresh components then.
 
     Parameters
     ----------
@@ -189,7 +192,7 @@ def run(plant, observers, ctl, n, active, refs):
     built = _built(models, plant.noise.model)
     if built is None:
         return None
-    fn, getters = built
+    fn, getters, key = built
     params = {'plant': plant.p, 'controller': ctl.p}
     params.update((i, km.params) for i, (_, km) in enumerate(models))
     values = [getattr(params[src], attr) for src, attr in getters]
@@ -207,6 +210,7 @@ def run(plant, observers, ctl, n, active, refs):
                      refs[0], refs[1], refs[2], np.ascontiguousarray(active, dtype=np.int64),
                      out, bad, *values)
     except integrate.jit_errors():
+        _BUILT[key] = None        # numba cannot compile it: the Python loop from now on
         return None
     if code < 0:
         return out, n, None

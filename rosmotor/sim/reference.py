@@ -103,6 +103,8 @@ def trace(cfg):
     refs[:, 0], refs[:, 1], refs[:, 2] = reference_mod.evaluate(ctl.profile, np.arange(n) * ctl.dt)
     fast = _kernel.run(plant, obs, ctl, n, active, (refs[:, 0], refs[:, 1], refs[:, 2]))
     if fast is None:
+        # Fresh components: a compiled attempt that failed may have drawn the noise.
+        plant, obs, _ = _components(cfg)
         values, done, error = _python_run(plant, obs, ctl, n, active, refs)
     else:
         values, done, error = fast
@@ -149,8 +151,9 @@ def simulate(cfg, on_tick, stop=None):
     ``values`` is a dict with ``y, x1, x2, u, r, dr, ddr, active, changed`` and
     ``estimates`` ``{observer: (xh1, xh2, th1, th2)}``. Raises
     :class:`~rosmotor.core.loop.DivergenceError` on a non-finite state, after
-    the ticks before it. ``stop()`` returning True ends the run early (after a
-    whole tick). :func:`trace` gives the same ticks as arrays, faster.
+    the ticks before it. ``stop()`` returning True ends the calls early (after a
+    whole tick; the run itself is computed first, by :func:`trace`, which gives
+    the same ticks as arrays, faster).
     """
     tr = trace(cfg)
     for k in range(tr.ticks):
