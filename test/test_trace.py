@@ -20,7 +20,7 @@ def _cfg(duration, *overrides):
 def _python(cfg, monkeypatch):
     # The same loop with the compiled whole run unavailable: the nodes' own path.
     with monkeypatch.context() as m:
-        m.setattr(_kernel, 'run', lambda *a: None)
+        m.setattr(_kernel, 'start', lambda *a: None)
         return reference.trace(cfg)
 
 
@@ -57,8 +57,10 @@ def test_compiled_run_is_the_python_loop_bit_for_bit(case, monkeypatch):
     """Every value of every tick equals the Python loop's, the nodes' floats."""
     cfg = _cfg(1.5, *CASES[case])
     plant, obs, ctl = reference._components(cfg)
-    assert _kernel.run(plant, obs, ctl, 3, np.zeros(3, dtype=np.int64),
-                       (np.ones(3), np.zeros(3), np.zeros(3))) is not None, 'not compiled'
+    runner = _kernel.start(plant, obs, ctl)
+    assert runner is not None and runner.step(
+        0, 3, np.zeros(3, dtype=np.int64), (np.ones(3), np.zeros(3), np.zeros(3))) is not None, \
+        'not compiled'
     fast, slow = reference.trace(cfg), _python(cfg, monkeypatch)
     assert fast.error is None and fast.ticks == 1500
     _same(fast, slow)
@@ -96,9 +98,7 @@ def test_an_observer_without_a_compiled_form_takes_the_python_loop(monkeypatch):
     fast = reference.trace(cfg)
     monkeypatch.setattr(registry.get('sm_observer'), 'kernel_model', lambda self: None)
     plant, obs, ctl = reference._components(cfg)
-    n = 5
-    assert _kernel.run(plant, obs, ctl, n, np.zeros(n, dtype=np.int64),
-                       (np.ones(n), np.zeros(n), np.zeros(n))) is None
+    assert _kernel.start(plant, obs, ctl) is None
     _same(reference.trace(cfg), fast)
 
 
@@ -165,3 +165,53 @@ def test_a_compiled_run_numba_refuses_falls_back_with_the_same_numbers(monkeypat
     monkeypatch.undo()
     _kernel._BUILT.pop(calls[0])
     _same(reference.trace(cfg), want)
+
+
+def _joined(parts):
+    # The blocks of a run as one trace.
+    parts = list(parts)
+    assert [p.start for p in parts] == [sum(q.ticks for q in parts[:i])
+                                        for i in range(len(parts))]
+    return reference.Trace(parts[0].observers, sum(p.ticks for p in parts),
+                           np.vstack([p.values for p in parts]),
+                           np.vstack([p.refs for p in parts]),
+                           np.concatenate([p.active for p in parts]),
+                           np.concatenate([p.changed for p in parts]), parts[-1].error)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('compiled', [True, False], ids=['compiled', 'python'])
+def test_blocks_carry_the_run_across_their_edges(compiled, monkeypatch):
+    """A run in blocks of 333 ticks is the run in one piece, swaps and a divergence included."""
+    if not compiled:
+        monkeypatch.setattr(_kernel, 'start', lambda *a: None)
+    cfg = _cfg(2.0, ('controller.observers', ALL), ('plant.noise', 3e-4),
+               ('controller.swap_schedule', '0.333:ekf_observer, 0.999:sm_observer, '
+                                            '1.5:ii_observer'))
+    _same(_joined(reference.blocks(cfg, 333)), reference.trace(cfg))
+    bad = _cfg(1.0, ('controller.observers', ['ekf_observer']),
+               ('controller.active_observer', 'ekf_observer'),
+               ('ekf_observer.p0', [1e200, 1e200, 1e200, 1e200]))
+    parts = list(reference.blocks(bad, 4))
+    whole = reference.trace(bad)
+    assert whole.error is not None and str(parts[-1].error) == str(whole.error)
+    assert all(p.error is None for p in parts[:-1])
+    _same(_joined(parts), whole)
+
+
+@pytest.mark.timeout(300)
+def test_a_bag_written_in_blocks_is_the_bag_written_at_once(tmp_path, monkeypatch):
+    """Block edges (between swaps, on a swap's tick) change no byte of the bag."""
+    from rosmotor.wire.bag import RUN_FILE
+    cfg = _cfg(3.0, ('plant.noise', 3e-4),
+               ('controller.swap_schedule', '0.5:sm_observer, 1.0:ii_observer, 2.2:sm_observer'))
+    reference.run_to_bag(cfg, str(tmp_path / 'one'))
+    monkeypatch.setattr(reference, '_BLOCK', 500)    # edges on the swaps at 500 and 1000 too
+    seen = []
+    n = reference.run_to_bag(cfg, str(tmp_path / 'two'),
+                             progress=lambda done, total: seen.append(done))
+    assert n == 3000 and seen == list(range(500, 3001, 500))
+    for f in ('one.mcap', RUN_FILE):
+        a = (tmp_path / 'one' / f.replace('one', 'one')).read_bytes()
+        b = (tmp_path / 'two' / f.replace('one', 'two')).read_bytes()
+        assert a.replace(b'one.mcap', b'x.mcap') == b.replace(b'two.mcap', b'x.mcap'), f

@@ -1,7 +1,7 @@
 """
 The compiled whole run: the reference loop's ticks in one numba function.
 
-Private: :func:`rosmotor.sim.reference.trace` is its one caller. The loop is
+Private: :mod:`rosmotor.sim.reference` is its one user. The loop is
 generated per set of components from their own model functions (the plant's,
 each observer's :class:`~rosmotor.observers.base.KernelModel`, the noise's
 measurement, the control law): their RK4s and output maps are the nodes'
@@ -10,6 +10,8 @@ section 3 with the same inputs, so a tick computes the floats of the Python
 loop bit for bit (tested). The source is cached with numba's machine code, so
 only the first run of a set of components compiles.
 """
+import numpy as np
+
 from rosmotor.core import integrate
 from rosmotor.core.loop import check_finite, DivergenceError
 from rosmotor.core.models import control, plant_f
@@ -76,7 +78,8 @@ def _source(models, noise_model):
 
     held = {'y': 'y_prev', 'u': 'u', 'x2': 'x2_prev'}
     nobs = len(obs)
-    args = ['n', 'dt', 'substeps', 'xp'] + ['xo%d' % i for i in range(nobs)]
+    states = ['xp'] + ['xo%d' % i for i in range(nobs)] + ['u', 'y_prev', 'x2_prev']
+    args = ['k0', 'k1', 'dt', 'substeps'] + states
     args += ['a', 'draws', 'r', 'dr', 'ddr', 'active', 'out', 'bad']
     args += pa + [v for *_, names in obs for tag in 'fghw' for v in names.get(tag, ())] + ca
 
@@ -86,21 +89,23 @@ def _source(models, noise_model):
         test = ' and '.join('math.isfinite(%s)' % e for e in elems)
         body = ['%sif not (%s):' % (ind, test)]
         body += ['%s    bad[%d] = %s' % (ind, j, e) for j, e in enumerate(elems)]
-        body.append('%s    return k, %d' % (ind, code))
+        body.append('%s    return (k, %d, %s)' % (ind, code, ', '.join(states)))
         return body
 
+    # Ticks k0 .. k1 - 1, from the states (and held inputs) left by tick k0 - 1;
+    # the arrays hold the block's ticks, row j = k - k0.
     b = ['def run(%s):' % ', '.join(args),
-         '    u = 0.0', '    y_prev = 0.0', '    x2_prev = 0.0',
-         '    for k in range(n):',
+         '    for k in range(k0, k1):',
+         '        j = k - k0',
          '        if k:',
          '            t0 = (k - 1) * dt',
          '            xp = rk4_plant(t0, xp, (u,), %sdt, substeps)'
          % ''.join(v + ', ' for v in pa)]
     b += check('xp', 2, 0, '            ')
-    b += ['        y = measure(xp[0], draws[k], a)']
+    b += ['        y = measure(xp[0], draws[j], a)']
     b += check('y', 0, 1, '        ')
     b += ['        x1 = xp[0]', '        x2 = xp[1]',
-          '        out[k, 0] = y', '        out[k, 1] = x1', '        out[k, 2] = x2']
+          '        out[j, 0] = y', '        out[j, 1] = x1', '        out[j, 2] = x2']
     for i, (n, nf, inputs, names) in enumerate(obs):
         u_in = '(%s,)' % ', '.join(held[v] for v in inputs)
         xs = ['xo%d[%d]' % (i, j) for j in range(n)]
@@ -119,15 +124,15 @@ def _source(models, noise_model):
             b += check('xo%d' % i, n, 3 + 3 * i, '        ')
         b += ['        e%d = out_o%d(%s)' % (i, i, ', '.join(xs + ['y'] + names['g']))]
         b += check('e%d' % i, 4, 4 + 3 * i, '        ')
-        b += ['        out[k, %d] = e%d[%d]' % (4 + 4 * i + j, i, j) for j in range(4)]
-    b += ['        act = active[k]', '        e = e0']
+        b += ['        out[j, %d] = e%d[%d]' % (4 + 4 * i + c, i, c) for c in range(4)]
+    b += ['        act = active[j]', '        e = e0']
     for i in range(1, nobs):
         b += ['        if act == %d:' % i, '            e = e%d' % i]
-    b += ['        u = control_law(y, e[1], e[2], e[3], r[k], dr[k], ddr[k], %s)'
+    b += ['        u = control_law(y, e[1], e[2], e[3], r[j], dr[j], ddr[j], %s)'
           % ', '.join(ca)]
     b += check('u', 0, 2 + 3 * nobs, '        ')
-    b += ['        out[k, 3] = u', '        y_prev = y', '        x2_prev = x2',
-          '    return n, -1']
+    b += ['        out[j, 3] = u', '        y_prev = y', '        x2_prev = x2',
+          '    return (k1, -1, %s)' % ', '.join(states)]
     functions.append(b)
     src = integrate.jit_module('The whole run of plant, %d observer(s) and controller' % nobs,
                                ops, functions)
@@ -150,37 +155,111 @@ def _built(models, noise_model):
     return _BUILT[key]
 
 
-def run(plant, observers, ctl, n, active, refs):
+class Run:
     """
-    Run ``n`` ticks compiled; None when a component has no compiled form.
+    A compiled run of given components, advanced a block of ticks at a time.
 
-    It may consume the plant's noise draws even when it returns None: the
-    caller steps fresh components then.
+    Made by :func:`start`; :meth:`step` carries the states (and the held
+    inputs) from one block to the next, so consecutive blocks compute what
+    one block would.
+    """
+
+    def __init__(self, plant, observers, ctl, models, built):
+        self.plant, self.observers = plant, observers
+        self.models = models
+        self.fn, getters, self.key = built
+        params = {'plant': plant.p, 'controller': ctl.p}
+        params.update((i, km.params) for i, (_, km) in enumerate(models))
+        self.values = [getattr(params[src], attr) for src, attr in getters]
+        self.carry = None
+        self.bad = np.zeros(max([2, 4] + [len(x0) for x0, _ in models]))
+
+    def step(self, k0, k1, active, refs):
+        """
+        Ticks ``k0 .. k1 - 1`` (following the previous block); None if numba refuses.
+
+        Parameters
+        ----------
+        k0, k1 : int
+            The block's ticks.
+        active : numpy.ndarray
+            Index (into the observers) of the active observer at each of them.
+        refs : tuple of numpy.ndarray
+            ``r, dr, ddr`` at each of them.
+
+        Returns
+        -------
+        tuple or None
+            ``(out, ticks, error)``: ``out`` a ``(k1 - k0, 4 + 4 * observers)``
+            array of y, x1, x2, u and each observer's estimate per tick, valid
+            for its first ``ticks`` rows, and the
+            :class:`~rosmotor.core.loop.DivergenceError` that ended the run,
+            or None. None (the noise of the block drawn) when numba cannot
+            compile the run.
+        """
+        plant, m = self.plant, k1 - k0
+        draws = plant.noise.draws(m)
+        if self.carry is None:
+            models = self.models
+            if m and k0 == 0 and any(km.start is not None for _, km in models):
+                # y_0 by the measurement the loop compiles: the same floats.
+                y0 = MEASUREMENT[plant.noise.model](plant.x[0], float(draws[0]),
+                                                    plant.noise.amplitude)
+                models = [(x0 if km.start is None else km.start(x0, y0), km)
+                          for x0, km in models]
+            self.carry = ((tuple(float(v) for v in plant.x),)
+                          + tuple(tuple(float(v) for v in x0) for x0, _ in models)
+                          + (0.0, 0.0, 0.0))
+        out = np.full((m, 4 + 4 * len(self.models)), np.nan)
+        try:
+            k, code, *carry = self.fn(
+                k0, k1, float(plant.dt), int(plant.substeps), *self.carry,
+                plant.noise.amplitude, draws, refs[0], refs[1], refs[2],
+                np.ascontiguousarray(active, dtype=np.int64), out, self.bad, *self.values)
+        except integrate.jit_errors():
+            _BUILT[self.key] = None   # numba cannot compile it: the Python loop from now on
+            return None
+        self.carry = tuple(carry)
+        if code < 0:
+            return out, m, None
+        out[k - k0:] = np.nan
+        return out, k - k0, self._error(k, code)
+
+    def _error(self, k, code):
+        # The DivergenceError of the Python path for the kernel's code at tick k.
+        if code == 0:
+            node, names = 'plant', self.plant.NAMES
+        elif code == 1:
+            node, names = 'plant', ('y',)
+        elif code == 2 + 3 * len(self.models):
+            node, names = 'controller', ('u',)
+        else:
+            name, o = self.observers[(code - 2) // 3]
+            node, names = name, (ESTIMATE if (code - 2) % 3 == 2 else o.states)
+        try:
+            check_finite(node, k, names, tuple(self.bad[:len(names)].tolist()), self.plant.dt)
+        except DivergenceError as e:     # the Python path's error, returned
+            return e
+        raise RuntimeError('compiled run ended at tick %d without a non-finite value' % k)
+
+
+def start(plant, observers, ctl):
+    """
+    The compiled run of these components at tick 0, or None without a compiled form.
 
     Parameters
     ----------
     plant : rosmotor.core.loop.Plant
-        At tick 0 (its state, noise and parameters are read, not advanced).
+        At tick 0 (its state, noise and parameters are read; its noise is drawn).
     observers : list of (name, Observer)
         At tick 0.
     ctl : rosmotor.core.loop.Controller
         Its parameters.
-    n : int
-        Ticks to run.
-    active : numpy.ndarray
-        Index (into ``observers``) of the active observer at each tick.
-    refs : tuple of numpy.ndarray
-        ``r, dr, ddr`` at each tick.
 
     Returns
     -------
-    tuple or None
-        ``(out, ticks, error)``: ``out`` an ``(n, 4 + 4 * len(observers))``
-        array of y, x1, x2, u and each observer's estimate per tick, valid for
-        the first ``ticks`` rows, and the
-        :class:`~rosmotor.core.loop.DivergenceError` that ended the run, or None.
+    Run or None
     """
-    import numpy as np
     if not integrate.jit_enabled():
         return None
     models = []
@@ -192,40 +271,4 @@ def run(plant, observers, ctl, n, active, refs):
     built = _built(models, plant.noise.model)
     if built is None:
         return None
-    fn, getters, key = built
-    params = {'plant': plant.p, 'controller': ctl.p}
-    params.update((i, km.params) for i, (_, km) in enumerate(models))
-    values = [getattr(params[src], attr) for src, attr in getters]
-    out = np.full((n, 4 + 4 * len(models)), np.nan)
-    bad = np.zeros(max([2, 4] + [len(x0) for x0, _ in models]))
-    draws = plant.noise.draws(n)
-    if n and any(km.start is not None for _, km in models):
-        # y_0 by the measurement the loop compiles: the same floats.
-        y0 = MEASUREMENT[plant.noise.model](plant.x[0], float(draws[0]), plant.noise.amplitude)
-        models = [(x0 if km.start is None else km.start(x0, y0), km) for x0, km in models]
-    models = [(tuple(float(v) for v in x0), km) for x0, km in models]
-    try:
-        k, code = fn(n, float(plant.dt), int(plant.substeps), tuple(float(v) for v in plant.x),
-                     *[x0 for x0, _ in models], plant.noise.amplitude, draws,
-                     refs[0], refs[1], refs[2], np.ascontiguousarray(active, dtype=np.int64),
-                     out, bad, *values)
-    except integrate.jit_errors():
-        _BUILT[key] = None        # numba cannot compile it: the Python loop from now on
-        return None
-    if code < 0:
-        return out, n, None
-    out[k:] = np.nan
-    if code == 0:
-        node, names = 'plant', plant.NAMES
-    elif code == 1:
-        node, names = 'plant', ('y',)
-    elif code == 2 + 3 * len(models):
-        node, names = 'controller', ('u',)
-    else:
-        name, o = observers[(code - 2) // 3]
-        node, names = name, (ESTIMATE if (code - 2) % 3 == 2 else o.states)
-    try:
-        check_finite(node, k, names, tuple(bad[:len(names)].tolist()), plant.dt)
-    except DivergenceError as e:     # the Python path's error, returned
-        return out, k, e
-    raise RuntimeError('compiled run ended at tick %d without a non-finite value' % k)
+    return Run(plant, observers, ctl, models, built)

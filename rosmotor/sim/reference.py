@@ -16,8 +16,8 @@ from rosmotor.sim import _kernel
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import BagWriter
 
-#: Ticks written to a bag at a time (between progress reports).
-_BLOCK = 8192
+#: Ticks computed (and written to a bag) at a time: memory stays bounded.
+_BLOCK = 32768
 
 
 class Trace(NamedTuple):
@@ -41,6 +41,8 @@ class Trace(NamedTuple):
         Whether the active observer changed at the tick (always at tick 0).
     error : DivergenceError or None
         What ended the run early.
+    start : int
+        The first row's tick (0 but for the blocks of :func:`blocks`).
     """
 
     observers: Tuple[str, ...]
@@ -50,6 +52,7 @@ class Trace(NamedTuple):
     active: Any
     changed: Any
     error: Any
+    start: int = 0
 
     def estimate(self, name):
         """
@@ -65,20 +68,95 @@ def _components(cfg):
     return plant, obs, Controller(cfg['controller'])
 
 
-def _selections(ctl, n, observers):
-    # The observer the controller uses at each tick, and the ticks where it changes.
-    active = np.empty(n, dtype=np.int64)
-    changed = np.zeros(n, dtype=bool)
-    if n:
+def _selections(ctl, k0, k1, observers):
+    # The observer the controller uses at ticks k0 .. k1 - 1, and where it changes.
+    active = np.empty(k1 - k0, dtype=np.int64)
+    changed = np.zeros(k1 - k0, dtype=bool)
+    if k0 == 0 and k1 > 0:
         changed[0] = True
     if ctl.pending is None and not ctl.schedule:
         active[:] = observers.index(ctl.active)
         return active, changed
-    for k in range(n):
+    for k in range(k0, k1):
         name, ch = ctl.select(k)
-        active[k] = observers.index(name)
-        changed[k] |= ch
+        active[k - k0] = observers.index(name)
+        changed[k - k0] |= ch
     return active, changed
+
+
+class _PythonRun:
+    """
+    The components tick by tick (an observer without a compiled form), a block at a time.
+    """
+
+    def __init__(self, plant, obs, ctl):
+        self.plant, self.obs, self.ctl = plant, obs, ctl
+        self.u = self.y_prev = self.x2_prev = None
+
+    def step(self, k0, k1, active, refs):
+        plant, obs, ctl = self.plant, self.obs, self.ctl
+        rows = []
+        refs = np.column_stack(refs).tolist()
+        active = active.tolist()
+        u, y_prev, x2_prev = self.u, self.y_prev, self.x2_prev
+        error = None
+        try:
+            for k in range(k0, k1):
+                if k:
+                    plant.advance(u)
+                y = plant.measure()
+                x1, x2 = plant.x
+                row = [y, x1, x2, 0.0]
+                est = []
+                for name, o in obs:
+                    if k:
+                        o.advance(y_prev, u, x2_prev)
+                    est.append(o.estimate(y))
+                    row += est[-1]
+                u = ctl.torque(k, y, est[active[k - k0]], refs[k - k0])
+                row[3] = u
+                rows.append(row)
+                y_prev, x2_prev = y, x2
+        except DivergenceError as e:
+            error = e
+        self.u, self.y_prev, self.x2_prev = u, y_prev, x2_prev
+        values = np.full((k1 - k0, 4 + 4 * len(obs)), np.nan)
+        if rows:
+            values[:len(rows)] = rows
+        return values, len(rows), error
+
+
+def blocks(cfg, size):
+    """
+    :func:`trace` of ``cfg`` a block of ``size`` ticks at a time (memory bounded).
+
+    Yields
+    ------
+    Trace
+        Consecutive blocks (``start`` is each one's first tick); the last
+        ends at the run's end or at a divergence, kept in its ``error``.
+    """
+    observers = tuple(cfg['controller']['observers'])
+    n = ticks(cfg)
+    plant, obs, ctl = _components(cfg)
+    runner = _kernel.start(plant, obs, ctl)
+    for k0 in range(0, n, max(1, int(size))):
+        k1 = min(n, k0 + size)
+        active, changed = _selections(ctl, k0, k1, observers)
+        refs = reference_mod.evaluate(ctl.profile, np.arange(k0, k1) * ctl.dt)
+        res = None if runner is None else runner.step(k0, k1, active, refs)
+        if res is None:
+            if k0:
+                raise RuntimeError('the compiled run stopped working at tick %d' % k0)
+            # Fresh components: a compiled attempt that failed has drawn the noise.
+            plant, obs, _ = _components(cfg)
+            runner = _PythonRun(plant, obs, ctl)
+            res = runner.step(k0, k1, active, refs)
+        values, done, error = res
+        yield Trace(observers, done, values[:done], np.column_stack(refs)[:done],
+                    active[:done], changed[:done], error, k0)
+        if error is not None:
+            return
 
 
 def trace(cfg):
@@ -88,60 +166,15 @@ def trace(cfg):
     The whole run is compiled when every component has a compiled form (the
     observers' :meth:`~rosmotor.observers.base.Observer.kernel_model`, numba
     installed); otherwise the components step tick by tick in Python. Both
-    compute the same floats as the nodes.
+    compute the same floats as the nodes. :func:`blocks` gives the same ticks
+    a block at a time.
 
     Returns
     -------
     Trace
         The ticks; a divergence ends it early and is kept in ``error``.
     """
-    observers = tuple(cfg['controller']['observers'])
-    n = ticks(cfg)
-    plant, obs, ctl = _components(cfg)
-    active, changed = _selections(ctl, n, observers)
-    refs = np.empty((n, 3))
-    refs[:, 0], refs[:, 1], refs[:, 2] = reference_mod.evaluate(ctl.profile, np.arange(n) * ctl.dt)
-    fast = _kernel.run(plant, obs, ctl, n, active, (refs[:, 0], refs[:, 1], refs[:, 2]))
-    if fast is None:
-        # Fresh components: a compiled attempt that failed may have drawn the noise.
-        plant, obs, _ = _components(cfg)
-        values, done, error = _python_run(plant, obs, ctl, n, active, refs)
-    else:
-        values, done, error = fast
-    return Trace(observers, done, values[:done], refs[:done], active[:done], changed[:done],
-                 error)
-
-
-def _python_run(plant, obs, ctl, n, active, refs):
-    # The components tick by tick (an observer without a compiled form).
-    rows = []
-    refs = refs.tolist()
-    active = active.tolist()
-    u = y_prev = x2_prev = None
-    error = None
-    try:
-        for k in range(n):
-            if k:
-                plant.advance(u)
-            y = plant.measure()
-            x1, x2 = plant.x
-            row = [y, x1, x2, 0.0]
-            est = []
-            for name, o in obs:
-                if k:
-                    o.advance(y_prev, u, x2_prev)
-                est.append(o.estimate(y))
-                row += est[-1]
-            u = ctl.torque(k, y, est[active[k]], refs[k])
-            row[3] = u
-            rows.append(row)
-            y_prev, x2_prev = y, x2
-    except DivergenceError as e:
-        error = e
-    values = np.full((n, 4 + 4 * len(obs)), np.nan)
-    if rows:
-        values[:len(rows)] = rows
-    return values, len(rows), error
+    return next(blocks(cfg, max(1, ticks(cfg))))
 
 
 def simulate(cfg, on_tick, stop=None):
@@ -151,18 +184,20 @@ def simulate(cfg, on_tick, stop=None):
     ``values`` is a dict with ``y, x1, x2, u, r, dr, ddr, active, changed`` and
     ``estimates`` ``{observer: (xh1, xh2, th1, th2)}``. Raises
     :class:`~rosmotor.core.loop.DivergenceError` on a non-finite state, after
-    the ticks before it. ``stop()`` returning True ends the calls early (after a
-    whole tick; the run itself is computed first, by :func:`trace`, which gives
-    the same ticks as arrays, faster).
+    the ticks before it. ``stop()`` returning True ends the run early (after a
+    whole tick). The ticks are computed a block at a time (:func:`blocks`);
+    :func:`trace` gives them as arrays, faster.
     """
-    tr = trace(cfg)
-    for k in range(tr.ticks):
-        on_tick(k, _tick_values(tr, k))
-        if stop is not None and stop():
-            return k + 1
-    if tr.error is not None:
-        raise tr.error
-    return tr.ticks
+    done = 0
+    for tr in blocks(cfg, _BLOCK):
+        for j in range(tr.ticks):
+            on_tick(tr.start + j, _tick_values(tr, j))
+            if stop is not None and stop():
+                return tr.start + j + 1
+        done = tr.start + tr.ticks
+        if tr.error is not None:
+            raise tr.error
+    return done
 
 
 def tick_doubles(v, observers):
@@ -208,39 +243,42 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
     clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
     run = {'source': source, 'observer': cfg['controller']['active_observer'],
            'ticks': clock.n, 'config': cfg}
-    tr = trace(cfg)
+    error, done = None, 0
     with BagWriter(bag, observers, run) as w:
-        table = np.hstack([tr.values, tr.refs])[:, _tick_columns(tr.observers)]
-        stamps = np.arange(tr.ticks, dtype=np.int64) * clock.dt_ns
-        # Runs of ticks with one active observer, written a block at a time (the
-        # same bytes as tick_messages written message by message; tested).
-        starts = np.flatnonzero(tr.changed).tolist() + [tr.ticks]
         writers = {}
-        for a, b in zip(starts[:-1], starts[1:]):
-            name = observers[int(tr.active[a])]
-            if name not in writers:
-                writers[name] = w.ticks_writer(msgs.lockstep_layout(observers, name))
-            block = writers[name]
-            for lo in range(a, b, _BLOCK):
-                hi = min(b, lo + _BLOCK)
-                if block is None:
-                    for k in range(lo, hi):
-                        for topic, data in tick_messages(clock, k, _tick_values(tr, k),
-                                                         observers):
-                            w.write(topic, int(stamps[k]), data)
-                elif lo == a:
+        for tr in blocks(cfg, _BLOCK):
+            table = np.hstack([tr.values, tr.refs])[:, _tick_columns(tr.observers)]
+            stamps = (tr.start + np.arange(tr.ticks, dtype=np.int64)) * clock.dt_ns
+            # Runs of ticks with one active observer, each written at once (the same
+            # bytes as tick_messages written message by message; tested).
+            cuts = [0] + [j for j in np.flatnonzero(tr.changed).tolist() if j] + [tr.ticks]
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                if a == b:
+                    continue
+                name = observers[int(tr.active[a])]
+                if name not in writers:
+                    writers[name] = w.ticks_writer(msgs.lockstep_layout(observers, name))
+                write = writers[name]
+                if write is None:
+                    for j in range(a, b):
+                        for topic, data in tick_messages(clock, tr.start + j,
+                                                         _tick_values(tr, j), observers):
+                            w.write(topic, int(stamps[j]), data)
+                elif tr.changed[a]:
                     # The swap's String follows its tick's lockstep messages.
-                    block(stamps[a:a + 1], table[a:a + 1])
+                    write(stamps[a:a + 1], table[a:a + 1])
                     w.write('/controller/active_observer', int(stamps[a]),
                             msgs.encode_string(name))
-                    block(stamps[a + 1:hi], table[a + 1:hi])
+                    write(stamps[a + 1:b], table[a + 1:b])
                 else:
-                    block(stamps[lo:hi], table[lo:hi])
-                if progress is not None:
-                    progress(hi, clock.n)
-    if tr.error is not None:
-        raise tr.error
-    return tr.ticks
+                    write(stamps[a:b], table[a:b])
+            done = tr.start + tr.ticks
+            error = tr.error
+            if progress is not None:
+                progress(done, clock.n)
+    if error is not None:
+        raise error
+    return done
 
 
 def _tick_columns(observers):
@@ -250,11 +288,11 @@ def _tick_columns(observers):
     return vals + [4 + 4 * n, 5 + 4 * n]
 
 
-def _tick_values(tr, k):
-    # The on_tick dict of tick k.
-    row = tr.values[k].tolist()
-    r = tr.refs[k].tolist()
+def _tick_values(tr, j):
+    # The on_tick dict of the trace's row j (tick tr.start + j).
+    row = tr.values[j].tolist()
+    r = tr.refs[j].tolist()
     est = {name: tuple(row[4 + 4 * i:8 + 4 * i]) for i, name in enumerate(tr.observers)}
     return {'y': row[0], 'x1': row[1], 'x2': row[2], 'u': row[3], 'r': r[0], 'dr': r[1],
-            'ddr': r[2], 'active': tr.observers[int(tr.active[k])],
-            'changed': bool(tr.changed[k]), 'estimates': est}
+            'ddr': r[2], 'active': tr.observers[int(tr.active[j])],
+            'changed': bool(tr.changed[j]), 'estimates': est}
