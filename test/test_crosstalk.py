@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -117,3 +118,47 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
     assert found in err, err
     assert 1000 <= n < 30000
     assert 'holds %d complete ticks' % n in err, err
+
+
+@pytest.mark.timeout(60)
+def test_a_plant_does_not_step_on_another_graphs_clock(domain):
+    """
+    A /clock already past tick 0 is another graph's: a plant joining it stays put.
+
+    A foreign graph that joins a running one hears that graph's clock (its
+    history too). Stepping on it, its nodes would run ahead of their own clock
+    and publish torques and states for the running graph's ticks.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from rosgraph_msgs.msg import Clock
+    from rosmotor.nodes.base import LOCKSTEP_QOS
+    from rosmotor.nodes.plant import PlantNode
+    from sensor_msgs.msg import JointState
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(domain))
+    try:
+        plant = PlantNode(context=ctx)
+        probe = rclpy.create_node('clock_probe', context=ctx)
+        got = []
+        probe.create_subscription(JointState, '/plant/measurement', lambda m: got.append(
+            m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec), LOCKSTEP_QOS)
+        pub = probe.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
+        for k in (5000, 5001, 0):     # another graph's history, then this graph's tick 0
+            m = Clock()
+            m.clock.sec, m.clock.nanosec = divmod(k * 1000000, 10 ** 9)
+            pub.publish(m)
+        ex = EventsExecutor(context=ctx)
+        ex.add_node(plant)
+        ex.add_node(probe)
+        deadline = time.monotonic() + 30.0
+        while not got and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
+        assert got == [0]
+        assert plant.clock_seen == 0 and plant.next == 1 and plant.foreign_clock
+        ex.shutdown()
+        plant.destroy_node()
+        probe.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -22,6 +22,7 @@ class PlantNode(RosmotorNode):
         self.next = 0            # next tick to compute
         self.clock_seen = -1     # latest tick announced on /clock
         self.torque = {}         # tick -> u
+        self.foreign_clock = False   # said that another graph's clock was heard
         self.pub_y = self.raw_pub('/plant/measurement', msgs.JOINT_STATE)
         self.pub_x = self.raw_pub('/plant/state', msgs.JOINT_STATE)
         self.raw_sub('/clock', msgs.CLOCK, self._on_clock)
@@ -29,6 +30,16 @@ class PlantNode(RosmotorNode):
 
     def _on_clock(self, data):
         k = self.clock_ticks.tick(msgs.decode_clock(data))
+        if self.clock_seen < 0 and k != 0:
+            # This graph's clock starts at tick 0 once every node is up: a first tick
+            # beyond it is another graph's clock (its history, transient-local), and
+            # stepping on it would feed that graph torques and states of this one.
+            if not self.foreign_clock:
+                self.foreign_clock = True
+                self.get_logger().warning(
+                    '/clock is at tick %d before this graph started: another graph\'s '
+                    'clock; not stepping on it' % k)
+            return
         if k > self.clock_seen:
             self.clock_seen = k
         self._step()
