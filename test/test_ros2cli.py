@@ -273,9 +273,19 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
                               timeout=timeout)
 
     def param(verb, *args):
-        # Without the daemon (it would outlive the test); discovery gets a few seconds.
-        return ros2('param', verb, '--no-daemon', '--spin-time', '3', *args)
-    args = ['--duration', '30', '--bag', bag, '--param', 'sim_clock.real_time_factor=1.0']
+        # Without the daemon (it would outlive the test); discovery gets a few seconds, and
+        # on a loaded machine the node's parameter services may take longer to show: ask
+        # again while the command says it did not reach the node.
+        deadline = time.monotonic() + 60.0
+        while True:
+            r = ros2('param', verb, '--no-daemon', '--spin-time', '3', *args)
+            said = r.stdout + r.stderr
+            unreached = ('timed out waiting for parameter services' in said
+                         or 'Node not found' in said)
+            if not unreached or time.monotonic() > deadline:
+                return r
+    # Paced at real time and long enough for slow discovery; the test ends it by Ctrl-C.
+    args = ['--duration', '120', '--bag', bag, '--param', 'sim_clock.real_time_factor=1.0']
     with _launched(ws, domain, args) as p:
         wait_for_ticks(p, 200)
         # Discovery without the daemon takes its time on a loaded machine: ask until all show.
