@@ -635,7 +635,7 @@ def jit_function_parts(fn, arity, name):
 
     ``arity`` gives, per argument of ``fn``, the length of a tuple argument, 0
     for a number, or None for the parameters. The compiled function takes
-    the tuples' elements one by one, then the numbers, in ``fn``'s argument
+    the numbers and the tuples' elements one by one, in ``fn``'s argument
     order, then the parameter attributes it reads; it returns what ``fn``
     returns, computed by the same operations in the same order.
 
