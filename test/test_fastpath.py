@@ -97,7 +97,7 @@ def test_compiled_equals_generic(f, n, m, p):
 
 def test_compiled_path_can_be_switched_off(monkeypatch):
     monkeypatch.setenv('ROSMOTOR_JIT', '0')
-    assert not integrate._jit_enabled()
+    assert not integrate.jit_enabled()
     assert integrate._jit_for(_tuple_params, 2, 1) is None
 
 

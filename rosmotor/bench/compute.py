@@ -106,23 +106,8 @@ def node_ticks(cfg):
     """
     The ticks of ``cfg`` by the components one by one, as the nodes step them.
     """
-    from rosmotor.core.loop import Controller, Plant
-    plant = Plant(cfg['plant'])
-    observers = [registry.make(name, cfg[name]) for name in cfg['controller']['observers']]
-    ctl = Controller(cfg['controller'])
-    u = y_prev = x2_prev = None
-    n = int(round(cfg['sim_clock']['duration'] / cfg['sim_clock']['dt']))
-    for k in range(n):
-        if k:
-            plant.advance(u)
-            for o in observers:
-                o.advance(y_prev, u, x2_prev)
-        y = plant.measure()
-        est = [o.estimate(y) for o in observers]
-        active, _ = ctl.select(k)
-        u = ctl.torque(k, y, est[ctl.observers.index(active)], ctl.reference(k))
-        y_prev, x2_prev = y, plant.x[1]
-    return n
+    from rosmotor.sim.reference import trace
+    return trace(cfg, compiled=False).ticks
 
 
 def first_run():

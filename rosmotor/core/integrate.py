@@ -105,7 +105,7 @@ def rk4(f, t0, x, u, params, dt, substeps):
         if fast is not None:
             try:
                 return fast(t0, x, u, params, dt, substeps)
-            except _jit_errors():
+            except jit_errors():
                 _JIT[(f, n, m)] = None
     fused = _fused_for(f, n, m)
     if fused is not None:
@@ -144,7 +144,7 @@ def stepper(f, params, dt, substeps, n, m):
     if getattr(params, 'ops', None) is SCALAR and _jit_for(f, n, m, flags) is not None:
         compiled, names = _JIT_COMPILED[(f, n, m) + flags]
         args = tuple(getattr(params, a) for a in names)
-        errors = _jit_errors()
+        errors = jit_errors()
         live = [compiled]
 
         def step(t0, x, u):
@@ -512,8 +512,10 @@ _JIT = {}
 _JIT_COMPILED = {}
 
 
-def _jit_errors():
-    # What a first call may raise when numba cannot type or compile the model.
+def jit_errors():
+    """
+    What a first call of a compiled function may raise when numba cannot compile it.
+    """
     import numba.core.errors
     return (numba.core.errors.NumbaError,)
 
@@ -521,7 +523,10 @@ def _jit_errors():
 _JIT_BUILTINS = {'range', 'abs'}
 
 
-def _jit_enabled():
+def jit_enabled():
+    """
+    Whether compiled paths are used: numba is installed and ROSMOTOR_JIT is not 0.
+    """
     if os.environ.get('ROSMOTOR_JIT', '1').strip().lower() in ('0', 'no', 'off', 'false'):
         return False
     try:
@@ -550,8 +555,8 @@ def _jit_op(name, fn):
     raise _NotFusable('op %s' % name)
 
 
-def _jit_check(lines, args, allowed=()):
-    # Every name the function reads is its own, an op, a builtin or ``allowed``.
+def _jit_check(lines, args):
+    # Every name the function reads is its own, an op or a builtin.
     tree = ast.parse('\n'.join(lines))
     stored = set(args)
     loaded = set()
@@ -560,8 +565,8 @@ def _jit_check(lines, args, allowed=()):
             (stored if isinstance(node.ctx, ast.Store) else loaded).add(node.id)
     free = loaded - stored
     free = {v for v in free if not v.startswith(_PRE + 'O_')}
-    if not free <= _JIT_BUILTINS | set(allowed):
-        raise _NotFusable('globals %s' % sorted(free - _JIT_BUILTINS - set(allowed)))
+    if not free <= _JIT_BUILTINS:
+        raise _NotFusable('globals %s' % sorted(free - _JIT_BUILTINS))
 
 
 def _baked(attrs, flags):
@@ -695,20 +700,6 @@ def jit_module(doc, ops, functions):
     return '\n'.join(pre) + '\n'
 
 
-def jit_enabled():
-    """
-    Whether compiled paths are used: numba is installed and ROSMOTOR_JIT is not 0.
-    """
-    return _jit_enabled()
-
-
-def jit_errors():
-    """
-    What a first call of a compiled function may raise when numba cannot compile it.
-    """
-    return _jit_errors()
-
-
 def _jit_source(f, n, m, flags=()):
     names, ops, lines = jit_parts(f, n, m, flags=flags)
     return names, jit_module('RK4 of %s.%s' % (f.__module__, f.__qualname__), ops, [lines])
@@ -770,7 +761,7 @@ def _jit_for(f, n, m, flags=()):
     except KeyError:
         pass
     fn = None
-    if _jit_enabled():
+    if jit_enabled():
         try:
             names, src = _jit_source(f, n, m, flags)
             compiled = _jit_load(src)

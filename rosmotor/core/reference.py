@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 
+from rosmotor.core.integrate import jit_enabled, jit_errors, jit_module, load_jit
+
 
 def paper(t):
     """
@@ -59,7 +61,6 @@ class SumOfSines:
         self.offset = float(offset)
         self.amplitudes = tuple(map(float, amplitudes))
         self.frequencies = tuple(map(float, frequencies))
-        self.terms = tuple(zip(self.amplitudes, self.frequencies))
 
     def __call__(self, t):
         return sum_of_sines(t, self.offset, self.amplitudes, self.frequencies)
@@ -94,7 +95,7 @@ def evaluate(profile, t):
         try:
             compiled(t, out)
             return out[:, 0], out[:, 1], out[:, 2]
-        except _jit_errors():
+        except jit_errors():
             pass
     out = np.array([profile(float(ti)) for ti in t], dtype=float)
     out = out.reshape(-1, 3)
@@ -104,18 +105,11 @@ def evaluate(profile, t):
 _COMPILED = {}
 
 
-def _jit_errors():
-    from rosmotor.core.integrate import jit_errors
-    return jit_errors()
-
-
 def _compiled(profile):
     # ``fill(t, out)`` by the profile's own function, compiled by numba; None without numba.
-    from rosmotor.core.integrate import jit_enabled
     if not (profile is paper or isinstance(profile, SumOfSines)) or not jit_enabled():
         return None
     if 'fill' not in _COMPILED:
-        from rosmotor.core.integrate import jit_module, load_jit
         bind = ['_%s = numba.njit(cache=True)(importlib.import_module(%r).%s)' % (f, __name__, f)
                 for f in ('paper', 'sum_of_sines')]
         fills = [['def fill_paper(t, out):',

@@ -126,9 +126,12 @@ class _PythonRun:
         return values, len(rows), error
 
 
-def blocks(cfg, size):
+def blocks(cfg, size, compiled=True):
     """
     :func:`trace` of ``cfg`` a block of ``size`` ticks at a time (memory bounded).
+
+    ``compiled=False`` steps the components one by one in Python, as the
+    nodes step them (the same floats).
 
     Yields
     ------
@@ -139,16 +142,19 @@ def blocks(cfg, size):
     observers = tuple(cfg['controller']['observers'])
     n = ticks(cfg)
     plant, obs, ctl = _components(cfg)
-    runner = _kernel.start(plant, obs, ctl)
+    runner = _kernel.start(plant, obs, ctl) if compiled else None
+    if runner is None:
+        runner = _PythonRun(plant, obs, ctl)
     for k0 in range(0, n, max(1, int(size))):
         k1 = min(n, k0 + size)
         active, changed = _selections(ctl, k0, k1, observers)
         refs = reference_mod.evaluate(ctl.profile, np.arange(k0, k1) * ctl.dt)
-        res = None if runner is None else runner.step(k0, k1, active, refs)
+        res = runner.step(k0, k1, active, refs)
         if res is None:
+            # numba refused the compiled run (on its first block, when it compiles).
             if k0:
                 raise RuntimeError('the compiled run stopped working at tick %d' % k0)
-            # Fresh components: a compiled attempt that failed has drawn the noise.
+            # Fresh components: the compiled attempt has drawn the noise.
             plant, obs, _ = _components(cfg)
             runner = _PythonRun(plant, obs, ctl)
             res = runner.step(k0, k1, active, refs)
@@ -159,22 +165,22 @@ def blocks(cfg, size):
             return
 
 
-def trace(cfg):
+def trace(cfg, compiled=True):
     """
     Run the closed loop of ``cfg`` (SPEC section 3) and return every tick.
 
     The whole run is compiled when every component has a compiled form (the
     observers' :meth:`~rosmotor.observers.base.Observer.kernel_model`, numba
     installed); otherwise the components step tick by tick in Python. Both
-    compute the same floats as the nodes. :func:`blocks` gives the same ticks
-    a block at a time.
+    compute the same floats as the nodes; ``compiled=False`` takes the second
+    way. :func:`blocks` gives the same ticks a block at a time.
 
     Returns
     -------
     Trace
         The ticks; a divergence ends it early and is kept in ``error``.
     """
-    return next(blocks(cfg, max(1, ticks(cfg))))
+    return next(blocks(cfg, max(1, ticks(cfg)), compiled))
 
 
 def simulate(cfg, on_tick, stop=None):

@@ -226,9 +226,11 @@ def _tick_block_packer(items):
     pack : callable
         ``pack(stamps, doubles)``: the records of ``len(stamps)`` ticks, tick i
         stamped ``stamps[i]`` (int64 array) with the values ``doubles[i]``.
+    sizes : list of int
+        The length of each record of a tick.
     """
     fmt, args, _, _, n = _tick_format(items)
-    one, _ = _tick_packer(items)
+    one, sizes = _tick_packer(items)
     template = np.frombuffer(one(0, 0, 0, [0.0] * n), dtype=np.uint8)
     fields = {'t': [], 'sec': [], 'nsec': []}
     doubles = []
@@ -267,7 +269,7 @@ def _tick_block_packer(items):
         for off, j in doubles:
             buf[:, off:off + 8] = np.ascontiguousarray(values[:, j]).view(np.uint8).reshape(m, 8)
         return buf.tobytes()
-    return pack
+    return pack, sizes
 
 
 def _close_chunk(st):
@@ -542,8 +544,7 @@ class BagWriter:
             return None
         cids = [self._cid[topic] for topic, _ in layout]
         items = [(c, shape) for c, (_, shape) in zip(cids, layout)]
-        pack = _tick_block_packer(items)
-        _, sizes = _tick_packer(items)
+        pack, sizes = _tick_block_packer(items)
         width = sum(sizes)
         append_ticks, room = self._append_ticks, self._room
 
