@@ -18,8 +18,8 @@ import os
 import numpy as np
 
 from rosmotor.core import reference as reference_mod
-from rosmotor.core.models import control, ControlParams
-from rosmotor.core.ops import ARRAY
+from rosmotor.core.loop import control_over
+from rosmotor.core.models import ControlParams
 from rosmotor.observers import registry
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import BagError, Run
@@ -208,9 +208,9 @@ class RunData:
         self.ddr = reference_mod.evaluate(profile, self.t)[2]
         p = cfg['plant']
         self.theta = (float(p['theta1']), float(p['theta2']))
-        cp = ControlParams(ctl['alpha1'], ctl['alpha2'], ctl['vartheta'], ops=ARRAY)
-        self.u_star = control(self.x1, self.x2, self.theta[0], self.theta[1], self.r, self.dr,
-                              self.ddr, cp)
+        cp = ControlParams(float(ctl['alpha1']), float(ctl['alpha2']), float(ctl['vartheta']))
+        self.u_star = control_over(self.x1, self.x2, self.theta[0], self.theta[1], self.r,
+                                   self.dr, self.ddr, cp)
         self.noise = float(p['noise'])
         self.dt = float(cfg['sim_clock']['dt'])
 

@@ -1,8 +1,8 @@
 """
 The paper's mathematics, free of ROS.
 
-Models are functions ``f(t, x, u, params)`` of a state tuple ``x`` and a held
-input tuple ``u``; integrators are kept apart from them (:mod:`.integrate`).
-Every function works on Python floats (single runs, nodes, the reference loop)
-and on numpy arrays of one shape (batch sweeps), through the ``ops`` argument.
+Models are plain functions ``f(t, x, u, params)`` over floats (``math``); RK4 is
+kept apart from them (:mod:`.integrate`); :mod:`.loop` holds each component's
+step and the tick of SPEC section 3. numba compiles them as they are written
+(:mod:`.jit`); Python runs the same functions with the same floats.
 """

@@ -3,18 +3,19 @@ The extended Kalman filter of SPEC section 1: model, covariance predict, update.
 
 State z = (x1, x2, theta1, theta2) with the covariance P, a symmetric 4x4
 matrix kept as its upper triangle ``(P11, P12, P13, P14, P22, P23, P24, P33,
-P34, P44)``. The model functions take an ``ops`` namespace inside their
-parameters, as those of :mod:`rosmotor.core.models`: the same code runs on
-Python floats (:data:`~rosmotor.core.ops.SCALAR`, one run) and elementwise on
-numpy arrays (:data:`~rosmotor.core.ops.ARRAY`, a batch of runs). The matrix
-products are written out on the ten entries of P, exploiting the sparsity of
-Phi = I + dt*A(z) and of H = [1, 0, 0, 0]. The observer built on them is the
-plugin :mod:`rosmotor.observers.ekf`.
+P34, P44)``. The matrix products are written out on the ten entries of P,
+exploiting the sparsity of Phi = I + dt*A(z) and of H = [1, 0, 0, 0]. Plain
+functions over floats, as :mod:`rosmotor.core.models`; the observer built on
+them is the plugin :mod:`rosmotor.observers.ekf`, whose state is ``x = z + P``
+(14 numbers) and whose step is :func:`ekf_advance` and :func:`ekf_output`.
 """
-from typing import Any, NamedTuple
+import math
+from typing import Any, NamedTuple, Tuple
 
-from rosmotor.core.integrate import rk4
-from rosmotor.core.ops import SCALAR
+import numpy as np
+
+from rosmotor.core.integrate import rk4_of
+from rosmotor.core.jit import jitable
 
 P_NAMES = ('P11', 'P12', 'P13', 'P14', 'P22', 'P23', 'P24', 'P33', 'P34', 'P44')
 
@@ -28,33 +29,34 @@ class EKFParams(NamedTuple):
     dt*diag(q) are formed.
     """
 
-    q: Any
-    r: Any
-    vartheta: Any
-    dt: Any
-    ops: Any = SCALAR
+    q: Tuple[float, float, float, float]
+    r: float
+    vartheta: float
+    dt: float
 
 
-def ekf_f(t, z, u, p):
+@jitable
+def ekf_f(t: float, z: Any, u: Tuple[float], p: EKFParams) -> Tuple[float, float, float, float]:
     """
     The EKF's model z' = f(z, u): the plant with the parameters as constant states.
 
     ``z = (x1, x2, theta1, theta2)``, ``u = (torque,)``.
     """
     x2 = z[1]
-    return (x2, -z[2] * x2 - z[3] * p.ops.tanh(p.vartheta * x2) + u[0], 0.0, 0.0)
+    return (x2, -z[2] * x2 - z[3] * math.tanh(p.vartheta * x2) + u[0], 0.0, 0.0)
 
 
-def ekf_covariance_predict(z, P, p):
+@jitable
+def ekf_covariance_predict(z: Any, P: Any, p: EKFParams) -> Tuple[float, ...]:
     """
     P <- Phi P Phi^T + dt*diag(q) with Phi = I + dt*A(z).
 
     Parameters
     ----------
-    z : tuple
+    z : sequence of float
         ``(x1, x2, theta1, theta2)`` at which A is evaluated (the posterior of
         the previous tick).
-    P : tuple
+    P : sequence of float
         Upper triangle of P, ordered as :data:`P_NAMES`.
     p : EKFParams
         Parameters.
@@ -64,10 +66,11 @@ def ekf_covariance_predict(z, P, p):
     tuple
         Upper triangle of the predicted P.
     """
-    p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = P
+    p11, p12, p13, p14, p22 = P[0], P[1], P[2], P[3], P[4]
+    p23, p24, p33, p34, p44 = P[5], P[6], P[7], P[8], P[9]
     x2, th1, th2 = z[1], z[2], z[3]
     dt, vt, q = p.dt, p.vartheta, p.q
-    tz = p.ops.tanh(vt * x2)
+    tz = math.tanh(vt * x2)
     # The only rows of Phi other than identity rows: [1, dt, 0, 0] and [0, f22, f23, f24].
     f22 = 1.0 + dt * (-th1 - th2 * vt * (1.0 - tz * tz))
     f23 = dt * -x2
@@ -93,38 +96,9 @@ def ekf_covariance_predict(z, P, p):
             p44 + dt * q[3])
 
 
-def ekf_predict(t0, z, P, u, p, substeps):
-    """
-    Predict over [t0, t0 + dt] with u held.
-
-    Phi comes from the incoming (posterior) z; the mean is integrated by
-    ``substeps`` RK4 steps of :func:`ekf_f`.
-
-    Parameters
-    ----------
-    t0 : float
-        Start of the control period.
-    z : tuple
-        Posterior mean of the previous tick.
-    P : tuple
-        Posterior covariance (upper triangle) of the previous tick.
-    u : tuple
-        ``(torque,)`` held over the period.
-    p : EKFParams
-        Parameters.
-    substeps : int
-        RK4 steps per control period.
-
-    Returns
-    -------
-    tuple
-        ``(z, P)``, the prior of the next tick.
-    """
-    P = ekf_covariance_predict(z, P, p)
-    return rk4(ekf_f, t0, z, u, p, p.dt, substeps), P
-
-
-def ekf_update(z, P, y, p):
+@jitable
+def ekf_update(z: Any, P: Any, y: float, p: EKFParams) -> Tuple[Tuple[float, ...],
+                                                              Tuple[float, ...]]:
     """
     Measurement update with y (H = [1, 0, 0, 0]) in Joseph form.
 
@@ -134,11 +108,11 @@ def ekf_update(z, P, y, p):
 
     Parameters
     ----------
-    z : tuple
+    z : sequence of float
         Prior mean.
-    P : tuple
+    P : sequence of float
         Prior covariance (upper triangle).
-    y : float or numpy.ndarray
+    y : float
         Measurement y_k.
     p : EKFParams
         Parameters (``r``).
@@ -148,7 +122,8 @@ def ekf_update(z, P, y, p):
     tuple
         ``(z, P)``, the posterior.
     """
-    p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = P
+    p11, p12, p13, p14, p22 = P[0], P[1], P[2], P[3], P[4]
+    p23, p24, p33, p34, p44 = P[5], P[6], P[7], P[8], P[9]
     r = p.r
     s = p11 + r
     k1, k2, k3, k4 = p11 / s, p12 / s, p13 / s, p14 / s
@@ -182,30 +157,48 @@ def ekf_update(z, P, y, p):
     return (z[0] + k1 * e, z[1] + k2 * e, z[2] + k3 * e, z[3] + k4 * e), P
 
 
-# -- the whole state, as the observer keeps it: x = z + P (14 numbers) -------
+_mean_rk4 = rk4_of(ekf_f)
 
 
-def ekf_prior_covariance(x, p):
+def ekf_predict(t0: float, z: Any, P: Any, u: Tuple[float], p: EKFParams,
+                substeps: int) -> Tuple[Tuple[float, ...], Tuple[float, ...]]:
     """
-    The prior's P over the next control period, from the posterior state ``x = z + P``.
+    Predict over [t0, t0 + dt] with u held: ``(z, P)``, the prior of the next tick.
+
+    Phi comes from the incoming (posterior) z; the mean is integrated by
+    ``substeps`` RK4 steps of :func:`ekf_f` (:func:`ekf_advance` on tuples).
     """
-    p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = ekf_covariance_predict(
-        (x[0], x[1], x[2], x[3]), (x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12],
-                                   x[13]), p)
-    return p11, p12, p13, p14, p22, p23, p24, p33, p34, p44
+    x = np.array(tuple(z) + tuple(P), dtype=float)
+    ekf_advance(x, p, t0, 0.0, u[0], 0.0, p.dt, substeps)
+    v = x.tolist()
+    return tuple(v[:4]), tuple(v[4:])
 
 
-def ekf_posterior(x, y, p):
-    """
-    The posterior state ``z + P`` after the update of the prior state ``x`` with y.
-    """
-    z, P = ekf_update((x[0], x[1], x[2], x[3]),
-                      (x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12], x[13]), y, p)
-    return z + P
+# -- the observer's step on its whole state x = z + P (14 numbers) ----------
 
 
-def ekf_estimate(x, y, p):
+@jitable
+def ekf_advance(x: Any, p: EKFParams, t0: float, y_prev: float, u_prev: float,
+                x2_prev: float, dt: float, substeps: int) -> None:
     """
-    The estimate ``(xh1, xh2, th1, th2)``: the mean of the posterior state ``x``.
+    Predict over one control period in place: P from the posterior z, then z by RK4.
     """
-    return x[0], x[1], x[2], x[3]
+    P = ekf_covariance_predict(x, x[4:], p)
+    _mean_rk4(t0, x, (u_prev,), p, dt, substeps)
+    for i in range(10):
+        x[4 + i] = P[i]
+
+
+@jitable
+def ekf_output(k: int, x: Any, p: EKFParams, y: float, est: Any) -> None:
+    """
+    The update with y_k in place (at tick 0 the prior's x1 is y_0); the estimate is its mean.
+    """
+    if k == 0:
+        x[0] = y
+    z, P = ekf_update(x, x[4:], y, p)
+    for i in range(4):
+        x[i] = z[i]
+        est[i] = z[i]
+    for i in range(10):
+        x[4 + i] = P[i]

@@ -7,22 +7,36 @@ draws (tested) at a fraction of the cost.
 """
 import numpy as np
 
+from rosmotor.core.jit import jitable
+
 MODELS = ('paper', 'gaussian')
 _BLOCK = 4096
 
 
-def paper_measurement(x1, d, a):
+@jitable
+def paper_measurement(x1: float, d: float, a: float) -> float:
     """
     y = x1 + a*x1*d, d ~ U[-1, 1]: the paper's multiplicative noise.
     """
     return x1 + a * x1 * d
 
 
-def gaussian_measurement(x1, d, a):
+@jitable
+def gaussian_measurement(x1: float, d: float, a: float) -> float:
     """
     y = x1 + a*d, d ~ N(0, 1).
     """
     return x1 + a * d
+
+
+@jitable
+def measure(kind: int, x1: float, d: float, a: float) -> float:
+    """
+    The measurement of noise model ``kind`` (its index in :data:`MODELS`).
+    """
+    if kind == 0:
+        return paper_measurement(x1, d, a)
+    return gaussian_measurement(x1, d, a)
 
 
 #: The measurement of each noise model, from x1, the draw d and the amplitude a.
@@ -47,6 +61,7 @@ class Noise:
         if model not in MODELS:
             raise ValueError('unknown noise model %r (%s)' % (model, ', '.join(MODELS)))
         self.model = model
+        self.kind = MODELS.index(model)
         self.amplitude = float(amplitude)
         self._rng = np.random.default_rng(int(seed))
         self._block = []
@@ -60,18 +75,23 @@ class Noise:
             self._block = self._rng.standard_normal(size=_BLOCK).tolist()
         self._i = 0
 
-    def _draw(self):
+    def draw(self):
+        """
+        The next draw (the one :meth:`sample` would consume).
+        """
         if self._i == len(self._block):
             self._refill()
         v = self._block[self._i]
         self._i += 1
         return v
 
+    _draw = draw
+
     def sample(self, x1):
         """
         Return the measurement y_k = x1 + n_k (consumes one draw).
         """
-        return self._measure(x1, self._draw(), self.amplitude)
+        return self._measure(x1, self.draw(), self.amplitude)
 
     def draws(self, n):
         """

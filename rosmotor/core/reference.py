@@ -5,13 +5,15 @@ Each profile maps a float time to ``(r, dr, ddr)``; :func:`evaluate` applies
 one to an array of times.
 """
 import math
+from typing import Any, Callable, Sequence, Tuple
 
 import numpy as np
 
-from rosmotor.core.integrate import jit_enabled, jit_errors, jit_module, load_jit
+from rosmotor.core.jit import Compiled, jitable
 
 
-def paper(t):
+@jitable
+def paper(t: float) -> Tuple[float, float, float]:
     """
     The paper's reference: a step at 0, a step at 50 s and a ramp on [90, 110).
     """
@@ -29,14 +31,16 @@ class Constant:
     Constant reference ``r = value``.
     """
 
-    def __init__(self, value):
+    def __init__(self, value: float):
         self.value = float(value)
 
-    def __call__(self, t):
+    def __call__(self, t: float) -> Tuple[float, float, float]:
         return self.value, 0.0, 0.0
 
 
-def sum_of_sines(t, offset, amplitudes, frequencies):
+@jitable
+def sum_of_sines(t: float, offset: float, amplitudes: Any,
+                 frequencies: Any) -> Tuple[float, float, float]:
     """
     ``offset + sum a_i sin(w_i t)`` and its two derivatives at t.
     """
@@ -55,18 +59,20 @@ class SumOfSines:
     Persistently exciting reference ``r = offset + sum a_i sin(w_i t)``.
     """
 
-    def __init__(self, offset, amplitudes, frequencies):
+    def __init__(self, offset: float, amplitudes: Sequence[float],
+                 frequencies: Sequence[float]):
         if len(amplitudes) != len(frequencies):
             raise ValueError('sines: amplitudes and frequencies differ in length')
         self.offset = float(offset)
         self.amplitudes = tuple(map(float, amplitudes))
         self.frequencies = tuple(map(float, frequencies))
 
-    def __call__(self, t):
+    def __call__(self, t: float) -> Tuple[float, float, float]:
         return sum_of_sines(t, self.offset, self.amplitudes, self.frequencies)
 
 
-def make(kind, value=1.0, amplitudes=(), frequencies=()):
+def make(kind: str, value: float = 1.0, amplitudes: Sequence[float] = (),
+         frequencies: Sequence[float] = ()) -> Callable:
     """
     Build a profile by name: ``paper``, ``constant`` or ``sines``.
     """
@@ -79,7 +85,26 @@ def make(kind, value=1.0, amplitudes=(), frequencies=()):
     raise ValueError('unknown reference %r (paper, constant, sines)' % (kind,))
 
 
-def evaluate(profile, t):
+def fill_paper(t: Any, out: Any) -> None:
+    """
+    ``out[i] = paper(t[i])``.
+    """
+    for i in range(len(t)):
+        out[i, 0], out[i, 1], out[i, 2] = paper(t[i])
+
+
+def fill_sines(t: Any, out: Any, offset: float, amplitudes: Any, frequencies: Any) -> None:
+    """
+    ``out[i] = sum_of_sines(t[i], ...)``.
+    """
+    for i in range(len(t)):
+        out[i, 0], out[i, 1], out[i, 2] = sum_of_sines(t[i], offset, amplitudes, frequencies)
+
+
+_FILL = {}
+
+
+def evaluate(profile: Callable, t: Any) -> Tuple[Any, Any, Any]:
     """
     Evaluate ``profile`` on an array of times: three arrays ``r, dr, ddr``.
 
@@ -89,41 +114,18 @@ def evaluate(profile, t):
     t = np.ascontiguousarray(t, dtype=float)
     if isinstance(profile, Constant):
         return np.full(t.shape, profile.value), np.zeros(t.shape), np.zeros(t.shape)
-    compiled = _compiled(profile)
-    if compiled is not None:
-        out = np.empty((len(t), 3))
-        try:
-            compiled(t, out)
-            return out[:, 0], out[:, 1], out[:, 2]
-        except jit_errors():
-            pass
-    out = np.array([profile(float(ti)) for ti in t], dtype=float)
-    out = out.reshape(-1, 3)
+    out = np.empty((len(t), 3))
+    if profile is paper:
+        _fill(fill_paper)(t, out)
+    elif isinstance(profile, SumOfSines):
+        _fill(fill_sines)(t, out, profile.offset, np.array(profile.amplitudes),
+                          np.array(profile.frequencies))
+    else:
+        out = np.array([profile(float(ti)) for ti in t], dtype=float).reshape(-1, 3)
     return out[:, 0], out[:, 1], out[:, 2]
 
 
-_COMPILED = {}
-
-
-def _compiled(profile):
-    # ``fill(t, out)`` by the profile's own function, compiled by numba; None without numba.
-    if not (profile is paper or isinstance(profile, SumOfSines)) or not jit_enabled():
-        return None
-    if 'fill' not in _COMPILED:
-        bind = ['_%s = numba.njit(cache=True)(importlib.import_module(%r).%s)' % (f, __name__, f)
-                for f in ('paper', 'sum_of_sines')]
-        fills = [['def fill_paper(t, out):',
-                  '    for i in range(len(t)):',
-                  '        out[i, 0], out[i, 1], out[i, 2] = _paper(t[i])'],
-                 ['def fill_sines(t, out, offset, amplitudes, frequencies):',
-                  '    for i in range(len(t)):',
-                  '        out[i, 0], out[i, 1], out[i, 2] = _sum_of_sines(',
-                  '            t[i], offset, amplitudes, frequencies)']]
-        mod = load_jit(jit_module('Reference profiles over arrays of times', bind, fills),
-                       'reference')
-        _COMPILED['fill'] = mod.fill_paper, mod.fill_sines
-    fill_paper, fill_sines = _COMPILED['fill']
-    if profile is paper:
-        return fill_paper
-    a, w = np.array(profile.amplitudes), np.array(profile.frequencies)
-    return lambda t, out: fill_sines(t, out, profile.offset, a, w)
+def _fill(fn: Callable) -> Compiled:
+    if fn not in _FILL:
+        _FILL[fn] = Compiled(fn, 'the reference profile')
+    return _FILL[fn]

@@ -1,21 +1,35 @@
 """
-The observer interface: what a plugin declares and the two calls of a control period.
+The observer interface: what a plugin declares, and its step, written once.
 
 A subclass of :class:`Observer` declares its parameters, its states and what it
-needs each tick, and implements SPEC section 3, step 2:
+needs each tick, and gives SPEC section 3, step 2 as two plain functions over
+floats (``math``), which numba compiles where it can:
 
-- ``advance(y_prev, u_prev, x2_prev)`` integrates its state over
-  [t_{k-1}, t_k] with y_{k-1}, u_{k-1} (and, if it needs it, the true
-  x2(t_{k-1})) held;
-- ``estimate(y)`` returns ``(xh1, xh2, th1, th2)`` at t_k, after its output
-  map or measurement update with y_k. It is called exactly once per tick.
+- ``advance(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps)`` integrates the
+  state array ``x`` in place over [t0, t0 + dt] with y_{k-1}, u_{k-1} and the
+  true x2(t_{k-1}) held (:func:`rosmotor.core.integrate.rk4_of` gives RK4);
+- ``output(k, x, p, y, est)`` writes ``(xh1, xh2, th1, th2)`` at t_k into
+  ``est``, after its output map or measurement update with y_k (a filter
+  updates ``x`` in place).
+
+``p`` is what :meth:`Observer.params` returns (a NamedTuple of floats) and the
+state at tick 0 what :meth:`Observer.initial` returns. The same two functions
+serve the node, the reference loop, batches and replay: compiled by numba, or
+in Python with one line that says why. rosmotor checks the state and the
+estimate after each call; a non-finite value stops the run with one line that
+names the observer, the tick and the variable.
 
 Everything else (the parameter schema and YAML section, the node and its
-topics, the controller's choices, the batch, the metrics and the report
-labels) is derived from these declarations.
+topics, the controller's choices, the metrics and the report labels) is
+derived from these declarations.
 """
 import math
-from typing import Any, NamedTuple, Optional, Tuple
+from typing import Any, Callable, ClassVar, Dict, NamedTuple, Optional, Sequence, Tuple
+
+import numpy as np
+
+from rosmotor.core.loop import check_finite, compiled, DivergenceError, ESTIMATE
+from rosmotor.core.loop import observer_step_of
 
 from rosmotor.errors import RosmotorError
 
@@ -85,52 +99,6 @@ class ObserverParam(NamedTuple):
         return None
 
 
-#: The names of an estimate's four values.
-ESTIMATE = ('xh1', 'xh2', 'th1', 'th2')
-
-
-class KernelModel(NamedTuple):
-    """
-    An observer as plain model functions, for the compiled whole-run loop.
-
-    The loop integrates ``f`` by the nodes' RK4 and evaluates ``output``, both
-    compiled from their own source (:mod:`rosmotor.core.integrate`), so it
-    computes what ``advance`` and ``estimate`` compute, bit for bit; an
-    observer that declares none runs on the Python loop.
-
-    Attributes
-    ----------
-    f : callable
-        The model ``f(t, x, u, params)``, straight-line code (the form of
-        :mod:`rosmotor.core.models`), over the observer's state ``x``.
-    params : object
-        Its parameters (scalar ops), read once.
-    inputs : tuple of str
-        The held inputs ``f`` takes, in order, each ``'y'``, ``'u'`` or ``'x2'``
-        (y_{k-1}, u_{k-1}, the true x2(t_{k-1})).
-    output : callable
-        ``output(x, y, params) -> (xh1, xh2, th1, th2)``, straight-line code:
-        what ``estimate(y)`` returns.
-    integrated : int, optional
-        How many leading states ``f`` integrates (None: all of them).
-    predict : callable, optional
-        ``predict(x, params)``: the other states at the end of the control
-        period, from the state at its start (a filter's covariance).
-    update : callable, optional
-        ``update(x, y, params) -> x``: the measurement update with y_k, before
-        ``output`` (a filter's posterior); the state keeps it.
-    start : callable, optional
-        ``start(x, y) -> x`` in Python: the state at tick 0 once y_0 is known.
-    """
-
-    f: Any
-    params: Any
-    inputs: Tuple[str, ...]
-    output: Any
-    integrated: Optional[int] = None
-    predict: Any = None
-    update: Any = None
-    start: Any = None
 
 
 class Observer:
@@ -146,6 +114,10 @@ class Observer:
         and ``vartheta``, shared by the whole graph.
     states : tuple of str
         Names of its state variables (divergence messages name them).
+    advance, output : staticmethod
+        Its step, as the module docstring says.
+    output_updates_state : bool
+        Whether ``output`` changes the state (a filter's update).
     needs_true_state : bool
         Whether ``advance`` needs the true x2(t_{k-1}); :meth:`uses_true_state`
         may decide it from the configuration instead.
@@ -154,97 +126,146 @@ class Observer:
     colour : str, optional
         Its colour in figures.
 
-    The constructor takes the node configuration: ``{name: value}`` with its
-    parameters and ``dt``, ``substeps``, ``vartheta``.
+    Methods to implement: :meth:`params` and :meth:`initial`. The constructor
+    takes the node configuration: ``{name: value}`` with its parameters and
+    ``dt``, ``substeps``, ``vartheta``.
     """
 
-    label = None
-    parameters = {}
-    states = ()
-    needs_true_state = False
-    order = 100
+    label: ClassVar[Optional[str]] = None
+    parameters: ClassVar[Dict[str, ObserverParam]] = {}
+    states: ClassVar[Tuple[str, ...]] = ()
+    advance_state: ClassVar[Optional[Callable[..., None]]] = None
+    output: ClassVar[Optional[Callable[..., None]]] = None
+    output_updates_state: ClassVar[bool] = False
+    needs_true_state: ClassVar[bool] = False
+    order: ClassVar[int] = 100
     #: Colour in figures (None: one of a palette).
-    colour = None
+    colour: ClassVar[Optional[str]] = None
     #: Whether ``rosmotor paper`` runs it (rosmotor's own observers).
-    paper = False
+    paper: ClassVar[bool] = False
     #: Set by the registry: the node name (entry-point name).
-    name = None
+    name: ClassVar[Optional[str]] = None
 
-    def __init__(self, c):
+    def __init__(self, c: Dict[str, Any]):
         self.c = c
-        self.dt, self.substeps = c['dt'], c['substeps']
+        self.dt, self.substeps = float(c['dt']), int(c['substeps'])
         self.k = 0
         self.needs_state = self.uses_true_state(c)
+        self.p = self.params(c)
+        self.state = np.array(self.initial(c), dtype=float)
+        if len(self.state) != len(self.states):
+            raise ObserverError('observer %s: initial() gives %d values for %d states'
+                                % (self.name, len(self.state), len(self.states)))
+        self.est = np.zeros(4)
+        self._estimated: Optional[Tuple[int, float]] = None    # (tick, y) of the estimate
+        self._prior = self.state.copy()
+
+    def params(self, c: Dict[str, Any]) -> Any:
+        """
+        The parameters ``p`` its functions take (a NamedTuple or tuple of floats).
+        """
+        raise NotImplementedError
+
+    def initial(self, c: Dict[str, Any]) -> Sequence[float]:
+        """
+        Its state at tick 0 (before y_0), one float per name of :attr:`states`.
+        """
+        raise NotImplementedError
 
     @classmethod
-    def uses_true_state(cls, c):
+    def uses_true_state(cls, c: Dict[str, Any]) -> bool:
         """
         Whether this configuration needs the true x2(t_{k-1}) each tick.
         """
         return cls.needs_true_state
 
     @classmethod
-    def array_model(cls, cfgs):
+    def step_function(cls) -> Callable[..., int]:
         """
-        The observer over numpy arrays for a batch of configurations, or None.
-
-        An observer that returns None is still swept, one run at a time.
+        Its step (:func:`rosmotor.core.loop.observer_step_of` of its two functions).
         """
-        return None
+        advance, output = cls.advance_state, cls.output
+        if advance is None or output is None:
+            raise ObserverError('observer %s declares no advance_state and output functions'
+                                % cls.name)
+        return observer_step_of(advance, output)
 
-    def kernel_model(self):
+    def compiled_step(self) -> Any:
         """
-        This observer as a :class:`KernelModel` (its state is ``self.x``), or None.
-
-        With None, runs that include it take the Python loop (slower, same numbers).
+        The step as called from Python: compiled once per observer class.
         """
-        return None
+        return compiled(self.step_function(), 'observer %s' % self.name, self.p)
 
-    def advance(self, y_prev, u_prev, x2_prev=None):
+    @property
+    def x(self) -> Tuple[float, ...]:
+        """
+        The state: the posterior of the current tick once estimated, else the prior.
+        """
+        return tuple(self.state.tolist())
+
+    def _call(self, k: int, y_prev: float, u_prev: float, x2_prev: Optional[float], y: float,
+              do_advance: bool, do_output: bool) -> None:
+        code = self.compiled_step()(
+            k, self.state, self.p, float(y_prev), float(u_prev),
+            0.0 if x2_prev is None else float(x2_prev), float(y), self.dt, self.substeps,
+            self.est, do_advance, do_output)
+        if code >= 0:
+            raise self.divergence(k, code)
+
+    def divergence(self, k: int, code: int) -> DivergenceError:
+        """
+        The error for the step's ``code`` at tick k, naming the first non-finite value.
+        """
+        names, values = (ESTIMATE, self.est) if code == 2 else (self.states, self.state)
+        try:
+            check_finite(self.name, k, names, values.tolist(), self.dt)
+        except DivergenceError as e:
+            return e
+        return DivergenceError(self.name, k, names[0], float('nan'), self.dt)
+
+    def advance(self, y_prev: float, u_prev: float, x2_prev: Optional[float] = None) -> int:
         """
         Integrate over [t_{k-1}, t_k] with the held inputs; returns the new tick.
-        """
-        raise NotImplementedError
 
-    def estimate(self, y):
+        A filter first updates with y_{k-1} = ``y_prev`` unless :meth:`estimate`
+        has already done so at that tick.
+        """
+        if self.output_updates_state and self._estimated != (self.k, y_prev):
+            self.estimate(y_prev)
+        self._call(self.k + 1, y_prev, u_prev, x2_prev, 0.0, True, False)
+        self.k += 1
+        return self.k
+
+    def estimate(self, y: float) -> Tuple[float, float, float, float]:
         """
         ``(xh1, xh2, th1, th2)`` at the current tick, from the measurement y_k.
+
+        A second call at the same tick starts again from the same state, so
+        it returns the same numbers for the same y.
         """
-        raise NotImplementedError
+        if self._estimated is not None and self._estimated[0] == self.k:
+            self.state[:] = self._prior
+        else:
+            self._prior[:] = self.state
+        self._call(self.k, 0.0, 0.0, None, y, False, True)
+        self._estimated = (self.k, y)
+        e = self.est.tolist()
+        return e[0], e[1], e[2], e[3]
 
-
-class ArrayModel(NamedTuple):
-    """
-    An observer as an ODE over numpy arrays, for the vectorised batch.
-
-    Attributes
-    ----------
-    f : callable
-        The model ``f(t, x, u, params)`` (the same function the scalar observer uses).
-    x0 : list of numpy.ndarray
-        Initial state, one array (one element per run) per state.
-    params : callable
-        ``params(idx)``: the model's parameters for the runs ``idx`` (None: all),
-        evaluated with :data:`rosmotor.core.ops.ARRAY`.
-    inputs : callable
-        ``inputs(y, u, x2)``: the tuple of held inputs ``f`` takes.
-    output : callable
-        ``output(x, y, params)``: ``(xh1, xh2, th1, th2)`` from the state rows and y_k.
-    """
-
-    f: Any
-    x0: Any
-    params: Any
-    inputs: Any
-    output: Any
-
-
-def per_run(cfgs, node, name, index=None):
-    """
-    ``node.name`` of every configuration: a float if all agree, else an array (one per run).
-    """
-    import numpy as np
-    vals = [c[node][name] if index is None else c[node][name][index] for c in cfgs]
-    if all(v == vals[0] for v in vals):
-        return float(vals[0])
-    return np.array(vals, dtype=float)
+    def tick(self, k: int, y_prev: float, u_prev: float, x2_prev: Optional[float],
+             y: float) -> Tuple[float, float, float, float]:
+        """
+        Tick k in one call of the step: advance (k > 0), then the estimate with y_k.
+        """
+        if self.output_updates_state:
+            # Two calls, so that a second estimate() starts from the prior.
+            self._call(k, y_prev, u_prev, x2_prev, 0.0, True, False)
+            self.k = k
+            self._estimated = None
+            return self.estimate(y)
+        self._call(k, y_prev, u_prev, x2_prev, y, True, True)
+        self._prior[:] = self.state
+        self.k = k
+        self._estimated = (k, y)
+        e = self.est.tolist()
+        return e[0], e[1], e[2], e[3]

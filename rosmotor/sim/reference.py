@@ -10,9 +10,9 @@ import numpy as np
 
 from rosmotor.config import ticks
 from rosmotor.core import reference as reference_mod
-from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
+from rosmotor.core.jit import Compiled, jit_enabled, say
+from rosmotor.core.loop import check_finite, Clock, Controller, DivergenceError, Plant, run_of
 from rosmotor.observers import registry
-from rosmotor.sim import _kernel
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import BagWriter
 
@@ -84,54 +84,100 @@ def _selections(ctl, k0, k1, observers):
     return active, changed
 
 
-class _PythonRun:
+def _pairs(items):
+    # (a, (b, (c, ()))): the observers' parameters, of different types, for the run.
+    out = ()
+    for p in reversed(items):
+        out = (p, out)
+    return out
+
+
+_RUNS = {}
+
+
+def _compiled_run(steps, obs, plant, ctl):
+    # The compiled run of these observer steps, one per set of steps (and parameter types).
+    key = tuple(steps) + tuple(type(o.p) for _, o in obs)
+    if key not in _RUNS:
+        names = ', '.join(name for name, _ in obs)
+
+        def refused(reason):
+            # Name the observers numba cannot compile (their own lines), else the run.
+            culprits = [name for name, o in obs if not _compiles(o)]
+            if not culprits:
+                say('the run of plant, %s and controller runs in Python: numba cannot '
+                    'compile it (%s)' % (names, reason))
+        _RUNS[key] = Compiled(run_of(steps), 'the run of plant, %s and controller' % names,
+                              (plant.p, ctl.p) + tuple(o.p for _, o in obs), refused)
+    return _RUNS[key]
+
+
+def _compiles(o):
+    # Whether numba compiles the observer's step (one scratch call on copies).
+    step = o.compiled_step()
+    step(0, o.state.copy(), o.p, 0.0, 0.0, 0.0, 0.0, o.dt, o.substeps, np.zeros(4), False,
+         False)
+    return step.reason is None
+
+
+class _Run:
     """
-    The components tick by tick (an observer without a compiled form), a block at a time.
+    The components' ticks by the run of :func:`rosmotor.core.loop.run_of`, a block at a time.
+
+    The states stay in the components' arrays (updated in place), the held inputs
+    in ``held``, so consecutive blocks compute what one block would.
     """
 
-    def __init__(self, plant, obs, ctl):
+    def __init__(self, plant, obs, ctl, compiled=True):
         self.plant, self.obs, self.ctl = plant, obs, ctl
-        self.u = self.y_prev = self.x2_prev = None
+        steps = [o.step_function() for _, o in obs]
+        self.fn = _compiled_run(steps, obs, plant, ctl) if compiled else run_of(steps)
+        self.xs = tuple(o.state for _, o in obs)
+        self.ps = _pairs([o.p for _, o in obs])
+        self.ests = np.zeros((len(obs), 4))
+        self.held = np.zeros(3)
 
     def step(self, k0, k1, active, refs):
-        plant, obs, ctl = self.plant, self.obs, self.ctl
-        rows = []
-        refs = np.column_stack(refs).tolist()
-        active = active.tolist()
-        u, y_prev, x2_prev = self.u, self.y_prev, self.x2_prev
-        error = None
+        """
+        Ticks ``k0 .. k1 - 1``: ``(values, ticks, error)``, rows valid up to ``ticks``.
+        """
+        plant, m = self.plant, k1 - k0
+        draws = plant.noise.draws(m)
+        out = np.full((m, 4 + 4 * len(self.obs)), np.nan)
+        k, code = self.fn(k0, k1, plant.state, plant.p, draws, plant.noise.amplitude,
+                          plant.noise.kind, self.xs, self.ps, self.ests, self.held,
+                          np.ascontiguousarray(active, dtype=np.int64), refs[0], refs[1],
+                          refs[2], self.ctl.p, plant.dt, plant.substeps, out)
+        if code < 0:
+            return out, m, None
+        error = self._error(k, code, out[k - k0])
+        out[k - k0:] = np.nan
+        return out, k - k0, error
+
+    def _error(self, k, code, row):
+        # The DivergenceError of the run's code at tick k (the values are where it left them).
+        n = len(self.obs)
+        if code == 0:
+            node, names, values = 'plant', Plant.NAMES, self.plant.x
+        elif code == 1:
+            node, names, values = 'plant', ('y',), (row[0],)
+        elif code == 2 + 3 * n:
+            node, names, values = 'controller', ('u',), (row[3],)
+        else:
+            i, c = divmod(code - 2, 3)
+            return self.obs[i][1].divergence(k, c)
         try:
-            for k in range(k0, k1):
-                if k:
-                    plant.advance(u)
-                y = plant.measure()
-                x1, x2 = plant.x
-                row = [y, x1, x2, 0.0]
-                est = []
-                for name, o in obs:
-                    if k:
-                        o.advance(y_prev, u, x2_prev)
-                    est.append(o.estimate(y))
-                    row += est[-1]
-                u = ctl.torque(k, y, est[active[k - k0]], refs[k - k0])
-                row[3] = u
-                rows.append(row)
-                y_prev, x2_prev = y, x2
+            check_finite(node, k, names, tuple(float(v) for v in values), self.plant.dt)
         except DivergenceError as e:
-            error = e
-        self.u, self.y_prev, self.x2_prev = u, y_prev, x2_prev
-        values = np.full((k1 - k0, 4 + 4 * len(obs)), np.nan)
-        if rows:
-            values[:len(rows)] = rows
-        return values, len(rows), error
+            return e
+        raise RuntimeError('the run ended at tick %d without a non-finite value' % k)
 
 
 def blocks(cfg, size, compiled=True):
     """
     :func:`trace` of ``cfg`` a block of ``size`` ticks at a time (memory bounded).
 
-    ``compiled=False`` steps the components one by one in Python, as the
-    nodes step them (the same floats).
+    ``compiled=False`` runs the same run in Python (the same floats).
 
     Yields
     ------
@@ -142,23 +188,12 @@ def blocks(cfg, size, compiled=True):
     observers = tuple(cfg['controller']['observers'])
     n = ticks(cfg)
     plant, obs, ctl = _components(cfg)
-    runner = _kernel.start(plant, obs, ctl) if compiled else None
-    if runner is None:
-        runner = _PythonRun(plant, obs, ctl)
+    runner = _Run(plant, obs, ctl, compiled and jit_enabled())
     for k0 in range(0, n, max(1, int(size))):
         k1 = min(n, k0 + size)
         active, changed = _selections(ctl, k0, k1, observers)
         refs = reference_mod.evaluate(ctl.profile, np.arange(k0, k1) * ctl.dt)
-        res = runner.step(k0, k1, active, refs)
-        if res is None:
-            # numba refused the compiled run (on its first block, when it compiles).
-            if k0:
-                raise RuntimeError('the compiled run stopped working at tick %d' % k0)
-            # Fresh components: the compiled attempt has drawn the noise.
-            plant, obs, _ = _components(cfg)
-            runner = _PythonRun(plant, obs, ctl)
-            res = runner.step(k0, k1, active, refs)
-        values, done, error = res
+        values, done, error = runner.step(k0, k1, active, refs)
         yield Trace(observers, done, values[:done], np.column_stack(refs)[:done],
                     active[:done], changed[:done], error, k0)
         if error is not None:
@@ -169,11 +204,10 @@ def trace(cfg, compiled=True):
     """
     Run the closed loop of ``cfg`` (SPEC section 3) and return every tick.
 
-    The whole run is compiled when every component has a compiled form (the
-    observers' :meth:`~rosmotor.observers.base.Observer.kernel_model`, numba
-    installed); otherwise the components step tick by tick in Python. Both
-    compute the same floats as the nodes; ``compiled=False`` takes the second
-    way. :func:`blocks` gives the same ticks a block at a time.
+    The run (:func:`rosmotor.core.loop.run_of` of the components' steps) is
+    compiled by numba; where numba cannot compile an observer, or with
+    ``compiled=False``, the same function runs in Python, with the same floats.
+    :func:`blocks` gives the same ticks a block at a time.
 
     Returns
     -------

@@ -1,0 +1,294 @@
+"""
+Compiling the models: numba, a cache keyed on the source, and the Python fallback.
+
+The models and the steps are plain Python functions over floats. :func:`jitable`
+lets compiled code call them (numba compiles them where they are called; Python
+calls the function itself). :func:`compiled` turns a function that Python calls
+(a component's step, the whole run) into its compiled form.
+
+numba's own cache checks only the file of the function it caches, and freezes
+the globals it reads: an edit to a model in another file would not be seen. So
+every compiled function is cached in a folder named by a hash of the source
+files of every function compiled into it (found by following the functions it
+calls, their closures and the globals they read) and of the values of those
+globals. An edit anywhere in that code gives a new folder, hence a fresh
+compile. A cache folder that cannot be written, or a damaged one, is left for
+the next fallback (another folder, then no cache), said in one line.
+
+``ROSMOTOR_JIT=0`` (or ``NUMBA_DISABLE_JIT=1``) runs everything in Python, with
+the same floats.
+"""
+import hashlib
+import os
+import sys
+import tempfile
+import types
+from typing import Any, Callable, Dict, Optional, Set, Tuple
+
+import numba
+from numba.core.errors import NumbaError
+from numba.extending import register_jitable
+
+#: Set by each compiled function once it has found out whether numba compiles it.
+_SAID: Set[str] = set()
+_FILES: Dict[str, str] = {}
+
+
+def jitable(fn: Callable) -> Callable:
+    """
+    Mark a plain function as callable from compiled code; returns ``fn`` itself.
+    """
+    return register_jitable(fn)
+
+
+def jit_enabled() -> bool:
+    """
+    Whether compiled paths are used: ROSMOTOR_JIT is not 0 and NUMBA_DISABLE_JIT is not set.
+    """
+    if os.environ.get('ROSMOTOR_JIT', '1').strip().lower() in ('0', 'no', 'off', 'false'):
+        return False
+    return not numba.config.DISABLE_JIT
+
+
+def jit_errors() -> Tuple[type, ...]:
+    """
+    What a first call of a compiled function raises when numba cannot compile it.
+    """
+    return (NumbaError,)
+
+
+def say(line: str) -> None:
+    """
+    Print ``line`` on stderr once per process (the fallback notes).
+    """
+    if line not in _SAID:
+        _SAID.add(line)
+        print('rosmotor: %s' % line, file=sys.stderr, flush=True)
+
+
+# -- the source a compiled function is built from ---------------------------
+
+
+def _file_digest(path: str) -> str:
+    if path not in _FILES:
+        try:
+            with open(path, 'rb') as f:
+                _FILES[path] = hashlib.sha256(f.read()).hexdigest()
+        except OSError:
+            _FILES[path] = 'unreadable:' + path
+    return _FILES[path]
+
+
+def _names(code: types.CodeType) -> Set[str]:
+    out = set(code.co_names)
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            out |= _names(c)
+    return out
+
+
+def _visit(obj: Any, names: Set[str], seen: Set[int], parts: Set[str]) -> None:
+    if id(obj) in seen:
+        return
+    seen.add(id(obj))
+    py_func = getattr(obj, 'py_func', None)    # a numba dispatcher: its Python function
+    if isinstance(py_func, types.FunctionType):
+        obj = py_func
+    if isinstance(obj, types.FunctionType):
+        code = obj.__code__
+        parts.add('file %s %s' % (code.co_filename, _file_digest(code.co_filename)))
+        own = _names(code)
+        for cell in obj.__closure__ or ():
+            try:
+                _visit(cell.cell_contents, own, seen, parts)
+            except ValueError:     # an empty cell
+                pass
+        glb = obj.__globals__
+        for name in sorted(own):
+            if name in glb:
+                _visit(glb[name], own, seen, parts)
+        return
+    if isinstance(obj, types.ModuleType):
+        # A module a function reads an attribute of: the attributes named in the code.
+        for name in sorted(names):
+            if name in vars(obj):
+                _visit(vars(obj)[name], names, seen, parts)
+        return
+    if isinstance(obj, type):
+        module = sys.modules.get(obj.__module__)
+        path = getattr(module, '__file__', None)
+        if path and path.endswith('.py'):
+            parts.add('file %s %s' % (path, _file_digest(path)))
+        return
+    if isinstance(obj, (bool, int, float, complex, str, bytes, tuple, frozenset)):
+        parts.add('value %r' % (obj,))   # numba freezes a global's value into the code
+
+
+def source_key(*roots: Any) -> str:
+    """
+    A hash of the source of every function ``roots`` compile in, and the values they read.
+
+    ``roots`` are functions (followed through what they call, their closures
+    and the globals they read) and other objects whose classes' source counts
+    (the parameters' NamedTuples).
+    """
+    seen: Set[int] = set()
+    parts: Set[str] = set()
+    for r in roots:
+        if isinstance(r, (types.FunctionType, type)) or hasattr(r, 'py_func'):
+            _visit(r, set(), seen, parts)
+        else:
+            _visit(type(r), set(), seen, parts)
+    parts.add('numba %s, python %s' % (numba.__version__, sys.version))
+    return hashlib.sha256('\n'.join(sorted(parts)).encode()).hexdigest()[:20]
+
+
+# -- the cache folder --------------------------------------------------------
+
+
+def cache_base() -> str:
+    """
+    The folder of the compiled cache (ROSMOTOR_CACHE_DIR, else ~/.cache/rosmotor/jit).
+    """
+    base = os.environ.get('ROSMOTOR_CACHE_DIR') or os.path.join(
+        os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache'),
+        'rosmotor')
+    return os.path.join(base, 'jit')
+
+
+def _writable(folder: str) -> Optional[str]:
+    # None if ``folder`` can hold cache files, else why not.
+    try:
+        os.makedirs(folder, exist_ok=True)
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
+
+
+_FOLDER: Dict[str, Optional[str]] = {}
+
+
+def _cache_folder(key: str) -> Optional[str]:
+    # The first usable of the configured folder and a temporary one; None: no cache.
+    if key in _FOLDER:
+        return _FOLDER[key]
+    tried = []
+    out = None
+    for base in (cache_base(), os.path.join(tempfile.gettempdir(),
+                                            'rosmotor-jit-%d' % os.getuid())):
+        folder = os.path.join(base, key)
+        why = _writable(folder)
+        if why is None:
+            out = folder
+            break
+        tried.append('%s (%s)' % (base, why))
+    if tried:
+        say('compiled cache %s cannot be written; %s' % (
+            ', '.join(tried), 'using %s' % os.path.dirname(out) if out else
+            'compiling without a cache'))
+    _FOLDER[key] = out
+    return out
+
+
+def _dispatcher(fn: Callable, folder: Optional[str]) -> Any:
+    # numba reads CACHE_DIR when it sets up a function's cache.
+    if folder is None:
+        return numba.njit(fn)
+    old = numba.config.CACHE_DIR
+    numba.config.CACHE_DIR = folder
+    try:
+        return numba.njit(cache=True)(fn)
+    finally:
+        numba.config.CACHE_DIR = old
+
+
+class Compiled:
+    """
+    ``fn`` compiled by numba (cached by its source), or ``fn`` itself where numba refuses.
+
+    Call it as ``fn``. Its first call compiles (or loads the cache); if numba
+    cannot compile ``fn``, it says so in one line naming ``what`` and numba's
+    reason, and runs ``fn`` in Python from then on. A cache that cannot be read
+    is dropped, in one line, and the call compiled without it.
+
+    Parameters
+    ----------
+    fn : callable
+        A plain function (its callees :func:`jitable`).
+    what : str
+        What it is, for the fallback line (``observer hg_observer``).
+    extra : tuple
+        Objects whose classes' source the compiled code depends on (parameters).
+    on_refuse : callable, optional
+        Called with numba's reason instead of the line (to name a culprit instead).
+    """
+
+    def __init__(self, fn: Callable, what: str, extra: Tuple[Any, ...] = (),
+                 on_refuse: Optional[Callable[[str], None]] = None):
+        self.py_func = fn
+        self.what = what
+        self.on_refuse = on_refuse
+        self.key = source_key(fn, *extra)
+        self.reason: Optional[str] = None
+        self.fn: Callable = fn
+        self._first = jit_enabled()
+        self._cached = False
+        if self._first:
+            folder = _cache_folder(self.key)
+            self._cached = folder is not None
+            self.fn = _dispatcher(fn, folder)
+
+    @property
+    def is_compiled(self) -> bool:
+        """
+        Whether calls run compiled code (False before the first call finds out, or in Python).
+        """
+        return self.fn is not self.py_func and not self._first
+
+    def __call__(self, *args: Any) -> Any:
+        if not self._first:
+            return self.fn(*args)
+        self._first = False
+        try:
+            return self.fn(*args)
+        except NumbaError as e:
+            self.fallback(e)
+        except Exception as e:  # noqa: B902 - anything from the cache: retry without it
+            if not self._cached:
+                raise
+            retry = numba.njit(self.py_func)
+            try:
+                out = retry(*args)
+            except NumbaError as e2:
+                self.fallback(e2)
+                return self.fn(*args)
+            except Exception:  # noqa: B902 - not the cache: the function's own error
+                raise e
+            say('compiled cache of %s cannot be read (%s: %s); compiling without it'
+                % (self.what, type(e).__name__, str(e).splitlines()[0] if str(e) else ''))
+            self.fn = retry
+            return out
+        return self.fn(*args)
+
+    def fallback(self, e: Exception) -> None:
+        """
+        Run in Python from now on, and say why once.
+        """
+        self.reason = _reason(e)
+        self.fn = self.py_func
+        self._first = False
+        if self.on_refuse is not None:
+            self.on_refuse(self.reason)
+        else:
+            say('%s runs in Python: numba cannot compile it (%s)' % (self.what, self.reason))
+
+
+def _reason(e: Exception) -> str:
+    # numba's message, its first meaningful line.
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    for ln in lines:
+        if not ln.startswith(('Failed in', 'During:', 'File ', '^', 'Use of unsupported')) \
+                or ln.startswith('Use of unsupported'):
+            return ln
+    return lines[0] if lines else type(e).__name__
