@@ -4,16 +4,17 @@ The paper's mathematics (rosmotor.core) against closed forms and identities.
 Covers the RK4 integrator on the linear plant, the I&I observer's invariance
 identities in continuous time, the SM observer's Gamma, the reference
 profiles, the overflow-free logcosh, the noise sequence of SPEC section 3 and
-the agreement of the scalar (math) and batch (numpy) evaluations.
+the agreement of the compiled (numba) and Python evaluations of the same functions.
 """
 import math
 
+import numba
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 from rosmotor import config
-from rosmotor.core import ops, reference
+from rosmotor.core import models as ops, reference
 from rosmotor.core.integrate import rk4
 from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
 from rosmotor.core.models import (
@@ -270,19 +271,24 @@ def test_logcosh_moderate_arguments():
         assert ops.logcosh(float(z)) == pytest.approx(want, rel=1e-14, abs=1e-15), z
 
 
-@pytest.mark.timeout(10)
-def test_logcosh_array_version():
+@pytest.mark.timeout(60)
+def test_logcosh_compiled_version():
     """
-    The array path agrees with the scalar path and raises no floating-point warnings.
+    The compiled logcosh agrees with the Python one and raises no floating-point warnings.
     """
     z = np.array([[-1e6, -711.0, -3.0, 0.0], [1e-8, 0.5, 20.0, 1e6]])
+
+    @numba.njit
+    def each(z, out):
+        for i in range(z.shape[0]):
+            for j in range(z.shape[1]):
+                out[i, j] = ops.logcosh(z[i, j])
+    got = np.empty_like(z)
     with np.errstate(over='raise', invalid='raise', divide='raise'):
-        got = ops.logcosh(z)
-        got_ops = ops.ARRAY.logcosh(z)
+        each(z, got)
     assert got.shape == z.shape
     want = np.array([[ops.logcosh(float(v)) for v in row] for row in z])
     np.testing.assert_array_equal(got, want)
-    np.testing.assert_array_equal(got_ops, want)
     assert got[0, 0] == pytest.approx(1e6 - LOG2, rel=1e-15)
     assert got[0, 3] == 0.0
 
@@ -351,41 +357,42 @@ def _each(f, arrays, i):
     return f(*[a[i] if isinstance(a, np.ndarray) else a for a in arrays])
 
 
-@pytest.mark.timeout(30)
-def test_scalar_and_array_models_agree():
+def _compiled(fn):
+    # The plain function compiled by numba, as compiled code calls it.
+    return numba.njit(lambda *args: fn(*args))
+
+
+@pytest.mark.timeout(300)
+def test_compiled_and_python_models_agree():
     """
-    Every model gives the same numbers (to ~1e-12) on floats and on numpy batches.
+    Every model gives the same numbers compiled by numba and run in Python, bit for bit.
     """
     rng = np.random.default_rng(1)
     n = 64
 
     def close(arr, scal):
-        np.testing.assert_allclose(np.asarray(arr), np.asarray(scal), rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(np.asarray(arr), np.asarray(scal))
 
     # plant
     th1, th2 = _batch(rng, n, 0.1, 1.0), _batch(rng, n, 0.5, 2.0)
     x = (_batch(rng, n, -2, 2), _batch(rng, n, -0.05, 0.05))
     u = _batch(rng, n, -3, 3)
-    pa = PlantParams(th1, th2, 100.0, ops.ARRAY)
-    got = plant_f(0.0, x, (u,), pa)
+    cplant = _compiled(plant_f)
     for i in range(n):
-        want = plant_f(0.0, (x[0][i], x[1][i]), (u[i],), PlantParams(th1[i], th2[i], 100.0))
-        for j in range(2):
-            close(got[j][i], want[j])
+        p = PlantParams(th1[i], th2[i], 100.0)
+        want = plant_f(0.0, (x[0][i], x[1][i]), (u[i],), p)
+        close(cplant(0.0, (x[0][i], x[1][i]), (u[i],), p), want)
 
     # I&I output map and right-hand side
     k1 = _batch(rng, n, 0.5, 5.0)
     xi = (_batch(rng, n, -0.5, 0.5), _batch(rng, n, -2, 2), _batch(rng, n, -10, 10))
     y = _batch(rng, n, -1, 1)
-    ia = IIParams(k1, 100.0, ops.ARRAY)
-    got_o, got_f = ii_output(xi, y, ia), ii_f(0.0, xi, (y, u), ia)
+    cout, cf = _compiled(ii_output), _compiled(ii_f)
     for i in range(n):
         ps = IIParams(k1[i], 100.0)
         xs = tuple(c[i] for c in xi)
-        for j, w in enumerate(ii_output(xs, y[i], ps)):
-            close(got_o[j][i], w)
-        for j, w in enumerate(ii_f(0.0, xs, (y[i], u[i]), ps)):
-            close(got_f[j][i], w)
+        close(cout(xs, y[i], ps), ii_output(xs, y[i], ps))
+        close(cf(0.0, xs, (y[i], u[i]), ps), ii_f(0.0, xs, (y[i], u[i]), ps))
 
     # SM right-hand side, both velocity sign sources, e = 0 included (sign(0) = 0)
     xs_sm = (_batch(rng, n, -1, 1), _batch(rng, n, -0.05, 0.05), _batch(rng, n, -1, 1),
@@ -394,49 +401,59 @@ def test_scalar_and_array_models_agree():
     ysm = y.copy()
     ysm[:4] = xs_sm[0][:4]
     x2t = _batch(rng, n, -0.05, 0.05)
+    csm = _compiled(sm_f)
     for true_sign in (True, False):
-        sa = SMParams(0.5, 25.0, 0.2, 0.5, 100.0, true_sign, ops.ARRAY)
-        got = sm_f(0.0, xs_sm, (ysm, u, x2t), sa)
         ss = SMParams(0.5, 25.0, 0.2, 0.5, 100.0, true_sign)
+        got = []
         for i in range(n):
-            want = sm_f(0.0, tuple(c[i] for c in xs_sm), (ysm[i], u[i], x2t[i]), ss)
-            for j in range(7):
-                close(got[j][i], want[j])
+            xs = tuple(c[i] for c in xs_sm)
+            want = sm_f(0.0, xs, (ysm[i], u[i], x2t[i]), ss)
+            got.append(csm(0.0, xs, (ysm[i], u[i], x2t[i]), ss))
+            close(got[-1], want)
         # at e = 0 the switching terms vanish in both evaluations
-        np.testing.assert_array_equal(got[0][:4], xs_sm[1][:4])
+        np.testing.assert_array_equal([g[0] for g in got[:4]], xs_sm[1][:4])
 
     # controller
     args = (_batch(rng, n, -1, 1), _batch(rng, n, -0.1, 0.1), _batch(rng, n, -1, 1),
             _batch(rng, n, -10, 10), _batch(rng, n, 0, 2), _batch(rng, n, -1, 1),
             _batch(rng, n, -1, 1))
-    got = control(*args, ControlParams(0.49, 1.4, 100.0, ops.ARRAY))
+    cctl = _compiled(control)
     for i in range(n):
-        close(got[i], control(*[a[i] for a in args], ControlParams(0.49, 1.4, 100.0)))
+        a = [float(v[i]) for v in args]
+        close(cctl(*a, ControlParams(0.49, 1.4, 100.0)), control(*a, ControlParams(0.49, 1.4,
+                                                                                     100.0)))
 
-    # rk4 of a batch = rk4 of each run
-    sa = SMParams(0.5, 25.0, 0.2, 0.5, 100.0, True, ops.ARRAY)
-    got = rk4(sm_f, 0.0, xs_sm, (ysm, u, x2t), sa, 1e-3, 10)
+    # the compiled RK4 of the SM model = its RK4 in Python
+    from rosmotor.core.integrate import rk4_of
+    step = rk4_of(sm_f)
+    cstep = _compiled(step)
     ss = SMParams(0.5, 25.0, 0.2, 0.5, 100.0, True)
     for i in range(n):
+        a = np.array([c[i] for c in xs_sm])
+        b = a.copy()
+        step(0.0, a, (ysm[i], u[i], x2t[i]), ss, 1e-3, 10)
+        cstep(0.0, b, (ysm[i], u[i], x2t[i]), ss, 1e-3, 10)
         want = rk4(sm_f, 0.0, tuple(c[i] for c in xs_sm), (ysm[i], u[i], x2t[i]), ss, 1e-3, 10)
-        for j in range(7):
-            close(got[j][i], want[j])
+        close(a, want)
+        close(b, want)
 
 
-@pytest.mark.timeout(10)
-def test_scalar_and_array_elementary_functions():
+@pytest.mark.timeout(60)
+def test_compiled_and_python_elementary_functions():
     """
-    The two ops namespaces agree on tanh, sqrt, abs, sign (sign(0) = 0) and logcosh.
+    Compiled and Python agree on tanh, sqrt, abs, sign (sign(0) = 0) and logcosh.
     """
     z = np.array([-1e3, -2.5, -1e-300, 0.0, 1e-300, 0.3, 7.0, 1e3])
-    for name in ('tanh', 'abs', 'sign', 'logcosh'):
-        arr = getattr(ops.ARRAY, name)(z)
-        scal = [getattr(ops.SCALAR, name)(float(v)) for v in z]
+    for name, f in (('tanh', math.tanh), ('abs', abs), ('sign', ops.sign),
+                    ('logcosh', ops.logcosh)):
+        cf = _compiled(f)
+        arr = [cf(float(v)) for v in z]
+        scal = [f(float(v)) for v in z]
         np.testing.assert_allclose(arr, scal, rtol=1e-15, atol=0, err_msg=name)
-    assert ops.SCALAR.sign(0.0) == 0 and ops.ARRAY.sign(0.0) == 0
+    assert ops.sign(0.0) == 0 and _compiled(ops.sign)(0.0) == 0
     zp = np.abs(z)
-    np.testing.assert_allclose(ops.ARRAY.sqrt(zp), [ops.SCALAR.sqrt(float(v)) for v in zp],
-                               rtol=1e-15)
+    np.testing.assert_allclose([_compiled(math.sqrt)(float(v)) for v in zp],
+                               [math.sqrt(float(v)) for v in zp], rtol=1e-15)
 
 
 # --- Ticks and divergence ----------------------------------------------------------------

@@ -34,7 +34,6 @@ import pytest
 from rosmotor import config
 from rosmotor.core.ekf import ekf_predict, ekf_update, EKFParams
 from rosmotor.core.loop import Controller, DivergenceError, Plant
-from rosmotor.core.ops import ARRAY, ArrayOps
 from rosmotor.observers.ekf import EKFObserver
 from rosmotor.sim.reference import simulate
 
@@ -213,14 +212,9 @@ def test_matches_independent_ekf(noise):
     assert np.ptp(est[k0:, 0]) > 0.4
 
 
-class _MathTanhOps(ArrayOps):
-    # np.tanh and math.tanh differ by up to a few ulps; with math.tanh on each element the
-    # array path must reproduce the scalar path bit for bit.
-    tanh = staticmethod(lambda a: np.array([math.tanh(v) for v in a]))
-
-
-@pytest.mark.timeout(90)
-def test_scalar_and_array_paths_agree():
+@pytest.mark.timeout(300)
+def test_compiled_step_and_python_functions_agree():
+    """The observer's compiled step gives the tuple functions' floats in Python, bit for bit."""
     t, y, u, _ = _record(3e-4, RECORD_S)
     n = 5000
     rs = np.array([3e-8, 1e-7, 1e-9, 3e-8, 3e-8])
@@ -235,43 +229,24 @@ def test_scalar_and_array_paths_agree():
             z, P = ekf_predict((k - 1) * DT, z, P, (uk,), p, SUBSTEPS)
         return ekf_update(z, P, yk, p)
 
-    def batch(ops):
-        p = EKFParams(tuple(qs.T), rs, VARTHETA, DT, ops=ops)
-        return p, tuple(np.full(m, v) for v in z0), tuple(np.full(m, v) for v in P0)
-
-    pa, za, Pa = batch(ARRAY)
-    pm, zm, Pm = batch(_MathTanhOps())
+    obs = [EKFObserver(_ekf_config(q=list(qs[i]), r=float(rs[i]))) for i in range(m)]
+    for o in obs:
+        o.name = 'ekf_observer'
     runs = [(z0, P0)] * m
-    free, locked, per_step = [], [], []
+    locked = []
     for k in range(n):
-        uk = u[k - 1] if k else 0.0
-        prev = np.array(za + Pa)
-        za, Pa = step(k, za, Pa, pa, y[k], uk)
-        zm, Pm = step(k, zm, Pm, pm, y[k], uk)
-        runs = [step(k, z, P, scalar[i], float(y[k]), float(uk)) for i, (z, P) in enumerate(runs)]
-        # One step of the scalar path from the array path's own state of k - 1.
-        one = [step(k, tuple(prev[:4, i]), tuple(prev[4:, i]), scalar[i], float(y[k]),
-                    float(uk)) for i in range(m)] if k else runs
-        s = np.array([z + P for z, P in runs]).T
-        free.append((np.array(za + Pa), s))
-        locked.append(np.array_equal(np.array(zm + Pm), s))
-        per_step.append(np.array([z + P for z, P in one]).T)
-    a = np.array([f[0] for f in free])
-    s = np.array([f[1] for f in free])
-    one = np.array(per_step)
-    # Ulps of each entry's largest magnitude over the run: entries that cross zero (P23,
-    # the theta estimates at first) have no meaningful ulp of their own.
-    ulp = np.spacing(np.abs(s).max(axis=0))
-    step_ulps = float(np.max(np.abs(a - one) / ulp))
-    run_rel = float(np.max(np.abs(a - s) / np.abs(s).max(axis=0)))
-    print('\nscalar vs array path over %d ticks, %d runs: bit for bit with math.tanh: %s; '
-          'with np.tanh %.3g ulps per step, %.2g relative over the run'
-          % (n, m, all(locked), step_ulps, run_rel))
+        uk = float(u[k - 1]) if k else 0.0
+        yp = float(y[k - 1]) if k else 0.0
+        runs = [step(k, z, P, scalar[i], float(y[k]), uk) for i, (z, P) in enumerate(runs)]
+        for o in obs:
+            o.tick(k, yp, uk, None, float(y[k]))
+        locked.append(all(o.x == z + P for o, (z, P) in zip(obs, runs)))
+    print('\ncompiled step vs Python functions over %d ticks, %d runs: bit for bit: %s'
+          % (n, m, all(locked)))
     assert all(locked)
-    assert step_ulps <= 4.0
-    assert run_rel < 1e-11
-    # The batch really held different runs.
-    assert len({float(v) for v in Pa[0]}) == m
+    assert obs[0].compiled_step().is_compiled
+    # The runs really differ.
+    assert len({o.x[4] for o in obs}) == m
 
 
 def _closed_loop(noise, duration, every=10):

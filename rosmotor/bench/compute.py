@@ -58,21 +58,18 @@ def core_per_tick(ticks=10000):
     ctl = Controller(cfg['controller'])
     clock = time.perf_counter
     spent = dict.fromkeys(['plant'] + names + ['controller'], 0.0)
-    u = y_prev = x2_prev = None
+    u = y_prev = x2_prev = 0.0
     t_start = clock()
     for k in range(ticks):
+        # Each component's compiled step called from Python, as each node calls it.
         t0 = clock()
-        if k:
-            plant.advance(u)
-        y = plant.measure()
+        y = plant.step(k, u)
         x2 = plant.x[1]
         spent['plant'] += clock() - t0
         est = {}
         for name, o in observers:
             t1 = clock()
-            if k:
-                o.advance(y_prev, u, x2_prev)
-            est[name] = o.estimate(y)
+            est[name] = o.tick(k, y_prev, u, x2_prev, y)
             spent[name] += clock() - t1
         t3 = clock()
         active, _ = ctl.select(k)
@@ -106,8 +103,18 @@ def node_ticks(cfg):
     """
     The ticks of ``cfg`` by the components one by one, as the nodes step them.
     """
-    from rosmotor.sim.reference import trace
-    return trace(cfg, compiled=False).ticks
+    from rosmotor.core.loop import Controller, Plant
+    plant, ctl = Plant(cfg['plant']), Controller(cfg['controller'])
+    observers = [registry.make(name, cfg[name]) for name in cfg['controller']['observers']]
+    n = int(round(cfg['sim_clock']['duration'] / cfg['sim_clock']['dt']))
+    u = y_prev = x2_prev = 0.0
+    for k in range(n):
+        y = plant.step(k, u)
+        est = {o.name: o.tick(k, y_prev, u, x2_prev, y) for o in observers}
+        active, _ = ctl.select(k)
+        u = ctl.torque(k, y, est[active], ctl.reference(k))
+        y_prev, x2_prev = y, plant.x[1]
+    return n
 
 
 def first_run():

@@ -117,20 +117,20 @@ class SMParams(NamedTuple):
 
 
 @jitable
-def sm_f(t: float, x: Any, u: Tuple[float, float, float],
-         p: SMParams) -> Tuple[float, float, float, float, float, float, float]:
+def sm_model(t: float, x: Any, u: Tuple[float, float, float], p: SMParams,
+             v: float) -> Tuple[float, float, float, float, float, float, float]:
     """
-    Sliding-mode observer (eq. smobs), ``u = (y, torque, x2)``.
+    Sliding-mode observer (eq. smobs) with ``v`` the velocity in the regressor's tanh.
 
     ``x = (xh1, xh2, d1, d2, G11, G12, G22)`` with Gamma symmetric, stored as
-    its upper triangle.
+    its upper triangle; ``u = (y, torque, x2)``.
     """
     xh1, xh2, d1, d2, g11, g12, g22 = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
     e = u[0] - xh1
     s = sign(e)
     c1s = p.c1 * s
     phi1 = -xh2
-    phi2 = -math.tanh(p.vartheta * (u[2] if p.true_sign else xh2))
+    phi2 = -math.tanh(p.vartheta * v)
     dxh1 = xh2 + p.c2 * math.sqrt(abs(e)) * s
     dxh2 = u[1] + phi1 * p.theta_bar1 + phi2 * p.theta_bar2 + c1s
     # Gamma*phi; Gamma' = -(Gamma phi)(Gamma phi)^T because Gamma is symmetric.
@@ -138,6 +138,35 @@ def sm_f(t: float, x: Any, u: Tuple[float, float, float],
     gp2 = g12 * phi1 + g22 * phi2
     w = -(phi1 * d1 + phi2 * d2) + c1s
     return (dxh1, dxh2, gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
+
+
+@jitable
+def sm_f(t: float, x: Any, u: Tuple[float, float, float],
+         p: SMParams) -> Tuple[float, float, float, float, float, float, float]:
+    """
+    Sliding-mode observer (eq. smobs), ``u = (y, torque, x2)``: the held true
+    velocity in the regressor (``p.true_sign``, the paper's comment C1) or the
+    observer's own estimate.
+    """
+    return sm_model(t, x, u, p, u[2] if p.true_sign else x[1])
+
+
+@jitable
+def sm_f_true(t: float, x: Any, u: Tuple[float, float, float],
+              p: SMParams) -> Tuple[float, float, float, float, float, float, float]:
+    """
+    :func:`sm_f` with the true velocity (the regressor then is the same at every stage).
+    """
+    return sm_model(t, x, u, p, u[2])
+
+
+@jitable
+def sm_f_own(t: float, x: Any, u: Tuple[float, float, float],
+             p: SMParams) -> Tuple[float, float, float, float, float, float, float]:
+    """
+    :func:`sm_f` with the observer's own velocity estimate.
+    """
+    return sm_model(t, x, u, p, x[1])
 
 
 @jitable

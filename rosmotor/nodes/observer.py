@@ -59,13 +59,16 @@ class ObserverNode(RosmotorNode):
             y = self.y.get(k)
             if y is None:
                 return
+            y_prev = u_prev = 0.0
+            x2_prev = None
+            if k:
+                j = k - 1
+                if j not in self.u or (needs_x2 and j not in self.x2):
+                    return
+                y_prev, u_prev, x2_prev = self.y.pop(j), self.u.pop(j), self.x2.pop(j, None)
             try:
-                if k:
-                    j = k - 1
-                    if j not in self.u or (needs_x2 and j not in self.x2):
-                        return
-                    self.core.advance(self.y.pop(j), self.u.pop(j), self.x2.pop(j, None))
-                xh1, xh2, th1, th2 = self.core.estimate(y)
+                # The observer's compiled step, the reference loop's.
+                xh1, xh2, th1, th2 = self.core.tick(k, y_prev, u_prev, x2_prev, y)
             except DivergenceError as e:
                 self.diverged(e)
                 return

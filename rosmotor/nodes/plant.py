@@ -52,13 +52,13 @@ class PlantNode(RosmotorNode):
     def _step(self):
         while self.next <= self.clock_seen and not self.done:
             k = self.next
+            u = 0.0
+            if k:
+                u = self.torque.pop(k - 1, None)
+                if u is None:
+                    return
             try:
-                if k:
-                    u = self.torque.pop(k - 1, None)
-                    if u is None:
-                        return
-                    self.core.advance(u)
-                y = self.core.measure()
+                y = self.core.step(k, u)     # the plant's compiled step, the reference loop's
             except DivergenceError as e:
                 self.diverged(e)
                 return

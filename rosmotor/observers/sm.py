@@ -9,10 +9,11 @@ from typing import Any, Dict, Tuple
 
 from rosmotor.core.integrate import rk4_of
 from rosmotor.core.jit import jitable
-from rosmotor.core.models import sm_estimate, sm_f, SMParams
+from rosmotor.core.models import sm_estimate, sm_f_own, sm_f_true, SMParams
 from rosmotor.observers.base import Observer, ObserverParam
 
-_rk4 = rk4_of(sm_f)
+# Two integrators, so that the compiled code sees which velocity the regressor takes.
+_rk4_true, _rk4_own = rk4_of(sm_f_true), rk4_of(sm_f_own)
 
 
 @jitable
@@ -21,7 +22,10 @@ def sm_advance(x: Any, p: SMParams, t0: float, y_prev: float, u_prev: float, x2_
     """
     Integrate over one control period with y, u (and the true x2) held.
     """
-    _rk4(t0, x, (y_prev, u_prev, x2_prev), p, dt, substeps)
+    if p.true_sign:
+        _rk4_true(t0, x, (y_prev, u_prev, x2_prev), p, dt, substeps)
+    else:
+        _rk4_own(t0, x, (y_prev, u_prev, x2_prev), p, dt, substeps)
 
 
 @jitable

@@ -32,12 +32,10 @@ import numpy as np
 
 from rosmotor.config import parse_schedule
 from rosmotor.core import reference as reference_mod
-from rosmotor.core.loop import Clock
+from rosmotor.core.loop import Clock, control_over
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
-from rosmotor.core.ops import ARRAY
 from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
-from rosmotor.observers.base import ArrayModel
 
 #: Magnitude beyond which a state or output counts as diverged.
 LIMIT = 1e10
@@ -103,8 +101,8 @@ class _Params:
             'noise': v('plant', 'noise'),
         }
         # ODE observers join the stacked RK4; the others step themselves.
-        self.models = {o: m for o, m in models.items() if isinstance(m, ArrayModel)}
-        self.stepping = {o: m for o, m in models.items() if not isinstance(m, ArrayModel)}
+        self.models = {o: m for o, m in models.items() if hasattr(m, 'inputs')}
+        self.stepping = {o: m for o, m in models.items() if not hasattr(m, 'inputs')}
         self.select(None)
 
     def select(self, idx):
@@ -115,11 +113,11 @@ class _Params:
             return tuple(x if idx is None or not isinstance(x, np.ndarray) else x[idx]
                          for x in values)
         f = self.full
-        self.plant = PlantParams(*take(f['plant']), ops=ARRAY)
+        self.plant = PlantParams(*take(f['plant']))
         self.observer = {o: m.params(idx) for o, m in self.models.items()}
         for m in self.stepping.values():
             m.select(idx)
-        self.control = ControlParams(*take(f['controller']), ops=ARRAY)
+        self.control = ControlParams(*take(f['controller']))
         self.theta = take(f['plant'][:2])
         (self.noise,) = take((f['noise'],))
 
@@ -290,7 +288,8 @@ def array_models(cfgs):
     """
     models = {}
     for o in cfgs[0]['controller']['observers']:
-        m = registry.get(o).array_model(cfgs)
+        # The models are plain functions over floats now: every batch runs run by run.
+        m = getattr(registry.get(o), 'array_model', lambda cfgs: None)(cfgs)
         if m is None:
             return None
         models[o] = m
@@ -506,8 +505,8 @@ def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
     t_wall = time.perf_counter()
     for i, cfg in enumerate(cfgs):
         p = cfg['plant']
-        cp = ControlParams(cfg['controller']['alpha1'], cfg['controller']['alpha2'],
-                           cfg['controller']['vartheta'], ops=ARRAY)
+        c = cfg['controller']
+        cp = ControlParams(float(c['alpha1']), float(c['alpha2']), float(c['vartheta']))
         th1, th2 = p['theta1'], p['theta2']
         tr = trace(cfg)
         v = tr.values
@@ -530,7 +529,7 @@ def _one_at_a_time(cfgs, record, record_every, window_start, limit, progress):
         if done:
             # The ideal torque over arrays, as the metrics of a bag compute it.
             r = tr.refs[:done]
-            u_star = control(x1[:done], x2[:done], th1, th2, r[:, 0], r[:, 1], r[:, 2], cp)
+            u_star = control_over(x1[:done], x2[:done], th1, th2, r[:, 0], r[:, 1], r[:, 2], cp)
             e_act = np.array([tr.estimate(o)[:done] for o in observers])[
                 tr.active[:done], np.arange(done)]
             table[:done, :7] = np.column_stack([v[:done, 0], x1[:done], x2[:done],
