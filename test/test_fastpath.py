@@ -1,14 +1,19 @@
 """
-The fused RK4 of the models against the generic RK4 (the oracle): identical floats.
+The one RK4 compiled by numba against the same function in Python and the textbook loop.
 """
 import math
+import os
 import random
+import subprocess
+import sys
 
+import numba
 import numpy as np
 import pytest
 
-from rosmotor.core import ekf, integrate, models
-from rosmotor.core.ops import ARRAY
+from rosmotor import config
+from rosmotor.core import ekf, jit, models
+from rosmotor.core.integrate import rk4, rk4_of
 
 CASES = [
     (models.plant_f, 2, 1, models.PlantParams(0.4, 1.0, 100.0)),
@@ -17,6 +22,21 @@ CASES = [
     (models.sm_f, 7, 3, models.SMParams(0.5, 25.0, 0.2, 0.5, 100.0, False)),
     (ekf.ekf_f, 4, 1, ekf.EKFParams((0.0, 1e-4, 1e-3, 1e-3), 3e-8, 100.0, 1e-3)),
 ]
+
+
+def _textbook(f, t0, x, u, p, dt, substeps):
+    """The classic RK4 loop over components, written apart (the oracle)."""
+    h = dt / substeps
+    x = list(x)
+    for i in range(substeps):
+        t = t0 + i * h
+        k1 = f(t, tuple(x), u, p)
+        k2 = f(t + 0.5 * h, tuple(xi + 0.5 * h * ki for xi, ki in zip(x, k1)), u, p)
+        k3 = f(t + 0.5 * h, tuple(xi + 0.5 * h * ki for xi, ki in zip(x, k2)), u, p)
+        k4 = f(t + h, tuple(xi + h * ki for xi, ki in zip(x, k3)), u, p)
+        x = [xi + h / 6.0 * (a + 2.0 * b + 2.0 * c + d)
+             for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
+    return tuple(x)
 
 
 def _random_cases(n, m, seed, count):
@@ -28,28 +48,25 @@ def _random_cases(n, m, seed, count):
         yield rnd.uniform(0.0, 150.0), x, u
 
 
+def _compiled_rk4(f):
+    step = rk4_of(f)
+
+    @numba.njit
+    def run(t0, x, u, p, dt, substeps):
+        out = x.copy()
+        step(t0, out, u, p, dt, substeps)
+        return out
+    return lambda t0, x, u, p, dt, n: tuple(run(t0, np.array(x), u, p, dt, n).tolist())
+
+
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
-def test_fused_equals_generic(f, n, m, p):
-    fused = integrate._fused_for(f, n, m)
-    assert fused is not None, 'the model is on the generic path'
-    generic = integrate._rk4_for(n)
+def test_python_rk4_equals_the_textbook_loop(f, n, m, p):
     for t0, x, u in _random_cases(n, m, 7, 300):
-        assert fused(t0, x, u, p, 1e-3, 10) == generic(f, t0, x, u, p, 1e-3, 10)
+        assert rk4(f, t0, x, u, p, 1e-3, 10) == _textbook(f, t0, x, u, p, 1e-3, 10)
     # e = 0 exactly (the SM observer's sign) and a state of zeros
     x, u = (0.0,) * n, (0.0,) * m
-    assert fused(0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
-    assert integrate.rk4(f, 0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
-
-
-def test_fused_on_arrays():
-    # The same generated code runs on numpy arrays (ops=ARRAY).
-    p = models.IIParams(np.array([0.5, 1.0, 2.0]), 100.0, ops=ARRAY)
-    x = tuple(np.array([0.1, -0.2, 0.3]) for _ in range(3))
-    u = (np.array([1.0, 0.9, 1.1]), np.array([0.2, 0.1, -0.3]))
-    a = integrate.rk4(models.ii_f, 0.0, x, u, p, 1e-3, 10)
-    b = integrate._rk4_for(3)(models.ii_f, 0.0, x, u, p, 1e-3, 10)
-    for ai, bi in zip(a, b):
-        assert np.array_equal(ai, bi)
+    assert rk4(f, 0.0, x, u, p, 1e-3, 1) == _textbook(f, 0.0, x, u, p, 1e-3, 1)
 
 
 def _tuple_params(t, x, u, p):
@@ -68,64 +85,84 @@ class _K:
     k = 2.0
 
 
-def test_plain_python_models_take_the_generic_path():
-    # Parameters unpacked as a tuple, or a loop: not fused, and still integrated.
-    assert integrate._fused_for(_tuple_params, 2, 1) is None
-    assert integrate._fused_for(_loop_model, 3, 0) is None
-    x = integrate.rk4(_tuple_params, 0.0, (0.0, 1.0), (0.5,), (0.05, 100.0), 1e-3, 10)
-    assert x == integrate._rk4_for(2)(_tuple_params, 0.0, (0.0, 1.0), (0.5,), (0.05, 100.0),
-                                      1e-3, 10)
-    x = integrate.rk4(_loop_model, 0.0, (1.0, 2.0, 3.0), (), _K(), 1e-3, 10)
+def test_plain_python_models_are_integrated_in_python():
+    # Parameters unpacked as a tuple, or a loop building a list: RK4 runs them as they are.
+    x = rk4(_tuple_params, 0.0, (0.0, 1.0), (0.5,), (0.05, 100.0), 1e-3, 10)
+    assert x == _textbook(_tuple_params, 0.0, (0.0, 1.0), (0.5,), (0.05, 100.0), 1e-3, 10)
+    x = rk4(_loop_model, 0.0, (1.0, 2.0, 3.0), (), _K(), 1e-3, 10)
     assert abs(x[0] - math.exp(-2e-3)) < 1e-12
 
 
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
-def test_compiled_equals_generic(f, n, m, p):
-    pytest.importorskip('numba')
-    compiled = integrate._jit_for(f, n, m)
-    assert compiled is not None, 'the model is not compiled'
-    generic = integrate._rk4_for(n)
+def test_compiled_equals_python(f, n, m, p):
+    compiled = _compiled_rk4(f)
     for t0, x, u in _random_cases(n, m, 11, 300):
-        assert compiled(t0, x, u, p, 1e-3, 10) == generic(f, t0, x, u, p, 1e-3, 10)
+        assert compiled(t0, x, u, p, 1e-3, 10) == rk4(f, t0, x, u, p, 1e-3, 10)
     x, u = (0.0,) * n, (0.0,) * m
-    assert compiled(0.0, x, u, p, 1e-3, 1) == generic(f, 0.0, x, u, p, 1e-3, 1)
+    assert compiled(0.0, x, u, p, 1e-3, 1) == rk4(f, 0.0, x, u, p, 1e-3, 1)
     # diverging states stay non-finite (the nodes' divergence check sees them)
     x = (float('inf'),) + (1.0,) * (n - 1)
-    a, b = compiled(0.0, x, u, p, 1e-3, 1), generic(f, 0.0, x, u, p, 1e-3, 1)
+    a, b = compiled(0.0, x, u, p, 1e-3, 1), rk4(f, 0.0, x, u, p, 1e-3, 1)
     assert [repr(v) for v in a] == [repr(v) for v in b]
 
 
 def test_compiled_path_can_be_switched_off(monkeypatch):
     monkeypatch.setenv('ROSMOTOR_JIT', '0')
-    assert not integrate.jit_enabled()
-    assert integrate._jit_for(_tuple_params, 2, 1) is None
+    assert not jit.jit_enabled()
+    c = jit.Compiled(models.control, 'the control law')
+    p = models.ControlParams(0.49, 1.4, 100.0)
+    assert c(0.1, 0.2, 0.3, 0.4, 1.0, 0.0, 0.0, p) == models.control(0.1, 0.2, 0.3, 0.4, 1.0,
+                                                                       0.0, 0.0, p)
+    assert not c.is_compiled and c.fn is models.control
 
 
-def test_compiled_needs_scalar_ops():
-    # Array parameters never reach the compiled path.
-    p = models.PlantParams(np.array([0.4, 0.5]), 1.0, 100.0, ops=ARRAY)
-    x = (np.zeros(2), np.ones(2))
-    a = integrate.rk4(models.plant_f, 0.0, x, (np.zeros(2),), p, 1e-3, 10)
-    b = integrate._rk4_for(2)(models.plant_f, 0.0, x, (np.zeros(2),), p, 1e-3, 10)
-    assert all(np.array_equal(ai, bi) for ai, bi in zip(a, b))
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('f, n, m, p', CASES[:3], ids=lambda c: getattr(c, '__name__', ''))
+def test_components_step_as_rk4(f, n, m, p):
+    # A node's compiled step gives rk4's floats: the plant's, the observers'.
+    from rosmotor.core.loop import Plant
+    from rosmotor.observers import registry
+    cfg = config.load(None, [('sim_clock.duration', 0.01)])
+    if f is models.plant_f:
+        comp = Plant(cfg['plant'])
+        for t0, x, u in _random_cases(n, m, 11, 50):
+            comp.state[:] = x
+            comp.k = int(round(t0 / 1e-3))
+            comp.advance(u[0])
+            assert comp.x == rk4(f, comp.k * 1e-3 - 1e-3, x, u, comp.p, 1e-3, 10)
+        return
+    name = 'ii_observer' if f is models.ii_f else 'sm_observer'
+    o = registry.make(name, cfg[name])
+    for t0, x, u in _random_cases(n, m, 11, 50):
+        o.state[:] = x
+        o.k = 0
+        o.advance(*u)
+        assert o.x == rk4(f, 0.0, x, u + (0.0,) * (3 - m) if m < 3 else u, o.p, 1e-3, 10)[:n]
+    assert o.compiled_step().is_compiled
 
 
-@pytest.mark.parametrize('f, n, m, p', CASES, ids=lambda c: getattr(c, '__name__', ''))
-def test_stepper_equals_rk4(f, n, m, p):
-    # A node's bound step gives rk4's floats, whatever path it took.
-    step = integrate.stepper(f, p, 1e-3, 10, n, m)
-    for t0, x, u in _random_cases(n, m, 11, 100):
-        assert step(t0, x, u) == integrate.rk4(f, t0, x, u, p, 1e-3, 10)
+_TRACE = r"""
+import sys
+import numpy as np
+from rosmotor import config
+from rosmotor.sim import reference
+cfg = config.load(None, [('sim_clock.duration', 0.6), ('plant.noise', 3e-4),
+                         ('controller.observers', ['ii_observer', 'sm_observer', 'ekf_observer']),
+                         ('controller.swap_schedule', '0.2:ekf_observer, 0.4:sm_observer')])
+np.save(sys.argv[1], reference.trace(cfg).values)
+"""
 
 
-def test_stepper_off_the_compiled_path(monkeypatch):
-    # Without the compiler (or for parameters it cannot read) the stepper is rk4 itself.
-    p = models.PlantParams(0.4, 1.0, 100.0)
-    x, u = (0.1, -0.2), (0.3,)
-    want = integrate._rk4_for(2)(models.plant_f, 0.0, x, u, p, 1e-3, 10)
-    monkeypatch.setattr(integrate, '_JIT', {})
-    monkeypatch.setenv('ROSMOTOR_JIT', '0')
-    assert integrate.stepper(models.plant_f, p, 1e-3, 10, 2, 1)(0.0, x, u) == want
-    q = (0.05, 100.0)
-    step = integrate.stepper(_tuple_params, q, 1e-3, 10, 2, 1)
-    assert step(0.0, x, u) == integrate._rk4_for(2)(_tuple_params, 0.0, x, u, q, 1e-3, 10)
+@pytest.mark.timeout(600)
+def test_numba_disabled_gives_the_same_floats(tmp_path):
+    """NUMBA_DISABLE_JIT=1 runs the same functions in Python: the compiled run's floats."""
+    runs = {}
+    for case, extra in (('compiled', {}), ('python', {'NUMBA_DISABLE_JIT': '1'})):
+        out = str(tmp_path / ('%s.npy' % case))
+        env = dict(os.environ, **extra)
+        env.pop('ROSMOTOR_JIT', None)
+        subprocess.run([sys.executable, '-c', _TRACE, out], env=env, check=True, timeout=500)
+        runs[case] = np.load(out)
+    assert runs['compiled'].shape == (600, 16)
+    assert np.array_equal(runs['compiled'], runs['python'])

@@ -1,5 +1,5 @@
 """
-The compiled whole run (rosmotor.sim.reference.trace) against the components stepped in Python.
+The compiled whole run (rosmotor.sim.reference.trace) against the same run in Python.
 """
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ from rosmotor import config
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.noise import Noise
 from rosmotor.observers import registry
-from rosmotor.sim import _kernel, reference
+from rosmotor.sim import reference
 
 ALL = ['ii_observer', 'sm_observer', 'ekf_observer']
 
@@ -18,10 +18,14 @@ def _cfg(duration, *overrides):
 
 
 def _python(cfg, monkeypatch):
-    # The same loop with the compiled whole run unavailable: the nodes' own path.
-    with monkeypatch.context() as m:
-        m.setattr(_kernel, 'start', lambda *a: None)
-        return reference.trace(cfg)
+    # The same run, in Python.
+    return reference.trace(cfg, compiled=False)
+
+
+def _run_of(cfg):
+    # The compiled run the reference loop uses for cfg.
+    plant, obs, ctl = reference._components(cfg)
+    return reference._compiled_run([o.step_function() for _, o in obs], obs, plant, ctl)
 
 
 def _same(a, b):
@@ -56,12 +60,9 @@ CASES = {
 def test_compiled_run_is_the_python_loop_bit_for_bit(case, monkeypatch):
     """Every value of every tick equals the Python loop's, the nodes' floats."""
     cfg = _cfg(1.5, *CASES[case])
-    plant, obs, ctl = reference._components(cfg)
-    runner = _kernel.start(plant, obs, ctl)
-    assert runner is not None and runner.step(
-        0, 3, np.zeros(3, dtype=np.int64), (np.ones(3), np.zeros(3), np.zeros(3))) is not None, \
-        'not compiled'
     fast, slow = reference.trace(cfg), _python(cfg, monkeypatch)
+    assert _run_of(cfg).is_compiled, 'not compiled'
+
     assert fast.error is None and fast.ticks == 1500
     _same(fast, slow)
 
@@ -92,14 +93,25 @@ def test_divergence_is_named_as_the_python_loop_names_it(overrides, monkeypatch)
 
 
 @pytest.mark.timeout(300)
-def test_an_observer_without_a_compiled_form_takes_the_python_loop(monkeypatch):
-    """An observer that declares no kernel model (a plain-Python plugin): the same numbers."""
+def test_an_observer_numba_cannot_compile_takes_the_python_loop(monkeypatch, capfd):
+    """An observer numba refuses (a plain-Python plugin): the same numbers, one line naming it."""
     cfg = _cfg(0.5, ('plant.noise', 3e-4), ('controller.active_observer', 'sm_observer'))
     fast = reference.trace(cfg)
-    monkeypatch.setattr(registry.get('sm_observer'), 'kernel_model', lambda self: None)
-    plant, obs, ctl = reference._components(cfg)
-    assert _kernel.start(plant, obs, ctl) is None
+    real = registry.get('sm_observer').output
+
+    def output(k, x, p, y, est):
+        {}.setdefault('numba has no typed dict here', object())
+        real(k, x, p, y, est)
+    monkeypatch.setattr(registry.get('sm_observer'), 'output', staticmethod(output))
+    capfd.readouterr()
     _same(reference.trace(cfg), fast)
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if 'runs in Python' in ln]
+    assert len(lines) == 1 and 'observer sm_observer' in lines[0], err
+    assert 'numba cannot compile it (' in lines[0]
+    assert not _run_of(cfg).is_compiled
+    _same(reference.trace(cfg), fast)
+    assert 'runs in Python' not in capfd.readouterr().err     # once per run (and process)
 
 
 @pytest.mark.timeout(120)
@@ -143,27 +155,32 @@ def test_noise_draws_are_the_samples_draws(model):
 
 
 @pytest.mark.timeout(120)
-def test_a_compiled_run_numba_refuses_falls_back_with_the_same_numbers(monkeypatch):
-    """A first call numba cannot compile: the Python loop, from fresh components (noise intact)."""
-    import numba.core.errors
+def test_a_compiled_run_numba_refuses_falls_back_with_the_same_numbers(monkeypatch, capfd):
+    """A run numba cannot compile: the same function in Python, noise intact, said once."""
     cfg = _cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', 3))
     want = reference.trace(cfg)
-    real = _kernel._built
+    real = reference.run_of
     calls = []
 
-    def refusing(models, noise_model):
-        fn, getters, key = real(models, noise_model)
+    def refusing(steps):
+        run = real(steps)
 
-        def fail(*args):
-            calls.append(key)
-            raise numba.core.errors.TypingError('refused')
-        return fail, getters, key
-    monkeypatch.setattr(_kernel, '_built', refusing)
+        def refused(*args):
+            calls.append(1)
+            object()            # numba cannot compile this
+            return run(*args)
+        return refused
+    monkeypatch.setattr(reference, 'run_of', refusing)
+    monkeypatch.setattr(reference, '_RUNS', {})
+    capfd.readouterr()
     _same(reference.trace(cfg), want)
     assert calls, 'the compiled run was not tried'
-    assert _kernel._BUILT[calls[0]] is None       # not tried again
+    (c,) = reference._RUNS.values()
+    assert c.reason is not None and not c.is_compiled       # not tried again
+    err = capfd.readouterr().err
+    assert 'the run of plant, ii_observer, sm_observer and controller runs in Python' in err
+    _same(reference.trace(cfg), want)
     monkeypatch.undo()
-    _kernel._BUILT.pop(calls[0])
     _same(reference.trace(cfg), want)
 
 
@@ -183,17 +200,15 @@ def _joined(parts):
 @pytest.mark.parametrize('compiled', [True, False], ids=['compiled', 'python'])
 def test_blocks_carry_the_run_across_their_edges(compiled, monkeypatch):
     """A run in blocks of 333 ticks is the run in one piece, swaps and a divergence included."""
-    if not compiled:
-        monkeypatch.setattr(_kernel, 'start', lambda *a: None)
     cfg = _cfg(2.0, ('controller.observers', ALL), ('plant.noise', 3e-4),
                ('controller.swap_schedule', '0.333:ekf_observer, 0.999:sm_observer, '
                                             '1.5:ii_observer'))
-    _same(_joined(reference.blocks(cfg, 333)), reference.trace(cfg))
+    _same(_joined(reference.blocks(cfg, 333, compiled)), reference.trace(cfg, compiled))
     bad = _cfg(1.0, ('controller.observers', ['ekf_observer']),
                ('controller.active_observer', 'ekf_observer'),
                ('ekf_observer.p0', [1e200, 1e200, 1e200, 1e200]))
-    parts = list(reference.blocks(bad, 4))
-    whole = reference.trace(bad)
+    parts = list(reference.blocks(bad, 4, compiled))
+    whole = reference.trace(bad, compiled)
     assert whole.error is not None and str(parts[-1].error) == str(whole.error)
     assert all(p.error is None for p in parts[:-1])
     _same(_joined(parts), whole)

@@ -97,8 +97,8 @@ def ekf_covariance_predict(z: Any, P: Any, p: EKFParams) -> Tuple[float, ...]:
 
 
 @jitable
-def ekf_update(z: Any, P: Any, y: float, p: EKFParams) -> Tuple[Tuple[float, ...],
-                                                              Tuple[float, ...]]:
+def ekf_update(z: Any, P: Any, y: float,
+               p: EKFParams) -> Tuple[Tuple[float, ...], Tuple[float, ...]]:
     """
     Measurement update with y (H = [1, 0, 0, 0]) in Joseph form.
 

@@ -137,7 +137,7 @@ _OBSERVER_STEPS: Dict[Tuple[Callable, Callable], Callable] = {}
 
 def observer_step_of(advance: Callable, output: Callable) -> Callable:
     """
-    An observer's step at tick k from its two functions (:class:`rosmotor.observers.base.Observer`).
+    An observer's step at tick k from its two functions (see :mod:`rosmotor.observers.base`).
 
     ``step(k, x, p, y_prev, u_prev, x2_prev, y, dt, substeps, est, do_advance,
     do_output)``: with ``do_advance`` and k > 0, ``advance`` integrates the

@@ -30,7 +30,6 @@ import numpy as np
 
 from rosmotor.core.loop import check_finite, compiled, DivergenceError, ESTIMATE
 from rosmotor.core.loop import observer_step_of
-
 from rosmotor.errors import RosmotorError
 
 
@@ -97,8 +96,6 @@ class ObserverParam(NamedTuple):
                     rule += ' <= %g' % self.hi
                 return ('every element must be ' if self.kind == 'float[]' else 'must be ') + rule
         return None
-
-
 
 
 class Observer:
@@ -205,10 +202,11 @@ class Observer:
 
     def _call(self, k: int, y_prev: float, u_prev: float, x2_prev: Optional[float], y: float,
               do_advance: bool, do_output: bool) -> None:
-        code = self.compiled_step()(
-            k, self.state, self.p, float(y_prev), float(u_prev),
-            0.0 if x2_prev is None else float(x2_prev), float(y), self.dt, self.substeps,
-            self.est, do_advance, do_output)
+        with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
+            code = self.compiled_step()(
+                k, self.state, self.p, float(y_prev), float(u_prev),
+                0.0 if x2_prev is None else float(x2_prev), float(y), self.dt, self.substeps,
+                self.est, do_advance, do_output)
         if code >= 0:
             raise self.divergence(k, code)
 

@@ -144,10 +144,11 @@ class _Run:
         plant, m = self.plant, k1 - k0
         draws = plant.noise.draws(m)
         out = np.full((m, 4 + 4 * len(self.obs)), np.nan)
-        k, code = self.fn(k0, k1, plant.state, plant.p, draws, plant.noise.amplitude,
-                          plant.noise.kind, self.xs, self.ps, self.ests, self.held,
-                          np.ascontiguousarray(active, dtype=np.int64), refs[0], refs[1],
-                          refs[2], self.ctl.p, plant.dt, plant.substeps, out)
+        with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
+            k, code = self.fn(k0, k1, plant.state, plant.p, draws, plant.noise.amplitude,
+                              plant.noise.kind, self.xs, self.ps, self.ests, self.held,
+                              np.ascontiguousarray(active, dtype=np.int64), refs[0], refs[1],
+                              refs[2], self.ctl.p, plant.dt, plant.substeps, out)
         if code < 0:
             return out, m, None
         error = self._error(k, code, out[k - k0])
