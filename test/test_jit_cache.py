@@ -1,0 +1,155 @@
+"""
+The compiled cache: an edit is always what runs, and a cache that fails never stops a run.
+
+Each case runs in fresh processes on a copy of the rosmotor tree (and a plugin module
+beside it), with a cache folder of its own.
+"""
+import glob
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+_PLUGIN = '''
+"""A plugin's observer: a high-gain observer of (x1, x2)."""
+import math
+
+from rosmotor.core.integrate import rk4_of
+from rosmotor.core.jit import jitable
+from rosmotor.observers.base import Observer
+
+
+@jitable
+def gain(eps):
+    return 2.0 / eps
+
+
+@jitable
+def hg_f(t, x, u, p):
+    eps, tb1, tb2, vt = p
+    e = u[0] - x[0]
+    return (x[1] + gain(eps) * e,
+            -tb1 * x[1] - tb2 * math.tanh(vt * x[1]) + u[1] + e / (eps * eps))
+
+
+_rk4 = rk4_of(hg_f)
+
+
+@jitable
+def hg_advance(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps):
+    _rk4(t0, x, (y_prev, u_prev), p, dt, substeps)
+
+
+@jitable
+def hg_output(k, x, p, y, est):
+    est[0], est[1], est[2], est[3] = x[0], x[1], p[1], p[2]
+
+
+class HG(Observer):
+    label = 'HG'
+    states = ('xh1', 'xh2')
+    advance_state = staticmethod(hg_advance)
+    output = staticmethod(hg_output)
+
+    def params(self, c):
+        return (0.05, 0.3, 0.8, float(c['vartheta']))
+
+    def initial(self, c):
+        return (0.0, 0.0)
+'''
+
+_RUN = r'''
+import sys
+import numpy as np
+import hgplug
+from rosmotor import config
+from rosmotor.observers import registry
+from rosmotor.sim import reference
+registry._load()
+hgplug.HG.name = 'hg_observer'
+registry._LOADED['hg_observer'] = hgplug.HG
+cfg = config.load(None, [('sim_clock.duration', 95.0)])
+cfg['hg_observer'] = dict(cfg['ii_observer'])
+cfg['controller']['observers'] = ['ii_observer', 'hg_observer']
+tr = reference.trace(cfg)
+np.save(sys.argv[1], np.hstack([tr.values, tr.refs]))
+'''
+
+
+@pytest.fixture
+def tree(tmp_path):
+    src = tmp_path / 'src'
+    shutil.copytree(os.path.join(ROOT, 'rosmotor'), src / 'rosmotor',
+                    ignore=shutil.ignore_patterns('__pycache__'))
+    shutil.copytree(os.path.join(ROOT, 'config'), src / 'config')
+    (src / 'hgplug.py').write_text(_PLUGIN)
+    return src
+
+
+def _run(src, cache, out, **env):
+    e = dict(os.environ, PYTHONPATH=str(src), ROSMOTOR_CACHE_DIR=str(cache), **env)
+    e.pop('ROSMOTOR_JIT', None)
+    r = subprocess.run([sys.executable, '-c', _RUN, str(out)], env=e, capture_output=True,
+                       text=True, timeout=900, cwd=str(src))
+    assert r.returncode == 0, r.stderr
+    return np.load(str(out)), r.stderr
+
+
+def _edit(path, old, new):
+    text = path.read_text()
+    assert old in text, (path, old)
+    path.write_text(text.replace(old, new))
+
+
+@pytest.mark.timeout(1800)
+def test_an_edit_in_any_file_is_what_runs_next(tree, tmp_path):
+    """Warm cache, then a model, a reference and a plugin's function edited: the cold run's bytes."""
+    cache = tmp_path / 'cache'
+    before, _ = _run(tree, cache, tmp_path / 'a.npy')
+    again, _ = _run(tree, cache, tmp_path / 'b.npy')
+    assert np.array_equal(before, again)
+    assert glob.glob(str(cache / 'jit' / '*' / '**' / '*.nbi'), recursive=True)
+    _edit(tree / 'rosmotor' / 'core' / 'models.py', 'g = vt / k1 * (dx2I + k1 * xh2)',
+          'g = 1.5 * vt / k1 * (dx2I + k1 * xh2)')
+    _edit(tree / 'rosmotor' / 'core' / 'reference.py', '-0.05, 0.0', '-0.5, 0.0')
+    _edit(tree / 'hgplug.py', 'return 2.0 / eps', 'return 3.0 / eps')
+    warm, _ = _run(tree, cache, tmp_path / 'c.npy')
+    cold, _ = _run(tree, tmp_path / 'cold', tmp_path / 'd.npy')
+    assert np.array_equal(warm, cold)
+    # Each edit shows: the I&I estimate, the hg estimate, r' on the ramp.
+    k = 95000 - 1
+    assert warm[k, 5] != before[k, 5]            # I&I xh2 (the model)
+    assert warm[k, 9] != before[k, 9]            # hg xh2 (the plugin)
+    assert warm[91000, 13] == -0.5 and before[91000, 13] == -0.05   # dr on [90, 110)
+    # Nothing of the cache in the source tree.
+    assert not glob.glob(str(tree / '**' / '*.nb[ic]'), recursive=True)
+
+
+@pytest.mark.timeout(1800)
+def test_a_cache_that_cannot_be_written_or_read_never_stops_a_run(tree, tmp_path):
+    """A cache folder that cannot be made, then a damaged index: one line each, same numbers."""
+    blocker = tmp_path / 'file'
+    blocker.write_text('not a folder')
+    want, _ = _run(tree, tmp_path / 'ok', tmp_path / 'a.npy')
+    got, err = _run(tree, blocker / 'sub', tmp_path / 'b.npy',
+                    TMPDIR=str(tmp_path / 'tmp'))
+    assert np.array_equal(got, want)
+    lines = [ln for ln in err.splitlines() if 'compiled cache' in ln]
+    assert len(lines) == 1 and 'cannot be written' in lines[0] and 'using' in lines[0], err
+    assert 'Traceback' not in err
+    # A damaged index: every .nbi of the warm cache overwritten.
+    index = glob.glob(str(tmp_path / 'ok' / '**' / '*.nbi'), recursive=True)
+    assert index
+    for f in index:
+        with open(f, 'wb') as out:
+            out.write(b'\x80\x04damaged')
+    got, err = _run(tree, tmp_path / 'ok', tmp_path / 'c.npy')
+    assert np.array_equal(got, want)
+    lines = [ln for ln in err.splitlines() if 'compiled cache' in ln]
+    assert lines and all('cannot be read' in ln for ln in lines), err
+    assert 'Traceback' not in err
