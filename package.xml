@@ -22,8 +22,9 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- rosbags, mcap and mcap-ros2-support have no rosdep keys: pip installs them
-       (setup.py install_requires; README, "On a ROS 2 install"). -->
+  <!-- rosbags, mcap and mcap-ros2-support have no rosdep keys, and numba must be the pinned
+       numba==0.68.1 (the compiled models): pip installs them (setup.py install_requires;
+       README, "On a ROS 2 install"). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-scipy</test_depend>

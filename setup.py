@@ -23,7 +23,7 @@ setup(
     ],
     # What pip must bring beside a ROS 2 install (rclpy and the messages come from ROS 2);
     # the exact versions are pinned in constraints.txt.
-    install_requires=['setuptools', 'numpy', 'PyYAML', 'matplotlib', 'rosbags', 'mcap',
+    install_requires=['setuptools', 'numpy', 'numba', 'PyYAML', 'matplotlib', 'rosbags', 'mcap',
                       'mcap-ros2-support', 'tqdm'],
     zip_safe=True,
     maintainer='rosmotor maintainers',

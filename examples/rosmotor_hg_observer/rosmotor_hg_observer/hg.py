@@ -9,13 +9,16 @@ It does not adapt: its parameter estimates are the nominal thbar. A small eps
 gives a fast observer that also amplifies measurement noise by about 1/eps.
 """
 import math
+from typing import Any, Dict, Tuple
 
-from rosmotor.core.integrate import rk4
-from rosmotor.core.loop import check_finite
+from rosmotor.core.integrate import rk4_of
+from rosmotor.core.jit import jitable
 from rosmotor.observers.base import Observer, ObserverParam
 
 
-def hg_f(t, x, u, p):
+@jitable
+def hg_f(t: float, x: Any, u: Tuple[float, float], p: Tuple[float, float, float, float]
+         ) -> Tuple[float, float]:
     """
     The observer's model, ``x = (xh1, xh2)``, ``u = (y, torque)``.
     """
@@ -23,6 +26,27 @@ def hg_f(t, x, u, p):
     e = u[0] - x[0]
     return (x[1] + 2.0 / eps * e,
             -tb1 * x[1] - tb2 * math.tanh(vt * x[1]) + u[1] + e / (eps * eps))
+
+
+_rk4 = rk4_of(hg_f)
+
+
+@jitable
+def hg_advance(x: Any, p: Tuple[float, float, float, float], t0: float, y_prev: float,
+               u_prev: float, x2_prev: float, dt: float, substeps: int) -> None:
+    """
+    Integrate over one control period with y and u held.
+    """
+    _rk4(t0, x, (y_prev, u_prev), p, dt, substeps)
+
+
+@jitable
+def hg_output(k: int, x: Any, p: Tuple[float, float, float, float], y: float,
+              est: Any) -> None:
+    """
+    ``(xh1, xh2, th1, th2)``: the state and the nominal parameters.
+    """
+    est[0], est[1], est[2], est[3] = x[0], x[1], p[1], p[2]
 
 
 class HighGainObserver(Observer):
@@ -40,24 +64,18 @@ class HighGainObserver(Observer):
         'xh1_0': ObserverParam('float', 0.0, 'initial position estimate'),
         'xh2_0': ObserverParam('float', 0.0, 'initial velocity estimate'),
     }
+    advance_state = staticmethod(hg_advance)
+    output = staticmethod(hg_output)
 
-    def __init__(self, c):
-        super().__init__(c)
-        self.p = (c['eps'], c['theta_bar'][0], c['theta_bar'][1], c['vartheta'])
-        self.x = (c['xh1_0'], c['xh2_0'])
+    def params(self, c: Dict[str, Any]) -> Tuple[float, float, float, float]:
+        """
+        ``(eps, thbar1, thbar2, vartheta)``.
+        """
+        tb = c['theta_bar']
+        return float(c['eps']), float(tb[0]), float(tb[1]), float(c['vartheta'])
 
-    def advance(self, y_prev, u_prev, x2_prev=None):
+    def initial(self, c: Dict[str, Any]) -> Tuple[float, float]:
         """
-        Integrate over one control period with y and u held.
+        ``(xh1_0, xh2_0)``.
         """
-        self.x = rk4(hg_f, self.k * self.dt, self.x, (y_prev, u_prev), self.p, self.dt,
-                     self.substeps)
-        self.k += 1
-        check_finite(self.name, self.k, self.states, self.x, self.dt)
-        return self.k
-
-    def estimate(self, y):
-        """
-        ``(xh1, xh2, th1, th2)``: the state and the nominal parameters.
-        """
-        return self.x[0], self.x[1], self.p[1], self.p[2]
+        return c['xh1_0'], c['xh2_0']
