@@ -6,6 +6,7 @@ in the vectorised batch (its own array component), in the graph (multi-process
 and composed, bags equal to the reference loop's byte for byte), and in the
 batch's one-run-at-a-time path that any observer without an array model takes.
 """
+import math
 import os
 
 import numpy as np
@@ -117,3 +118,27 @@ def test_ekf_reestimation_and_sweep(tmp_path, ros_env):
                   '--duration', '1', '--noise', '3e-4', '--out', out, '--quiet'], ros_env)
     assert '2 runs' in r.stdout
     assert os.path.isfile(os.path.join(out, 'sweep.json'))
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('active', ['ii_observer', 'sm_observer'])
+def test_a_non_finite_estimate_of_any_observer_stops_the_run(active, monkeypatch, tmp_path):
+    """rosmotor checks every observer's outputs: active or standby, the run stops, named."""
+    from rosmotor.core.loop import DivergenceError
+    from rosmotor.sim import reference
+    from rosmotor.wire.bag import Run
+    real = registry.get('sm_observer').output
+
+    def output(k, x, p, y, est):
+        real(k, x, p, y, est)
+        if k == 500:
+            est[2] = math.nan        # a plugin that forgot to check its own outputs
+    monkeypatch.setattr(registry.get('sm_observer'), 'output', staticmethod(output))
+    cfg = config.load(None, [('sim_clock.duration', 1.0), ('controller.active_observer', active)])
+    tr = reference.trace(cfg)
+    assert tr.ticks == 500 and str(tr.error).startswith(
+        'sm_observer diverged at tick 500 (t = 0.5 s): th1 = nan'), tr.error
+    bag = str(tmp_path / 'bag')
+    with pytest.raises(DivergenceError, match='sm_observer diverged at tick 500'):
+        reference.run_to_bag(cfg, bag)
+    assert len(Run(bag).raw['/sm_observer/estimate']) == 500

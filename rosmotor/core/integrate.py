@@ -36,6 +36,7 @@ def rk4_of(f: Callable) -> Callable:
     """
     if f in _RK4:
         return _RK4[f]
+    jitable(f)
 
     @jitable
     def rk4(t0: float, x: Any, u: Tuple[float, ...], p: Any, dt: float,

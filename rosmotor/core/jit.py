@@ -37,8 +37,16 @@ _FILES: Dict[str, str] = {}
 def jitable(fn: Callable) -> Callable:
     """
     Mark a plain function as callable from compiled code; returns ``fn`` itself.
+
+    Marking a function twice is harmless (rosmotor marks the functions it is given).
     """
-    return register_jitable(fn)
+    if not _JITABLE.get(fn, False):
+        _JITABLE[fn] = True
+        register_jitable(fn)
+    return fn
+
+
+_JITABLE: Dict[Callable, bool] = {}
 
 
 def jit_enabled() -> bool:

@@ -149,6 +149,8 @@ def observer_step_of(advance: Callable, output: Callable) -> Callable:
     key = (advance, output)
     if key in _OBSERVER_STEPS:
         return _OBSERVER_STEPS[key]
+    jitable(advance)
+    jitable(output)
 
     @jitable
     def step(k: int, x: Any, p: Any, y_prev: float, u_prev: float, x2_prev: float, y: float,
@@ -200,7 +202,7 @@ def tick_of(steps: Sequence[Callable]) -> Callable:
     ``tick(k, xp, pp, draw, a, kind, xs, ps, ests, held, act, r, dr, ddr, cp,
     dt, substeps, row)``: the plant (state ``xp``, parameters ``pp``), each
     observer i (state ``xs[i]``, parameters the i-th of the nested pairs ``ps``,
-    estimate into ``ests[i]``) and the control law with the estimate of
+    estimate into the array ``ests[i]``) and the control law with the estimate of
     observer ``act``. ``held`` holds u_{k-1}, y_{k-1}, x2(t_{k-1}) and is moved
     on to tick k. ``row`` receives y, x1, x2, u and each observer's estimate.
     Returns -1, or the code of the first non-finite value: 0, 1 the plant's
@@ -228,7 +230,7 @@ def tick_of(steps: Sequence[Callable]) -> Callable:
             return 2 + 3 * n
         for i in range(n):
             for c in range(4):
-                row[4 + 4 * i + c] = ests[i, c]
+                row[4 + 4 * i + c] = ests[i][c]
         held[0] = u
         held[1] = y
         held[2] = xp[1]

@@ -134,7 +134,7 @@ class _Run:
         self.fn = _compiled_run(steps, obs, plant, ctl) if compiled else run_of(steps)
         self.xs = tuple(o.state for _, o in obs)
         self.ps = _pairs([o.p for _, o in obs])
-        self.ests = np.zeros((len(obs), 4))
+        self.ests = tuple(o.est for _, o in obs)
         self.held = np.zeros(3)
 
     def step(self, k0, k1, active, refs):
