@@ -420,8 +420,8 @@ def test_compiled_and_python_models_agree():
     cctl = _compiled(control)
     for i in range(n):
         a = [float(v[i]) for v in args]
-        close(cctl(*a, ControlParams(0.49, 1.4, 100.0)), control(*a, ControlParams(0.49, 1.4,
-                                                                                     100.0)))
+        cp = ControlParams(0.49, 1.4, 100.0)
+        close(cctl(*a, cp), control(*a, cp))
 
     # the compiled RK4 of the SM model = its RK4 in Python
     from rosmotor.core.integrate import rk4_of

@@ -112,8 +112,8 @@ def test_compiled_path_can_be_switched_off(monkeypatch):
     assert not jit.jit_enabled()
     c = jit.Compiled(models.control, 'the control law')
     p = models.ControlParams(0.49, 1.4, 100.0)
-    assert c(0.1, 0.2, 0.3, 0.4, 1.0, 0.0, 0.0, p) == models.control(0.1, 0.2, 0.3, 0.4, 1.0,
-                                                                       0.0, 0.0, p)
+    args = (0.1, 0.2, 0.3, 0.4, 1.0, 0.0, 0.0, p)
+    assert c(*args) == models.control(*args)
     assert not c.is_compiled and c.fn is models.control
 
 

@@ -108,7 +108,7 @@ def _edit(path, old, new):
 
 @pytest.mark.timeout(1800)
 def test_an_edit_in_any_file_is_what_runs_next(tree, tmp_path):
-    """Warm cache, then a model, a reference and a plugin's function edited: the cold run's bytes."""
+    """Warm cache; a model, a reference and a plugin's function edited: the cold run's bytes."""
     cache = tmp_path / 'cache'
     before, _ = _run(tree, cache, tmp_path / 'a.npy')
     again, _ = _run(tree, cache, tmp_path / 'b.npy')

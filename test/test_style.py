@@ -1,4 +1,5 @@
-"""The code follows the project's style: flake8 at 99 columns, google import order."""
+"""The code follows the project's style: flake8 at 99 columns, google import order, and mypy
+on the plugin interface."""
 import os
 import subprocess
 import sys
@@ -14,4 +15,19 @@ def test_flake8_clean():
                         '--max-line-length', '99', '--import-order-style', 'google',
                         '--application-import-names', 'rosmotor,graphutil'],
                        cwd=ROOT, capture_output=True, text=True, timeout=110)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+#: The interface a plugin implements and calls, with the example plugin written on it.
+TYPED = ['rosmotor/observers/base.py', 'rosmotor/core/jit.py', 'rosmotor/core/integrate.py',
+         'rosmotor/core/models.py', 'rosmotor/core/ekf.py',
+         'examples/rosmotor_hg_observer/rosmotor_hg_observer/hg.py']
+
+
+@pytest.mark.timeout(600)
+def test_mypy_on_the_plugin_interface():
+    r = subprocess.run([sys.executable, '-m', 'mypy', '--follow-imports=silent',
+                        '--ignore-missing-imports', '--no-incremental',
+                        '--disallow-untyped-defs'] + TYPED,
+                       cwd=ROOT, capture_output=True, text=True, timeout=590)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -55,7 +55,7 @@ def jit_enabled() -> bool:
     """
     if os.environ.get('ROSMOTOR_JIT', '1').strip().lower() in ('0', 'no', 'off', 'false'):
         return False
-    return not numba.config.DISABLE_JIT
+    return not getattr(numba.config, 'DISABLE_JIT')
 
 
 def jit_errors() -> Tuple[type, ...]:
@@ -203,12 +203,13 @@ def _dispatcher(fn: Callable, folder: Optional[str]) -> Any:
     # numba reads CACHE_DIR when it sets up a function's cache.
     if folder is None:
         return numba.njit(fn)
-    old = numba.config.CACHE_DIR
-    numba.config.CACHE_DIR = folder
+    # (numba.config's settings are set at import: read and set by name.)
+    old = getattr(numba.config, 'CACHE_DIR')
+    setattr(numba.config, 'CACHE_DIR', folder)
     try:
         return numba.njit(cache=True)(fn)
     finally:
-        numba.config.CACHE_DIR = old
+        setattr(numba.config, 'CACHE_DIR', old)
 
 
 class Compiled:

@@ -73,7 +73,7 @@ class ObserverParam(NamedTuple):
     choices: Optional[Tuple[str, ...]] = None
     runtime: bool = False
 
-    def check(self, value):
+    def check(self, value: Any) -> Optional[str]:
         """
         None if ``value`` (already of the right kind) obeys the declaration, else the rule.
         """
