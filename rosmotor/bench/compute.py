@@ -48,6 +48,7 @@ def core_per_tick(ticks=10000):
     # The first ticks load (or compile) the compiled code: timed apart.
     t_warm = time.perf_counter()
     simulate(paper_config(0.002), lambda k, v: None)
+    node_ticks(paper_config(0.002))     # and each component's compiled step
     warmup = time.perf_counter() - t_warm
     t0 = time.perf_counter()
     trace(cfg)
