@@ -30,6 +30,24 @@ class ConfigError(RosmotorError, ValueError):
     prefix = 'configuration error: '
 
 
+class PluginError(ConfigError):
+    """
+    A run names an observer plugin that is installed but unusable; the line says why.
+
+    Not the user's configuration at fault: printed without its prefix.
+    """
+
+    prefix = ''
+
+
+def check_plugin(name):
+    """
+    Raise PluginError if ``name`` is an installed observer plugin that cannot be used.
+    """
+    if name not in OBSERVERS and name in registry.broken():
+        raise PluginError(registry.problem(name))
+
+
 class Param(NamedTuple):
     """
     One node parameter: its kind, description and rule.
@@ -92,12 +110,21 @@ def _dt(v):
     return None
 
 
+def require_observer(name, what='--observer'):
+    """
+    Raise unless ``name`` is a usable registered observer (``what`` names the request).
+    """
+    check_plugin(name)
+    if name not in OBSERVERS:
+        raise ConfigError('%s %s: %s' % (what, name, registry.problem(name)))
+
+
 def _observer_list(v):
     if not v:
         return 'must name at least one observer'
     for name in v:
         if name not in OBSERVERS:
-            return 'unknown observer %r (known: %s)' % (name, ', '.join(OBSERVERS))
+            return registry.problem(name)
     if len(set(v)) != len(v):
         return 'must not repeat an observer'
     return None
@@ -124,7 +151,7 @@ def parse_schedule(text):
             raise ValueError('entry %r must be TIME:OBSERVER with TIME >= 0' % item)
         name = name.strip()
         if name not in OBSERVERS:
-            raise ValueError('unknown observer %r (known: %s)' % (name, ', '.join(OBSERVERS)))
+            raise ValueError(registry.problem(name))
         if out and t <= out[-1][0]:
             raise ValueError('times must increase (%g after %g)' % (t, out[-1][0]))
         out.append((t, name))
@@ -323,6 +350,8 @@ def _sections(doc, path):
     out = {}
     for key, body in doc.items():
         node = str(key).lstrip('/') if key != WILDCARD else WILDCARD
+        if node in registry.broken():
+            continue    # an unusable plugin's section: refused only where a run uses it
         if node != WILDCARD and node not in SCHEMA:
             raise ConfigError('config file %s: unknown node %r (known: %s)'
                               % (path, key, ', '.join(NODES)))
@@ -387,6 +416,7 @@ def load(path=None, overrides=(), base=None):
     for item, value in overrides:
         node, _, name = item.partition('.')
         node = node.lstrip('/')
+        check_plugin(node)
         if node not in SCHEMA:
             raise ConfigError('--param %s: unknown parameter, no node %r (NODE.NAME with NODE '
                               'one of %s)' % (item, node, ', '.join(NODES)))
@@ -444,7 +474,10 @@ def with_observer(path, overrides, observer, base=None):
 def validate(cfg):
     """
     Check every value and every cross-parameter rule; raise ConfigError on the first.
+
+    An unusable observer plugin the run names is reported first, as what it is.
     """
+    _check_named_observers(cfg)
     for node, spec in SCHEMA.items():
         for name in spec:
             if name not in cfg[node]:
@@ -460,6 +493,18 @@ def validate(cfg):
         if len(values) > 1:
             raise ConfigError('%s differs between nodes (%s): it must be one value for the '
                               'whole graph' % (name, ', '.join(sorted(values))))
+
+
+def _check_named_observers(cfg):
+    for node, spec in SCHEMA.items():
+        if isinstance(cfg[node].get('observers'), list):
+            for name in cfg[node]['observers']:
+                check_plugin(name)
+    ctrl = cfg['controller']
+    check_plugin(ctrl.get('active_observer'))
+    text = ctrl.get('swap_schedule')
+    for item in text.split(',') if isinstance(text, str) else ():
+        check_plugin(item.partition(':')[2].strip())
 
 
 def parse_override(text):

@@ -70,7 +70,7 @@ BAD_CLI = [
     (['--param', 'plant.theta1=abc'], 'plant.theta1', 'is not a number'),
     (['--param', 'plant.theta1'], 'plant.theta1', 'NODE.NAME=VALUE'),
     (['--noise', '-1'], 'plant.noise', 'must be a finite number >= 0'),
-    (['--observer', 'kalman_observer'], '--observer', 'invalid choice'),
+    (['--observer', 'kalman_observer'], '--observer kalman_observer', 'unknown observer'),
 ]
 
 

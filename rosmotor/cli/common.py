@@ -20,9 +20,9 @@ def add_run_flags(p):
     """
     p.add_argument('--config', metavar='FILE',
                    help='ROS 2 parameters file (default: the packaged config/paper.yaml)')
-    p.add_argument('--observer', choices=config_mod.OBSERVERS,
+    p.add_argument('--observer', metavar='NAME',
                    help='observer the controller starts with (added to controller.observers '
-                   'if it is not among them)')
+                   'if it is not among them; one of %s)' % ', '.join(config_mod.OBSERVERS))
     p.add_argument('--noise', type=float, metavar='A', help='noise amplitude a')
     p.add_argument('--seed', type=int, metavar='S', help='noise seed')
     p.add_argument('--duration', type=float, metavar='S', help='simulated seconds')
@@ -43,6 +43,7 @@ def run_config(args, base=None):
     if args.duration is not None:
         overrides.append(('sim_clock.duration', args.duration))
     if args.observer is not None:
+        config_mod.require_observer(args.observer)
         overrides = config_mod.with_observer(args.config, overrides, args.observer, base=base)
     return config_mod.load(args.config, overrides, base=base)
 

@@ -11,6 +11,7 @@ def cmd_replay(args):
     """
     from rosmotor.graph import replay
     if args.observer:
+        config_mod.require_observer(args.observer)
         if not args.out_bag:
             raise UsageError('replay --observer needs --bag OUT for what the observer '
                              'estimates')
@@ -34,8 +35,9 @@ def register(sub):
                    'possible, where a slow subscriber may miss messages, as with ros2 bag play)')
     r.add_argument('--wait', type=float, default=2.0, metavar='SEC',
                    help='wait up to SEC for subscribers before publishing (default 2)')
-    r.add_argument('--observer', choices=config_mod.OBSERVERS,
-                   help='drive a fresh observer node with the recorded inputs')
+    r.add_argument('--observer', metavar='NAME',
+                   help='drive a fresh observer node with the recorded inputs (one of %s)'
+                   % ', '.join(config_mod.OBSERVERS))
     r.add_argument('--param', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='observer parameter for the re-estimation (repeatable)')
     r.add_argument('--bag', dest='out_bag', metavar='OUT',

@@ -15,6 +15,9 @@ def cmd_sweep(args):
     """
     from rosmotor.analysis import sweep
     from rosmotor.sim.batch import BatchError
+    config_mod.check_plugin(args.param.partition('.')[0].lstrip('/'))
+    if args.observer is not None:
+        config_mod.require_observer(args.observer)
     try:
         values = sweep.parse_values(args.values)
         sweep.check_param(args.param)
@@ -70,8 +73,9 @@ def register(sub):
                    help='noise seeds per value (seed, seed+1, ...; default 1)')
     p.add_argument('--duration', type=float, metavar='S', help='simulated seconds')
     p.add_argument('--config', metavar='FILE', help='ROS 2 parameters file')
-    p.add_argument('--observer', choices=config_mod.OBSERVERS,
-                   help='active observer (default: the swept one, else the config\'s)')
+    p.add_argument('--observer', metavar='NAME',
+                   help='active observer (default: the swept one, else the config\'s; one of '
+                   '%s)' % ', '.join(config_mod.OBSERVERS))
     p.add_argument('--set', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='fixed setting for every run, e.g. sim_clock.dt=1e-4 (repeatable)')
     p.add_argument('--jobs', type=int, default=0, metavar='N',

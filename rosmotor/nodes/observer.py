@@ -99,8 +99,8 @@ def main(args=None):
               % ', '.join(registry.names()))
         return 0
     if name not in registry.names():
-        print('observer: no registered observer %r (registered: %s); name one with '
-              '--ros-args -r __node:=NAME' % (name, ', '.join(registry.names())),
+        print('observer: %s%s' % (registry.problem(name), '' if name in registry.broken() else
+                                  '; name one with --ros-args -r __node:=NAME'),
               file=sys.stderr)
         return 2
     doc = (sys.modules[registry.get(name).__module__].__doc__ or '').strip() or __doc__
