@@ -81,3 +81,50 @@ def test_param_set_of_an_unknown_name_lists_the_node_parameters(tmp_path, ros_en
     line = r.stderr.strip()
     assert line.startswith('rosmotor param: /controller has no parameter nosuchparam'), line
     assert 'active_observer' in line and 'alpha1' in line and '[]' not in line
+
+
+@pytest.mark.timeout(120)
+def test_a_run_whose_active_observer_never_started_fails(tmp_path, ros_env, domain,
+                                                         monkeypatch):
+    import io
+    import sys
+    from rosmotor import config
+    from rosmotor.graph.launch import Graph
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    cfg = config.load(overrides=[('sim_clock.duration', 2.0)])
+    assert cfg['controller']['observers'] == ['ii_observer', 'sm_observer']
+    stream = io.StringIO()
+    g = Graph(cfg, str(tmp_path / 'a'), stream=stream, commands={
+        'ii_observer': [sys.executable, '-c', 'import sys; sys.exit(1)']})
+    assert g.run(show_progress=False) == 1
+    assert g.failed == ['ii_observer']
+    text = stream.getvalue()
+    assert ('launch: the active observer ii_observer ended (exit code 1) before the recorder '
+            'reported any tick: the run is stopped') in text, text
+    assert 'goes on without it' not in text
+    assert not [k for k in g.procs.values() if k.poll() is None]
+
+
+PAPER = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config',
+                     'paper.yaml')
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('node, value, line', [
+    ('ii_observer', 'k1: -3.0', 'ii_observer.k1 = -3.0: must be a finite number > 0'),
+    ('plant', 'seed: -1', 'plant.seed = -1: must be an integer >= 0'),
+    ('sim_clock', 'recorder_window: -5', 'sim_clock.recorder_window = -5: must be an integer'),
+    ('controller', 'alpha1: -1.0', 'controller.alpha1 = -1.0: must be a finite number > 0'),
+    ('sm_observer', 'gamma_0: [1.0, -2.0]', 'sm_observer.gamma_0 = [1.0, -2.0]: every element')])
+def test_a_node_started_directly_refuses_a_bad_value_in_one_line(node, value, line, tmp_path,
+                                                                 ros_env):
+    import subprocess
+    import sys
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('%s:\n  ros__parameters:\n    %s\n' % (node, value))
+    r = subprocess.run([os.path.join(os.path.dirname(sys.executable), node), '--ros-args',
+                        '--params-file', PAPER, '--params-file', str(bad)], env=ros_env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().startswith('%s: configuration error: %s' % (node, line)), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
