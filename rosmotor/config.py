@@ -80,12 +80,14 @@ def _nonneg(v):
 def _int_min(n):
     def check(v):
         return None if v >= n else 'must be an integer >= %d' % n
+    check.rule = 'an integer >= %d' % n
     return check
 
 
 def _choice(*names):
     def check(v):
         return None if v in names else 'must be one of: %s' % ', '.join(names)
+    check.rule = 'one of: %s' % ', '.join(names)
     return check
 
 
@@ -98,6 +100,7 @@ def _vector(length, elem):
             if err:
                 return 'every element ' + err
         return None
+    check.rule = 'a list of %d numbers, each %s' % (length, elem.rule)
     return check
 
 
@@ -164,6 +167,43 @@ def _schedule(v):
     except ValueError as e:
         return str(e)
     return None
+
+
+# What each rule allows, for listings and parameter descriptors.
+_finite.rule = 'a finite number'
+_positive.rule = 'a finite number > 0'
+_nonneg.rule = 'a finite number >= 0'
+_dt.rule = 'a finite number > 0, a whole number of nanoseconds'
+_observer_list.rule = 'registered observers, at least one, none twice'
+_schedule.rule = "'TIME:OBSERVER, ...' with TIME >= 0 increasing"
+
+
+def rule_text(node, name):
+    """
+    What ``node.name`` allows, in words (empty when any value of its kind is allowed).
+    """
+    spec = SCHEMA[node][name]
+    check = spec.check
+    if check is None:
+        return ''
+    if hasattr(check, 'rule'):
+        return check.rule
+    op = getattr(check, '__self__', None)     # an observer plugin's ObserverParam.check
+    if op is None:
+        return ''
+    if op.kind == 'str':
+        return 'one of: %s' % ', '.join(op.choices) if op.choices else ''
+    bounds = []
+    if op.lo is not None:
+        bounds.append('%s %g' % ('>' if op.strict else '>=', op.lo))
+    if op.hi is not None:
+        bounds.append('<= %g' % op.hi)
+    what = 'an integer' if op.kind == 'int' else 'a finite number'
+    text = ' '.join([what] + [', '.join(bounds)] if bounds else [what])
+    if op.kind == 'float[]':
+        count = 'a list of %d numbers' % op.length if op.length is not None else 'a list'
+        return '%s, each %s' % (count, text)
+    return text
 
 
 _INF = float('inf')

@@ -66,9 +66,7 @@ def descriptor(node, name):
     # Only what the schema marks runtime may change during a run: a bag says how it was made.
     d = ParameterDescriptor(name=name, type=_PTYPE[spec.kind], description=spec.description,
                             read_only=not spec.runtime)
-    if spec.check is not None:
-        rule = spec.check.__name__.strip('_')
-        d.additional_constraints = rule if rule != 'check' else ''
+    d.additional_constraints = config_mod.rule_text(node, name)
     if spec.lo is not None and spec.kind == 'float':
         d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
                                                      to_value=float(spec.hi), step=0.0)]
