@@ -6,9 +6,12 @@ parameters it publishes /controller/torque u_k (header.frame_id names the
 observer used) and /controller/reference. ``active_observer`` may be changed
 while the graph runs (``rosmotor param set /controller active_observer
 NAME``): the change takes effect at the next tick and is published on
-/controller/active_observer, so it is recorded.
+/controller/active_observer, so it is recorded. Before tick 0 it is refused:
+the run starts with the configured observer, so the bag says how it began.
 """
 import sys
+
+from rcl_interfaces.msg import SetParametersResult
 
 from rosmotor.core.loop import Controller, DivergenceError
 from rosmotor.nodes.base import LATCHED_QOS, RosmotorNode, run_node
@@ -71,6 +74,16 @@ class ControllerNode(RosmotorNode):
             buf[self.clock_ticks.tick(v[0])] = v[index]
             self._step()
         return callback
+
+    def _validate(self, params):
+        if self.next == 0 and any(p.name == 'active_observer' for p in params):
+            # A swap before tick 0 would leave no trace in the bag: it would look as if the
+            # run had been configured so.
+            return SetParametersResult(successful=False, reason=(
+                'the run has not reached tick 0 yet: active_observer can change once the '
+                'graph runs (to start with another observer, set controller.active_observer '
+                'or controller.swap_schedule in the configuration)'))
+        return super()._validate(params)
 
     def on_parameter(self, name, value):
         if name == 'active_observer' and value != self.core.active:
