@@ -144,6 +144,9 @@ def test_a_plugin_whose_default_breaks_its_rule_is_refused_only_where_used(
     sweep = rosmotor(['sweep', '--param', 'baddef_observer.l1', '--values', '1,2', '--out',
                       str(tmp_path / 'sw')] + SHORT, env, check=False)
     _one_line(sweep, *words)
+    _one_line(rosmotor(['param', 'list', 'baddef_observer'], env, check=False), *words)
+    listed = rosmotor(['param', 'list'], env).stdout
+    assert 'ii_observer.k1' in listed and 'baddef_observer' not in listed
     # Runs that do not use it are unaffected.
     rosmotor(['reference', '--bag', str(tmp_path / 'ok')] + SHORT, env, timeout=120)
     out = str(tmp_path / 'sweep')
@@ -166,6 +169,9 @@ def test_an_int_parameter_with_only_a_lower_bound_runs_everywhere(
     assert_same_bag(ref, g)
     bag = Run(g)
     assert bag.config['int_observer']['window'] == 5
+    listed = rosmotor(['param', 'list', 'int_observer'], env).stdout
+    row = next(line for line in listed.splitlines() if line.startswith('int_observer.window'))
+    assert row.split()[:3] == ['int_observer.window', 'int', '3'] and 'an integer >= 0' in row
     assert set(bag.series('/controller/torque')['frame_id']) == {'int_observer'}
 
 

@@ -301,6 +301,15 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
         assert 'ii_observer' in echo.stdout, echo.stdout + echo.stderr
         desc = param('describe', '/ii_observer', 'k1')
         assert 'Min value' in desc.stdout and 'Max value' in desc.stdout, desc.stdout
+        assert 'a finite number > 0' in desc.stdout, desc.stdout
+        listed = subprocess.run([ws['rosmotor'], 'param', 'list', '/ii_observer', '--live',
+                                 '--timeout', '30'], env=env, capture_output=True, text=True,
+                                timeout=90)
+        k1 = [line.split() for line in listed.stdout.splitlines() if line.startswith(
+            'ii_observer.k1 ')]
+        assert k1 and k1[0][:3] == ['ii_observer.k1', 'float', '1.0'], listed.stdout + \
+            listed.stderr
+        assert 'read-only' in k1[0]
         assert 'Read only: true' in desc.stdout.replace('True', 'true'), desc.stdout
         bad = param('set', '/controller', 'active_observer', 'kalman')
         assert 'must be one of' in bad.stdout + bad.stderr, bad.stdout + bad.stderr
