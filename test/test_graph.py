@@ -3,7 +3,7 @@ import os
 
 import pytest
 
-from graphutil import assert_same_bag, rosmotor, running, start
+from graphutil import assert_same_bag, rosmotor, running, start, wait_for_ticks
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import Run
 
@@ -73,6 +73,7 @@ def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
         wrong = rosmotor(['param', 'set', '/controller', 'alpha1', '2.0'], ros_env,
                          timeout=60, check=False)
         assert wrong.returncode != 0 and 'read-only' in wrong.stderr.lower()
+        wait_for_ticks(p, 100)    # a swap asked for before tick 0 is refused
         ok = rosmotor(['param', 'set', '/controller', 'active_observer', 'sm_observer'],
                       ros_env, timeout=60)
         assert 'active_observer' in ok.stdout

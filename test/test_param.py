@@ -79,6 +79,8 @@ def test_a_swap_asked_for_before_tick_0_is_refused(ros_env):
     try:
         r = rosmotor(['param', 'set', '/controller', 'active_observer', 'sm_observer',
                       '--timeout', '30'], ros_env, check=False, timeout=90)
+        bad = rosmotor(['param', 'set', '/controller', 'active_observer', 'kalman',
+                        '--timeout', '30'], ros_env, check=False, timeout=90)
     finally:
         node.send_signal(signal.SIGINT)
         try:
@@ -92,3 +94,5 @@ def test_a_swap_asked_for_before_tick_0_is_refused(ros_env):
         'reached tick 0 yet: active_observer can change once the graph runs (to start with '
         'another observer, set controller.active_observer or controller.swap_schedule in the '
         'configuration)')
+    # A bad value is refused for what it is, before tick 0 as after.
+    assert bad.returncode == 1 and 'must be one of' in bad.stderr, bad.stderr

@@ -76,14 +76,16 @@ class ControllerNode(RosmotorNode):
         return callback
 
     def _validate(self, params):
-        if self.next == 0 and any(p.name == 'active_observer' for p in params):
+        result = super()._validate(params)
+        if result.successful and self.next == 0 and any(p.name == 'active_observer'
+                                                        for p in params):
             # A swap before tick 0 would leave no trace in the bag: it would look as if the
             # run had been configured so.
             return SetParametersResult(successful=False, reason=(
                 'the run has not reached tick 0 yet: active_observer can change once the '
                 'graph runs (to start with another observer, set controller.active_observer '
                 'or controller.swap_schedule in the configuration)'))
-        return super()._validate(params)
+        return result
 
     def on_parameter(self, name, value):
         if name == 'active_observer' and value != self.core.active:
