@@ -18,8 +18,7 @@ setup(name={dist!r}, version='0.1.0', packages=[{pkg!r}], zip_safe=True,
 # A working observer (a Luenberger observer with fixed nominal friction); each plugin
 # below changes one thing of it.
 OBSERVER = '''
-from rosmotor.core.integrate import rk4
-from rosmotor.core.loop import check_finite
+from rosmotor.core.integrate import rk4_of
 from rosmotor.observers.base import Observer, ObserverParam
 
 
@@ -27,6 +26,17 @@ def lu_f(t, x, u, p):
     l1, l2 = p
     e = u[0] - x[0]
     return (x[1] + l1 * e, -0.3 * x[1] + u[1] + l2 * e)
+
+
+_rk4 = rk4_of(lu_f)
+
+
+def lu_advance(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps):
+    _rk4(t0, x, (y_prev, u_prev), p, dt, substeps)
+
+
+def lu_output(k, x, p, y, est):
+    est[0], est[1], est[2], est[3] = x[0], x[1], 0.3, 0.8
 
 
 class LuObserver(Observer):
@@ -37,21 +47,14 @@ class LuObserver(Observer):
         'l2': ObserverParam('float', 400.0, 'velocity gain', lo=0.0, strict=True),
         {extra}
     }}
+    advance_state = staticmethod(lu_advance)
+    output = staticmethod(lu_output)
 
-    def __init__(self, c):
-        super().__init__(c)
-        self.p = (c['l1'], c['l2'])
-        self.x = (0.0, 0.0)
+    def params(self, c):
+        return (float(c['l1']), float(c['l2']))
 
-    def advance(self, y_prev, u_prev, x2_prev=None):
-        self.x = rk4(lu_f, self.k * self.dt, self.x, (y_prev, u_prev), self.p, self.dt,
-                     self.substeps)
-        self.k += 1
-        check_finite(self.name, self.k, self.states, self.x, self.dt)
-        return self.k
-
-    def estimate(self, y):
-        return self.x[0], self.x[1], 0.3, 0.8
+    def initial(self, c):
+        return (0.0, 0.0)
 '''
 
 
