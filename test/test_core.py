@@ -14,7 +14,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from rosmotor import config
-from rosmotor.core import models as ops, reference
+from rosmotor.core import jit, models as ops, reference
 from rosmotor.core.integrate import rk4
 from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
 from rosmotor.core.models import (
@@ -277,6 +277,7 @@ def test_logcosh_compiled_version():
     The compiled logcosh agrees with the Python one and raises no floating-point warnings.
     """
     z = np.array([[-1e6, -711.0, -3.0, 0.0], [1e-8, 0.5, 20.0, 1e6]])
+    jit.jit_enabled()          # numba imported, the models marked for it
 
     @numba.njit
     def each(z, out):
@@ -359,6 +360,7 @@ def _each(f, arrays, i):
 
 def _compiled(fn):
     # The plain function compiled by numba, as compiled code calls it.
+    jit.jit_enabled()          # numba imported, the models marked for it
     return numba.njit(lambda *args: fn(*args))
 
 

@@ -50,6 +50,7 @@ def _random_cases(n, m, seed, count):
 
 def _compiled_rk4(f):
     step = rk4_of(f)
+    jit.jit_enabled()          # numba imported, the models marked for it
 
     @numba.njit
     def run(t0, x, u, p, dt, substeps):

@@ -23,11 +23,8 @@ import os
 import sys
 import tempfile
 import types
-from typing import Any, Callable, Dict, Optional, Set, Tuple
+from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 
-import numba
-from numba.core.errors import NumbaError
-from numba.extending import register_jitable
 
 #: Set by each compiled function once it has found out whether numba compiles it.
 _SAID: Set[str] = set()
@@ -39,14 +36,32 @@ def jitable(fn: Callable) -> Callable:
     Mark a plain function as callable from compiled code; returns ``fn`` itself.
 
     Marking a function twice is harmless (rosmotor marks the functions it is given).
+    numba is imported only when something is compiled: until then the marks wait.
     """
-    if not _JITABLE.get(fn, False):
+    if fn not in _JITABLE:
         _JITABLE[fn] = True
-        register_jitable(fn)
+        if _NUMBA:
+            _NUMBA[0].extending.register_jitable(fn)
+        else:
+            _PENDING.append(fn)
     return fn
 
 
 _JITABLE: Dict[Callable, bool] = {}
+_PENDING: List[Callable] = []
+_NUMBA: List[Any] = []
+
+
+def _numba() -> Any:
+    # numba, imported on first use, with the functions marked before registered.
+    if not _NUMBA:
+        import numba
+        import numba.extending
+        _NUMBA.append(numba)
+        for fn in _PENDING:
+            numba.extending.register_jitable(fn)
+        del _PENDING[:]
+    return _NUMBA[0]
 
 
 def jit_enabled() -> bool:
@@ -55,13 +70,14 @@ def jit_enabled() -> bool:
     """
     if os.environ.get('ROSMOTOR_JIT', '1').strip().lower() in ('0', 'no', 'off', 'false'):
         return False
-    return not getattr(numba.config, 'DISABLE_JIT')
+    return not getattr(_numba().config, 'DISABLE_JIT')
 
 
 def jit_errors() -> Tuple[type, ...]:
     """
     What a first call of a compiled function raises when numba cannot compile it.
     """
+    from numba.core.errors import NumbaError
     return (NumbaError,)
 
 
@@ -147,7 +163,7 @@ def source_key(*roots: Any) -> str:
             _visit(r, set(), seen, parts)
         else:
             _visit(type(r), set(), seen, parts)
-    parts.add('numba %s, python %s' % (numba.__version__, sys.version))
+    parts.add('numba %s, python %s' % (_numba().__version__, sys.version))
     return hashlib.sha256('\n'.join(sorted(parts)).encode()).hexdigest()[:20]
 
 
@@ -201,6 +217,7 @@ def _cache_folder(key: str) -> Optional[str]:
 
 def _dispatcher(fn: Callable, folder: Optional[str]) -> Any:
     # numba reads CACHE_DIR when it sets up a function's cache.
+    numba = _numba()
     if folder is None:
         return numba.njit(fn)
     # (numba.config's settings are set at import: read and set by name.)
@@ -259,17 +276,18 @@ class Compiled:
         if not self._first:
             return self.fn(*args)
         self._first = False
+        errors = jit_errors()
         try:
             return self.fn(*args)
-        except NumbaError as e:
+        except errors as e:
             self.fallback(e)
         except Exception as e:  # noqa: B902 - anything from the cache: retry without it
             if not self._cached:
                 raise
-            retry = numba.njit(self.py_func)
+            retry = _numba().njit(self.py_func)
             try:
                 out = retry(*args)
-            except NumbaError as e2:
+            except errors as e2:
                 self.fallback(e2)
                 return self.fn(*args)
             except Exception:  # noqa: B902 - not the cache: the function's own error
