@@ -6,7 +6,9 @@ matplotlib is imported lazily and always with the Agg backend. Long series
 are drawn through a min/max envelope, so chattering shows as it would at full
 resolution without drawing every tick.
 """
+from dataclasses import dataclass, field
 import os
+import re
 import warnings
 
 import numpy as np
@@ -51,6 +53,79 @@ def envelope(t, v, points=POINTS):
     return np.repeat(tt, 2), np.column_stack([lo, hi]).ravel()
 
 
+#: Start [s] of the late view: past the initial transient, the errors that matter show.
+LATE = 10.0
+
+
+@dataclass
+class Line:
+    """
+    One drawn series of a panel.
+
+    Attributes
+    ----------
+    label : str
+        Legend and hover text.
+    colour : str
+        Line colour.
+    t, v : numpy.ndarray
+        Times [s] and values.
+    group : str
+        What the legend toggles: every line of one group (an observer, r, x2) in the figure.
+    alpha : float
+        Opacity.
+    dash : str
+        matplotlib line style: '-', '--' or ':'.
+    """
+
+    label: str
+    colour: str
+    t: np.ndarray
+    v: np.ndarray
+    group: str
+    alpha: float = 1.0
+    dash: str = '-'
+
+
+@dataclass
+class Panel:
+    """
+    One axes of a figure: a title, its lines, and whether it shows an error.
+
+    Error panels get the log-scale |error| view in the interactive report, and
+    those of F2 and F3 a late panel (t >= :data:`LATE`) in the PNG.
+    """
+
+    title: str
+    lines: list
+    error: bool = False
+    zero: bool = False
+    legend: bool = True
+
+
+@dataclass
+class Figure:
+    """
+    One of the paper's figures (F1-F4) of a run or an overlay of runs.
+
+    Attributes
+    ----------
+    key : str
+        F1 .. F4.
+    title : str
+        The figure's title.
+    panels : list of Panel
+        Drawn side by side in the PNG, one above the other in the interactive report.
+    late : bool
+        The PNG adds the last error panel over t >= :data:`LATE` (F2 and F3).
+    """
+
+    key: str
+    title: str
+    panels: list = field(default_factory=list)
+    late: bool = False
+
+
 def _plot(ax, t, v, **kw):
     tt, vv = envelope(t, v)
     ax.plot(tt, vv, linewidth=0.8, **kw)
@@ -65,15 +140,44 @@ def _finish(fig, axes, path, title, xlabel='t [s]'):
             ax.legend(loc='best', fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
     import matplotlib.pyplot as plt
-    plt.close(fig)
+    try:
+        fig.savefig(path, dpi=90)
+    finally:
+        plt.close(fig)
     return path
 
 
-def _two(plt):
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
-    return fig, axes
+def _late_panel(panel):
+    # The error panel from LATE on: the transient no longer sets the y axis.
+    lines = []
+    for ln in panel.lines:
+        keep = ln.t >= LATE - 1e-9
+        lines.append(Line(ln.label, ln.colour, ln.t[keep], ln.v[keep], ln.group, ln.alpha,
+                          ln.dash))
+    title = re.sub(r'^\([a-z]\) ', '', panel.title)
+    return Panel('(c) %s, t >= %g s' % (title, LATE), lines, panel.error, panel.zero,
+                 panel.legend)
+
+
+def draw_png(spec, path):
+    """
+    Draw a :class:`Figure` to a PNG file, its panels side by side; returns ``path``.
+    """
+    plt = use_agg()
+    panels = list(spec.panels)
+    if spec.late and panels and any(len(ln.t) and ln.t[-1] > LATE for ln in panels[-1].lines):
+        panels.append(_late_panel(panels[-1]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.6))
+    axes = np.atleast_1d(axes)
+    for ax, panel in zip(axes, panels):
+        for ln in panel.lines:
+            _plot(ax, ln.t, ln.v, color=ln.colour, alpha=ln.alpha, linestyle=ln.dash,
+                  label=ln.label if panel.legend else None)
+        if panel.zero:
+            ax.axhline(0.0, color='k', linewidth=0.5)
+        ax.set_title(panel.title, fontsize=9)
+    return _finish(fig, axes, path, spec.title)
 
 
 def _obs_name(run):
@@ -86,6 +190,83 @@ def _obs_name(run):
 
 def _colour(run):
     return registry.colour(getattr(run, 'estimator', None) or run.active[0])
+
+
+def run_specs(run):
+    """
+    The paper's F1-F4 of one run as :class:`Figure` specs (the active observer's estimates).
+    """
+    t = run.t
+    name = _obs_name(run)
+    c = _colour(run)
+    title = '%s: %s, noise a = %g' % (run.label, name, run.noise)
+    xh2 = run.active_estimate('xh2')
+
+    def ln(label, v, colour=c, group=None, **kw):
+        return Line(label, colour, t, v, group or label, **kw)
+    return [
+        Figure('F1', 'F1 position tracking - ' + title, [
+            Panel('(a) reference r and position x1',
+                  [ln('r', run.r, COLOURS['r']), ln('x1', run.x1)]),
+            Panel('(b) tracking error r - x1', [ln('r - x1', run.r - run.x1, group='x1')],
+                  error=True, legend=False)]),
+        Figure('F2', 'F2 observer - ' + title, [
+            Panel('(a) velocity x2 and its estimate xh2',
+                  [ln('x2', run.x2, COLOURS['truth']),
+                   ln('xh2 (%s)' % name, xh2, alpha=0.8)]),
+            Panel('(b) observer error x2 - xh2',
+                  [ln('x2 - xh2', run.x2 - xh2, group='xh2 (%s)' % name)], error=True,
+                  legend=False)], late=True),
+        Figure('F3', 'F3 control - ' + title, [
+            Panel('(a) control u', [ln('u', run.u)]),
+            Panel('(b) u - u* (ideal law with known x2, theta)',
+                  [ln('u - u*', run.u - run.u_star, group='u')], error=True,
+                  legend=False)], late=True),
+        Figure('F4', 'F4 parameter errors - ' + title, [
+            Panel('(a) theta1 error th1 - theta1',
+                  [ln('th1 - theta1', run.active_estimate('th1') - run.theta[0])],
+                  error=True, zero=True, legend=False),
+            Panel('(b) theta2 error th2 - theta2',
+                  [ln('th2 - theta2', run.active_estimate('th2') - run.theta[1])],
+                  error=True, zero=True, legend=False)]),
+    ]
+
+
+def overlay_specs(runs, noise):
+    """
+    F1-F4 with several runs (one per observer) on the same axes, as :class:`Figure` specs.
+    """
+    title = 'noise a = %g: %s' % (noise, ' vs '.join(_obs_name(r) for r in runs))
+    specs = [
+        ('F1', 'position tracking', ('(a) r and x1', '(b) r - x1'),
+         lambda r: (r.x1, r.r - r.x1), True),
+        ('F2', 'observer', ('(a) x2 and xh2', '(b) x2 - xh2'),
+         lambda r: (r.active_estimate('xh2'), r.x2 - r.active_estimate('xh2')), True),
+        ('F3', 'control', ('(a) u', '(b) u - u*'), lambda r: (r.u, r.u - r.u_star), False),
+        ('F4', 'parameter errors', ('(a) th1 - theta1', '(b) th2 - theta2'),
+         lambda r: (r.active_estimate('th1') - r.theta[0],
+                    r.active_estimate('th2') - r.theta[1]), False),
+    ]
+    out = []
+    for key, what, sub, get, truth in specs:
+        a, b = [], []
+        if truth:
+            ref = runs[0]
+            if key == 'F1':
+                a.append(Line('r', COLOURS['r'], ref.t, ref.r, 'r'))
+            else:
+                for r, style in zip(runs, ('-', '--', ':')):
+                    n = 'x2 (%s run)' % _obs_name(r)
+                    a.append(Line(n, COLOURS['truth'], r.t, r.x2, n, 0.6, style))
+        for r in runs:
+            va, vb = get(r)
+            n = _obs_name(r)
+            a.append(Line(n, _colour(r), r.t, va, n, 0.85))
+            b.append(Line(n, _colour(r), r.t, vb, n, 0.85))
+        out.append(Figure(key, '%s %s - %s' % (key, what, title), [
+            Panel(sub[0], a, error=key == 'F4'), Panel(sub[1], b, error=True)],
+            late=key in ('F2', 'F3')))
+    return out
 
 
 def run_figures(run, out_dir, stem):
@@ -104,53 +285,12 @@ def run_figures(run, out_dir, stem):
     Returns
     -------
     list of str
-        ``STEM_F1.png`` (r, x1; r - x1), ``_F2`` (x2, xh2; x2 - xh2), ``_F3``
-        (u; u - u*), ``_F4`` (th1 - theta1; th2 - theta2), active observer.
+        ``STEM_F1.png`` (r, x1; r - x1), ``_F2`` (x2, xh2; x2 - xh2; x2 - xh2 over
+        t >= 10 s), ``_F3`` (u; u - u*; u - u* over t >= 10 s), ``_F4`` (th1 - theta1;
+        th2 - theta2), active observer.
     """
-    plt = use_agg()
-    t = run.t
-    name = _obs_name(run)
-    colour = _colour(run)
-    title = '%s: %s, noise a = %g' % (run.label, name, run.noise)
-    xh2 = run.active_estimate('xh2')
-    paths = []
-
-    fig, (a, b) = _two(plt)
-    _plot(a, t, run.r, color=COLOURS['r'], label='r')
-    _plot(a, t, run.x1, color=colour, label='x1')
-    a.set_title('(a) reference r and position x1', fontsize=9)
-    _plot(b, t, run.r - run.x1, color=colour)
-    b.set_title('(b) tracking error r - x1', fontsize=9)
-    paths.append(_finish(fig, (a, b), os.path.join(out_dir, stem + '_F1.png'),
-                         'F1 position tracking - ' + title))
-
-    fig, (a, b) = _two(plt)
-    _plot(a, t, run.x2, color=COLOURS['truth'], label='x2')
-    _plot(a, t, xh2, color=colour, label='xh2 (%s)' % name, alpha=0.8)
-    a.set_title('(a) velocity x2 and its estimate xh2', fontsize=9)
-    _plot(b, t, run.x2 - xh2, color=colour)
-    b.set_title('(b) observer error x2 - xh2', fontsize=9)
-    paths.append(_finish(fig, (a, b), os.path.join(out_dir, stem + '_F2.png'),
-                         'F2 observer - ' + title))
-
-    fig, (a, b) = _two(plt)
-    _plot(a, t, run.u, color=colour, label='u')
-    a.set_title('(a) control u', fontsize=9)
-    _plot(b, t, run.u - run.u_star, color=colour)
-    b.set_title('(b) u - u* (ideal law with known x2, theta)', fontsize=9)
-    paths.append(_finish(fig, (a, b), os.path.join(out_dir, stem + '_F3.png'),
-                         'F3 control - ' + title))
-
-    fig, (a, b) = _two(plt)
-    _plot(a, t, run.active_estimate('th1') - run.theta[0], color=colour)
-    a.set_title('(a) theta1 error th1 - theta1', fontsize=9)
-    _plot(b, t, run.active_estimate('th2') - run.theta[1], color=colour)
-    b.set_title('(b) theta2 error th2 - theta2', fontsize=9)
-    for ax in (a, b):
-        ax.axhline(0.0, color='k', linewidth=0.5)
-    paths.append(_finish(fig, (a, b), os.path.join(out_dir, stem + '_F4.png'),
-                         'F4 parameter errors - ' + title))
-    return paths
+    return [draw_png(s, os.path.join(out_dir, '%s_%s.png' % (stem, s.key)))
+            for s in run_specs(run)]
 
 
 def overlay_figures(runs, out_dir, stem, noise):
@@ -171,40 +311,8 @@ def overlay_figures(runs, out_dir, stem, noise):
     list of str
         Four paths.
     """
-    plt = use_agg()
-    title = 'noise a = %g: %s' % (noise, ' vs '.join(_obs_name(r) for r in runs))
-    specs = [
-        ('F1', 'position tracking', ('(a) r and x1', '(b) r - x1'),
-         lambda r: (r.x1, r.r - r.x1), True),
-        ('F2', 'observer', ('(a) x2 and xh2', '(b) x2 - xh2'),
-         lambda r: (r.active_estimate('xh2'), r.x2 - r.active_estimate('xh2')), True),
-        ('F3', 'control', ('(a) u', '(b) u - u*'), lambda r: (r.u, r.u - r.u_star), False),
-        ('F4', 'parameter errors', ('(a) th1 - theta1', '(b) th2 - theta2'),
-         lambda r: (r.active_estimate('th1') - r.theta[0],
-                    r.active_estimate('th2') - r.theta[1]), False),
-    ]
-    paths = []
-    for key, what, sub, get, truth in specs:
-        fig, (a, b) = _two(plt)
-        if truth:
-            ref = runs[0]
-            if key == 'F1':
-                _plot(a, ref.t, ref.r, color=COLOURS['r'], label='r')
-            else:
-                for r, style in zip(runs, ('-', '--', ':')):
-                    _plot(a, r.t, r.x2, color=COLOURS['truth'], alpha=0.6, linestyle=style,
-                          label='x2 (%s run)' % _obs_name(r))
-        for r in runs:
-            va, vb = get(r)
-            c = _colour(r)
-            n = _obs_name(r)
-            _plot(a, r.t, va, color=c, label=n, alpha=0.85)
-            _plot(b, r.t, vb, color=c, label=n, alpha=0.85)
-        a.set_title(sub[0], fontsize=9)
-        b.set_title(sub[1], fontsize=9)
-        paths.append(_finish(fig, (a, b), os.path.join(out_dir, '%s_%s.png' % (stem, key)),
-                             '%s %s - %s' % (key, what, title)))
-    return paths
+    return [draw_png(s, os.path.join(out_dir, '%s_%s.png' % (stem, s.key)))
+            for s in overlay_specs(runs, noise)]
 
 
 def band_figure(t, groups, path, title, ylabel):

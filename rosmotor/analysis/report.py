@@ -19,6 +19,7 @@ from rosmotor.analysis import claims as claims_mod
 from rosmotor.analysis.metrics import load_runs, run_metrics, WINDOW_START
 from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
+from rosmotor.wire.bag import DISK_FULL, EXIT_DISK
 
 PAPER_NOISE = 3e-4
 # The report of `rosmotor paper`: Monte-Carlo and excitation runs (batch loop).
@@ -43,6 +44,9 @@ def _obs(name):
 #: Lists, one path a line, the files a compare wrote into its output directory; the
 #: next compare into the same directory removes exactly these first.
 MANIFEST = 'compare-files.txt'
+#: Lists, while a compare writes, the files that were in its output directory before it
+#: began; a compare that finds it (the last one failed part-way) removes every other file.
+PENDING = 'compare-writing.txt'
 #: Marks the cells of a replay bag's row that belong to the recorded closed loop.
 LOOP_MARK = ' (loop)'
 
@@ -51,6 +55,23 @@ class ReportError(RosmotorError):
     """
     A comparison or report that cannot be made; the message names the cause.
     """
+
+
+class ReportWriteError(ReportError):
+    """
+    Writing the report failed part-way (exit code 4 for a full disk, else 2).
+    """
+
+    def __init__(self, out_dir, cause):
+        where = ''
+        if cause.filename:
+            where = ' ' + re.sub(r'\.part$', '', os.path.relpath(str(cause.filename), out_dir))
+        super().__init__('--out %s: cannot write%s (%s); the report is incomplete, and a '
+                         'compare into the same --out removes what this one left'
+                         % (out_dir, where, cause.strerror or cause))
+        self.cause = cause
+        if cause.errno in DISK_FULL:
+            self.exit_code = EXIT_DISK
 
 
 def _usage(text):
@@ -82,31 +103,58 @@ def _listing(out_dir):
     return found
 
 
+def _read_list(path):
+    with open(path, encoding='utf-8') as f:
+        return [line.rstrip('\n') for line in f if line.strip()]
+
+
+def _write_atomic(path, text):
+    # A half-written list would make the next compare remove the wrong files.
+    part = path + '.part'
+    try:
+        with open(part, 'w', encoding='utf-8') as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(part, path)
+    finally:
+        if os.path.exists(part):
+            os.remove(part)
+
+
+def _remove(out_dir, rels):
+    root = os.path.realpath(out_dir)
+    for rel in rels:
+        path = os.path.realpath(os.path.join(out_dir, rel))
+        if os.path.dirname(path) in (root, os.path.join(root, 'figures')) and \
+                os.path.isfile(path):
+            os.remove(path)
+
+
 def prepare_out(out_dir):
     """
     Make ``out_dir`` ready for a report; returns the files already in it (not ours).
 
     A directory holding an earlier compare's report loses exactly the files
-    that compare listed in :data:`MANIFEST`; anything else in it is kept. A
-    report without that list, a file, or a path that cannot be created is
-    refused with one line.
+    that compare listed in :data:`MANIFEST`; anything else in it is kept. One
+    that a compare left part-way (:data:`PENDING`) loses every file that was
+    not there before that compare began. A report without either list, a
+    file, or a path that cannot be created is refused with one line. On
+    return, :data:`PENDING` lists the files kept.
     """
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise _usage('--out %s: is a file, not a directory' % out_dir)
     manifest = os.path.join(out_dir, MANIFEST)
-    if os.path.isfile(manifest):
-        with open(manifest, encoding='utf-8') as f:
-            ours = [line.strip() for line in f if line.strip()]
-        root = os.path.realpath(out_dir)
-        for rel in ours:
-            path = os.path.realpath(os.path.join(out_dir, rel))
-            if os.path.dirname(path) in (root, os.path.join(root, 'figures')) and \
-                    os.path.isfile(path):
-                os.remove(path)
+    pending = os.path.join(out_dir, PENDING)
+    if os.path.isfile(pending):
+        keep = set(_read_list(pending))
+        _remove(out_dir, sorted(_listing(out_dir) - keep - {PENDING}))
+    elif os.path.isfile(manifest):
+        _remove(out_dir, _read_list(manifest))
         if os.path.isfile(manifest):
             os.remove(manifest)
     elif os.path.isdir(out_dir):
-        theirs = [n for n in ('metrics.json', 'report.md') if
+        theirs = [n for n in ('metrics.json', 'report.md', 'report.html') if
                   os.path.exists(os.path.join(out_dir, n))]
         fig_dir = os.path.join(out_dir, 'figures')
         if os.path.isdir(fig_dir) and os.listdir(fig_dir):
@@ -118,7 +166,12 @@ def prepare_out(out_dir):
         os.makedirs(os.path.join(out_dir, 'figures'), exist_ok=True)
     except OSError as e:
         raise _usage('--out %s: cannot be created (%s)' % (out_dir, e.strerror or e))
-    return _listing(out_dir)
+    before = _listing(out_dir) - {PENDING, MANIFEST}
+    try:
+        _write_atomic(pending, ''.join('%s\n' % p for p in sorted(before)))
+    except OSError as e:
+        raise ReportWriteError(out_dir, e)
+    return before
 
 
 def _loop(m, text):
@@ -183,7 +236,12 @@ def _groups(runs):
 def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison',
             sections=None, runs=None, jobs=1):
     """
-    Compare recorded runs: metrics.json, figures (PNG) and report.md in ``out_dir``.
+    Compare recorded runs: metrics.json, figures (PNG), report.md and report.html.
+
+    report.html is report.md as one self-contained page with the figures of
+    the runs and overlays drawn interactively (:mod:`rosmotor.analysis.html`).
+    A write that fails (a full disk) leaves the directory to the next compare
+    into it, which removes what this one wrote.
 
     Parameters
     ----------
@@ -206,33 +264,58 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
     Returns
     -------
     dict
-        ``metrics`` (list), ``metrics_path``, ``report``, ``figures`` (paths).
+        ``metrics`` (list), ``metrics_path``, ``report``, ``html``, ``figures`` (paths).
 
     Raises
     ------
     rosmotor.wire.bag.BagError
         Naming the first bag that is not a readable rosmotor run.
+    ReportWriteError
+        A file of the report could not be written.
     """
     window_start = check_window(window_start)
     if runs is None:
         runs = load_runs(bags, jobs)
     before = prepare_out(out_dir)
-    fig_dir = os.path.join(out_dir, 'figures')
+    try:
+        out = _write(runs, out_dir, window_start, title, sections)
+        # Everything new in the directory is this compare's (its sections' files too).
+        written = sorted(_listing(out_dir) - before - {MANIFEST, PENDING})
+        _write_atomic(os.path.join(out_dir, MANIFEST), ''.join('%s\n' % p for p in written))
+        os.remove(os.path.join(out_dir, PENDING))
+    except OSError as e:
+        raise ReportWriteError(out_dir, e)
+    return out
+
+
+def _figures(specs, fig_dir, stem, interactive):
     from rosmotor.analysis import figures
+    paths = []
+    for spec in specs:
+        path = figures.draw_png(spec, os.path.join(fig_dir, '%s_%s.png' % (stem, spec.key)))
+        interactive[os.path.relpath(path, os.path.dirname(fig_dir))] = spec
+        paths.append(path)
+    return paths
+
+
+def _write(runs, out_dir, window_start, title, sections):
+    fig_dir = os.path.join(out_dir, 'figures')
+    from rosmotor.analysis import figures, html
     metrics = [run_metrics(r, window_start) for r in runs]
+    interactive = {}
     per_run = []
     for i, r in enumerate(runs):
         stem = '%02d-%s' % (i + 1, _safe(r.label))
-        per_run.append(figures.run_figures(r, fig_dir, stem))
+        per_run.append(_figures(figures.run_specs(r), fig_dir, stem, interactive))
     overlays = []
     for noise, pair in _groups(runs).items():
         stem = 'overlay-noise%g' % noise
-        overlays.append((noise, pair, figures.overlay_figures(pair, fig_dir, stem, noise)))
+        overlays.append((noise, pair, _figures(figures.overlay_specs(pair, noise), fig_dir,
+                                               stem, interactive)))
     for m, paths in zip(metrics, per_run):
         m['figures'] = [os.path.relpath(p, out_dir) for p in paths]
     mpath = os.path.join(out_dir, 'metrics.json')
-    with open(mpath, 'w', encoding='utf-8') as f:
-        json.dump(metrics, f, indent=1)
+    _write_atomic(mpath, json.dumps(metrics, indent=1))
 
     w = sorted({m['window_start'] for m in metrics})
     md = ['# %s' % title, '',
@@ -277,14 +360,13 @@ def compare(bags, out_dir, window_start=WINDOW_START, title='rosmotor comparison
                for p in paths]
         md.append('')
     rpath = os.path.join(out_dir, 'report.md')
-    with open(rpath, 'w', encoding='utf-8') as f:
-        f.write('\n'.join(md))
-    # Everything new in the directory is this compare's (its sections' files too).
-    written = sorted(_listing(out_dir) - before - {MANIFEST})
-    with open(os.path.join(out_dir, MANIFEST), 'w', encoding='utf-8') as f:
-        f.write(''.join('%s\n' % p for p in written))
+    text = '\n'.join(md)
+    _write_atomic(rpath, text)
+    hpath = html.write_report(text, out_dir, interactive, os.path.join(out_dir, 'report.html'),
+                              title)
     figs = [p for ps in per_run for p in ps] + [p for _, _, ps in overlays for p in ps]
-    return {'metrics': metrics, 'metrics_path': mpath, 'report': rpath, 'figures': figs}
+    return {'metrics': metrics, 'metrics_path': mpath, 'report': rpath, 'html': hpath,
+            'figures': figs}
 
 
 def paper_configs(config=None, overrides=(), noise=PAPER_NOISE):
