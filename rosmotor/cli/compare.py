@@ -14,8 +14,9 @@ def cmd_compare(args):
     check_window(args.window)
     out = compare(args.bags, args.out, window_start=args.window,
                   jobs=args.jobs or os.cpu_count() or 1)
-    print('compare: %d run(s) -> %s (%d figures), %s'
-          % (len(out['metrics']), out['metrics_path'], len(out['figures']), out['report']))
+    print('compare: %d run(s) -> %s (%d figures), %s, %s'
+          % (len(out['metrics']), out['metrics_path'], len(out['figures']), out['report'],
+             out['html']))
     return 0
 
 
@@ -25,8 +26,9 @@ def register(sub):
     """
     p = sub.add_parser('compare', help='offline comparison of bags: metrics, figures, report',
                        description='Reads rosmotor bags and writes DIR/metrics.json, the '
-                       "paper's figures F1-F4 per run and I&I vs SM overlays (PNG) and "
-                       'DIR/report.md.')
+                       "paper's figures F1-F4 per run and I&I vs SM overlays (PNG), "
+                       'DIR/report.md and DIR/report.html (the same report with its figures '
+                       'interactive, in one self-contained file).')
     p.add_argument('bags', nargs='+', metavar='BAG', help='rosmotor bag directories')
     p.add_argument('--out', required=True, metavar='DIR', help='output directory')
     p.add_argument('--window', type=float, default=10.0, metavar='S',
