@@ -33,5 +33,29 @@ rosmotor_env() {
     echo "$stamp" > "$VENV/.rosmotor-stamp"
 }
 
+# Debian's chromium and its driver, for the browser test of report.html
+# (test/test_html_report.py). Installed where missing when we are root (CI); elsewhere the
+# test says what is missing. apt's lists are fetched only when the first try fails.
+rosmotor_browser() {
+    [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ] && return 0
+    if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1; then
+        echo "rosmotor: chromium or chromium-driver is missing (install them as root:" \
+            "apt-get install chromium chromium-driver); the browser test needs them" >&2
+        return 0
+    fi
+    echo "rosmotor: installing Debian's chromium and chromium-driver (browser test) ..." >&2
+    local log apt=(apt-get -y -q -o DPkg::Lock::Timeout=300)
+    log="$(mktemp)"
+    if ! { DEBIAN_FRONTEND=noninteractive "${apt[@]}" install chromium chromium-driver \
+                >"$log" 2>&1 \
+            || { "${apt[@]}" update >>"$log" 2>&1 \
+                && DEBIAN_FRONTEND=noninteractive "${apt[@]}" install chromium \
+                    chromium-driver >>"$log" 2>&1; }; }; then
+        echo "rosmotor: apt-get could not install chromium chromium-driver; its last lines:" >&2
+        tail -n 5 "$log" >&2
+    fi
+    rm -f "$log"
+}
+
 # DDS traffic stays on loopback unless the user widened it on purpose.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
