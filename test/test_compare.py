@@ -1,4 +1,5 @@
 """rosmotor compare: metrics against an independent computation, figures, report, bad bags."""
+import errno
 import json
 import os
 import shutil
@@ -459,3 +460,101 @@ def test_compare_reads_a_real_replay_bag(tmp_path, ros_env, rosmotor_bin):
     assert re['open_loop'] and re['loop_observer'] == 'ii_observer'
     assert re['rms_velocity_error'] == orig['per_observer']['sm_observer']['rms_velocity_error']
     assert re['rms_tracking_error'] == orig['rms_tracking_error']
+
+
+def _files(out):
+    return sorted(os.path.relpath(os.path.join(d, n), out)
+                  for d, _, names in os.walk(out) for n in names)
+
+
+@pytest.mark.timeout(200)
+def test_a_write_failing_part_way_is_one_line_and_the_next_compare_cleans_up(
+        short_bags, tmp_path, monkeypatch, capsys):
+    """ENOSPC while report.html is written: exit 4, one line; a rerun keeps only its own."""
+    from rosmotor.analysis import html
+    from rosmotor.analysis.report import MANIFEST, PENDING
+    from rosmotor.cli import main as cli
+    out = tmp_path / 'out'
+    bags = [short_bags['ii_observer'], short_bags['sm_observer']]
+    assert cli.main(['compare', bags[0], '--out', str(out)]) == 0
+    (out / 'notes.txt').write_text('mine\n')
+    (out / 'figures' / 'mine.png').write_bytes(PNG)
+    real = html.write_report
+
+    def full(text, out_dir, interactive, path, title):
+        with open(path, 'w') as f:
+            f.write(text[:100])  # a partial file, as a full disk leaves it
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+    monkeypatch.setattr(html, 'write_report', full)
+    capsys.readouterr()
+    assert cli.main(['compare'] + bags + ['--out', str(out)]) == 4
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert 'report.html' in err[0] and 'No space left on device' in err[0]
+    assert 'removes what this one left' in err[0]
+    left = _files(out)
+    assert PENDING in left and MANIFEST not in left
+    assert len([f for f in left if f.endswith('.png')]) == 2 * 4 + 4 + 1
+    # Space freed: the same --out is taken, and only what the failed run wrote goes.
+    monkeypatch.setattr(html, 'write_report', real)
+    res = cli.main(['compare', bags[1], '--out', str(out)])
+    capsys.readouterr()
+    assert res == 0
+    want = sorted(['notes.txt', 'figures/mine.png', 'metrics.json', 'report.md',
+                   'report.html', MANIFEST] + ['figures/01-sm_observer_F%d.png' % i
+                                               for i in range(1, 5)])
+    assert _files(out) == want
+    assert (out / 'notes.txt').read_text() == 'mine\n'
+    assert (out / 'report.html').read_text().startswith('<!DOCTYPE html>')
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """
+    A real 1 MB tmpfs (root only; skipped otherwise), unmounted afterwards.
+    """
+    if os.geteuid() != 0:
+        pytest.skip('mounting a tmpfs needs root')
+    path = tmp_path / 'small'
+    os.makedirs(path)
+    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(path)],
+                       capture_output=True, text=True, timeout=20)
+    if r.returncode != 0:
+        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
+    yield path
+    subprocess.run(['umount', str(path)], capture_output=True, timeout=20)
+
+
+@pytest.mark.timeout(300)
+def test_compare_on_a_real_full_tmpfs(short_bags, small_disk, rosmotor_bin):
+    """A 1 MB tmpfs fills during compare: one line, exit 4; after freeing space a rerun works."""
+    from rosmotor.analysis.report import MANIFEST, PENDING
+    out = small_disk / 'out'
+    bags = [short_bags['ii_observer'], short_bags['sm_observer']]
+    p = _compare(rosmotor_bin, bags + ['--out', str(out)], timeout=280)
+    _one_line_refusal(p, str(out), 'No space left on device')
+    assert p.returncode == 4
+    assert PENDING in _files(out)
+    # Full from the start: the same line, and nothing but an empty figures/ is added.
+    filler = small_disk / 'filler'
+    with open(filler, 'wb') as f:
+        try:
+            while True:
+                f.write(b'\0' * 65536)
+                f.flush()
+        except OSError:
+            pass
+    other = small_disk / 'other'
+    p = _compare(rosmotor_bin, bags + ['--out', str(other)], timeout=280)
+    _one_line_refusal(p, str(other), 'No space left on device')
+    assert p.returncode == 4
+    os.remove(filler)
+    subprocess.run(['mount', '-o', 'remount,size=64m', str(small_disk)], check=True,
+                   capture_output=True, timeout=20)
+    for d in (out, other):
+        p = _compare(rosmotor_bin, bags + ['--out', str(d)], timeout=280)
+        assert p.returncode == 0, p.stderr
+        files = _files(d)
+        assert PENDING not in files and MANIFEST in files
+        assert (d / MANIFEST).read_text().split() == [f for f in files if f != MANIFEST]
+        assert len([f for f in files if f.endswith('.png')]) == 2 * 4 + 4
