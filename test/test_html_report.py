@@ -121,7 +121,7 @@ def report(tmp_path_factory):
     from rosmotor.analysis.report import paper_report
     out = tmp_path_factory.mktemp('html') / 'paper'
     paper_report(None, str(out), reference=True, overrides=[('sim_clock.duration', DURATION)],
-                 seeds=2, extras_duration=DURATION)
+                 seeds=2, extras_duration=3.0)
     return out
 
 
@@ -317,21 +317,28 @@ def main(argv):
     n = int(argv[2]) if len(argv) > 2 else 3
     driver = start_browser()
     try:
-        times, draws = [], []
+        times, draws, firsts, ready = [], [], [], []
         for _ in range(n):
             times.append(open_report(driver, path))
             draws.append(int(driver.execute_script('return document.body.dataset.drawMs')))
+            firsts.append(int(driver.execute_script(
+                'return document.body.dataset.firstDrawMs')))
+            ready.append(driver.execute_script(
+                "var n = performance.getEntriesByType('navigation')[0];"
+                "return n.domContentLoadedEventEnd - n.startTime;"))
             log = [e for e in driver.get_log('browser') if e['level'] in ('SEVERE', 'WARNING')]
             assert not log, log
         figs = driver.execute_script('return document.body.dataset.figuresDrawn')
     finally:
         driver.quit()
-    times.sort()
-    draws.sort()
-    print('%s: %.1f MB, %s figures, load until every figure is drawn %.2f s (median of %d; '
-          'min %.2f, max %.2f), of which drawing %.2f s'
-          % (path, os.path.getsize(path) / 1e6, figs, times[n // 2], n, times[0], times[-1],
-             draws[n // 2] / 1000.0))
+    for v in (times, draws, firsts, ready):
+        v.sort()
+    print('%s: %.1f MB, %s figures; medians of %d loads: page ready (parsed, plotly.js run) '
+          '%.2f s, first figure drawn %.2f s after that, every figure %.2f s after that; '
+          'request to every figure drawn %.2f s (min %.2f, max %.2f)'
+          % (path, os.path.getsize(path) / 1e6, figs, n, ready[n // 2] / 1000.0,
+             firsts[n // 2] / 1000.0, draws[n // 2] / 1000.0, times[n // 2], times[0],
+             times[-1]))
     return 0
 
 

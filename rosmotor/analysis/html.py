@@ -87,6 +87,10 @@ def _arr(x):
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
+def _height(rows):
+    return _ROW_HEIGHT * rows + 110
+
+
 def figure_json(spec):
     """
     The plotly figure of a :class:`rosmotor.analysis.figures.Figure`, as JSON text.
@@ -156,7 +160,7 @@ def figure_json(spec):
     fig.update_layout(
         title={'text': html.escape(spec.title), 'font': {'size': 14}, 'x': 0.5,
                'xanchor': 'center'},
-        height=_ROW_HEIGHT * n + 110, margin={'l': 70, 'r': 20, 't': 80, 'b': 45},
+        height=_height(n), margin={'l': 70, 'r': 20, 't': 80, 'b': 45},
         hovermode='x', template='plotly_white', legend={'groupclick': 'togglegroup'},
         updatemenus=[{'type': 'buttons', 'direction': 'right', 'buttons': buttons,
                       'x': 0.0, 'xanchor': 'left', 'y': 1.0, 'yanchor': 'bottom',
@@ -178,21 +182,46 @@ img { max-width: 100%; }
 
 _LOADER = """
 (function () {
+  // Figures near the window are drawn first, the others one at a time after them, so
+  // the page is usable at once and drawing never blocks scrolling for long.
   var started = performance.now();
-  var specs = document.querySelectorAll('script.rosmotor-figure');
+  var specs = Array.prototype.slice.call(document.querySelectorAll('script.rosmotor-figure'));
   var config = {responsive: true, displaylogo: false, scrollZoom: false};
-  var pending = [];
-  specs.forEach(function (s) {
-    var fig = JSON.parse(s.textContent);
+  var left = specs.length;
+  var byTarget = {};
+  function draw(s) {
+    if (s.rosmotorDrawn) { return; }
+    s.rosmotorDrawn = true;
     var div = document.getElementById(s.dataset.target);
-    pending.push(Plotly.newPlot(div, fig.data, fig.layout, config).then(function () {
+    var fig = JSON.parse(s.textContent);
+    Plotly.newPlot(div, fig.data, fig.layout, config).then(function () {
       div.dataset.drawn = '1';
-    }));
-  });
-  Promise.all(pending).then(function () {
-    document.body.dataset.figuresDrawn = String(specs.length);
-    document.body.dataset.drawMs = String(Math.round(performance.now() - started));
-  });
+      left -= 1;
+      if (!document.body.dataset.firstDrawMs) {
+        document.body.dataset.firstDrawMs = String(Math.round(performance.now() - started));
+      }
+      if (left === 0) {
+        document.body.dataset.figuresDrawn = String(specs.length);
+        document.body.dataset.drawMs = String(Math.round(performance.now() - started));
+      }
+    });
+  }
+  specs.forEach(function (s) { byTarget[s.dataset.target] = s; });
+  if (window.IntersectionObserver) {
+    var seen = new IntersectionObserver(function (entries) {
+      entries.forEach(function (e) {
+        if (e.isIntersecting) { draw(byTarget[e.target.id]); seen.unobserve(e.target); }
+      });
+    }, {rootMargin: '600px 0px'});
+    specs.forEach(function (s) { seen.observe(document.getElementById(s.dataset.target)); });
+  }
+  var i = 0;
+  function next() {
+    while (i < specs.length && specs[i].rosmotorDrawn) { i += 1; }
+    if (i < specs.length) { draw(specs[i]); setTimeout(next, 0); }
+  }
+  if (specs.length === 0) { document.body.dataset.figuresDrawn = '0'; }
+  setTimeout(next, 0);
 })();
 """
 
@@ -287,8 +316,9 @@ def render(md_text, out_dir, interactive):
                 nfig += 1
                 fid = 'fig-%d' % nfig
                 data = figure_json(spec).replace('</', '<\\/')
-                out.append('<div class="figure" id="%s" data-key="%s"></div>'
-                           % (fid, html.escape(spec.key)))
+                height = _height(len(spec.panels) + any(p.error for p in spec.panels))
+                out.append('<div class="figure" id="%s" data-key="%s" style="height: %dpx">'
+                           '</div>' % (fid, html.escape(spec.key), height))
                 out.append('<script type="application/json" class="rosmotor-figure" '
                            'data-target="%s">%s</script>' % (fid, data))
             else:
