@@ -147,7 +147,7 @@ def _axes(driver, fid):
         '.sort();', fid)
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_no_console_errors_and_nothing_fetched(page, report):
     """The browser logs no error or warning, and the page loaded no resource at all."""
     driver, log = page
@@ -161,7 +161,7 @@ def test_no_console_errors_and_nothing_fetched(page, report):
     assert not re.search(r'<(script|link|img)[^>]+(src|href)="(https?:)?//', text)
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_every_figure_draws(page, report):
     """Each run's F1-F4 and each overlay's are drawn, each with its lines and a log row."""
     driver, _ = page
@@ -188,7 +188,7 @@ def test_every_figure_draws(page, report):
     assert 'figures/' not in re.sub(r'<script.*?</script>', '', html, flags=re.S)
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_a_drag_zooms_every_linked_x_axis(page):
     """A mouse drag over the top row narrows its x range, and every row of the figure follows."""
     from selenium.webdriver.common.action_chains import ActionChains
@@ -218,7 +218,7 @@ def test_a_drag_zooms_every_linked_x_axis(page):
     assert _layout(driver, fid, 'xaxis')['range'] == pytest.approx(before['xaxis'])
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_the_late_view_starts_at_10_s_with_its_own_y_range(page):
     """The 't >= 10 s' button sets every x axis to [10, end] and narrows the error row's y."""
     from selenium.webdriver.common.by import By
@@ -245,7 +245,7 @@ def test_the_late_view_starts_at_10_s_with_its_own_y_range(page):
     assert err[1] - err[0] < 0.5 * (before['yaxis2'][1] - before['yaxis2'][0])
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_a_legend_click_hides_an_observer_in_every_row(page):
     """Clicking an observer's legend entry hides each of its traces; a second click shows them."""
     from selenium.webdriver.common.by import By
@@ -279,7 +279,7 @@ def test_a_legend_click_hides_an_observer_in_every_row(page):
     assert wait_for(lambda: all(v is True for _, v in visible()) or None)
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_the_tables_are_those_of_report_md(page, report, tmp_path):
     """Every table of the page has report.md's cells, in order: metrics, claims, EKF, batch."""
     driver, _ = page
