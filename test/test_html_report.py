@@ -16,6 +16,7 @@ import re
 import sys
 import time
 
+import numpy as np
 import pytest
 
 CHROMIUM = '/usr/bin/chromium'
@@ -140,6 +141,19 @@ def _layout(driver, fid, key):
         'return {range: l.range.slice(), type: l.type};', fid, key)
 
 
+def _overlay(driver, key):
+    # The first overlay figure KEY (observers on the same axes), scrolled into view.
+    from selenium.webdriver.common.by import By
+    fid = driver.execute_script(
+        "var d = document.querySelectorAll('div.figure[data-key=' + arguments[0] + ']');"
+        "for (var i = 0; i < d.length; i++) {"
+        "  if (d[i].layout.title.text.indexOf(' vs ') >= 0) return d[i].id; }", key)
+    assert fid is not None
+    div = driver.find_element(By.ID, fid)
+    driver.execute_script('arguments[0].scrollIntoView()', div)
+    return fid, div
+
+
 def _axes(driver, fid):
     return driver.execute_script(
         'var l = document.getElementById(arguments[0])._fullLayout;'
@@ -213,8 +227,9 @@ def test_a_drag_zooms_every_linked_x_axis(page):
     assert new[1] - new[0] < 0.5 * (hi - lo)
     assert all(r == new for r in after.values()), after
     # The 'whole run' button goes back.
-    [b for b in div.find_elements(By.CSS_SELECTOR, 'g.updatemenu-button')
-     if b.text == 'whole run'][0].click()  # noqa: E131
+    whole = [b for b in div.find_elements(By.CSS_SELECTOR, 'g.updatemenu-button')
+             if b.text == 'whole run']
+    whole[0].click()
     assert _layout(driver, fid, 'xaxis')['range'] == pytest.approx(before['xaxis'])
 
 
@@ -224,13 +239,7 @@ def test_the_late_view_starts_at_10_s_with_its_own_y_range(page):
     from selenium.webdriver.common.by import By
     driver, _ = page
     # An overlay's F2: I&I, SM and the EKF, where the transient sets the y axis.
-    fid = driver.execute_script(
-        "var d = document.querySelectorAll('div.figure[data-key=F2]');"
-        "for (var i = 0; i < d.length; i++) {"
-        "  if (d[i].layout.title.text.indexOf(' vs ') >= 0) return d[i].id; }")
-    assert fid is not None
-    div = driver.find_element(By.ID, fid)
-    driver.execute_script('arguments[0].scrollIntoView()', div)
+    fid, div = _overlay(driver, 'F2')
     ys = [k for k in _axes(driver, fid) if k.startswith('yaxis')]
     before = {k: _layout(driver, fid, k)['range'] for k in ys}
     button = [b for b in div.find_elements(By.CSS_SELECTOR, 'g.updatemenu-button')
@@ -250,12 +259,7 @@ def test_a_legend_click_hides_an_observer_in_every_row(page):
     """Clicking an observer's legend entry hides each of its traces; a second click shows them."""
     from selenium.webdriver.common.by import By
     driver, _ = page
-    fid = driver.execute_script(
-        "var d = document.querySelectorAll('div.figure[data-key=F1]');"
-        "for (var i = 0; i < d.length; i++) {"
-        "  if (d[i].layout.title.text.indexOf(' vs ') >= 0) return d[i].id; }")
-    div = driver.find_element(By.ID, fid)
-    driver.execute_script('arguments[0].scrollIntoView()', div)
+    fid, div = _overlay(driver, 'F1')
     items = div.find_elements(By.CSS_SELECTOR, 'g.legend g.traces')
     names = [i.text for i in items]
     assert 'I&I' in names, names
@@ -307,6 +311,27 @@ def test_the_tables_are_those_of_report_md(page, report, tmp_path):
     with open(shot, 'rb') as f:
         assert f.read(8) == b'\x89PNG\r\n\x1a\n'
     print('screenshot: %s' % shot)
+
+
+def test_decimation_keeps_one_tick_peaks():
+    """Min/max per column keeps a one-tick spike and real samples in time order; a stride not."""
+    from rosmotor.analysis.figures import envelope
+    t = np.arange(150000) * 1e-3
+    v = 1e-3 * np.sin(t)
+    v[77777] = 0.5    # one tick of chattering
+    v[123457] = -0.25
+    v[5000] = np.nan  # never turned into a number
+    tt, vv = envelope(t, v, 1400)
+    assert len(tt) <= 2 * 1400
+    assert np.all(np.diff(tt) > 0)
+    assert 0.5 in vv and -0.25 in vv
+    assert tt[list(vv).index(0.5)] == t[77777]
+    i = np.searchsorted(t, tt)
+    assert np.array_equal(t[i], tt)
+    assert np.array_equal(v[i], vv, equal_nan=True)
+    assert np.nanmax(v[::len(t) // 1400]) < 0.01  # what a stride would draw
+    short_t, short_v = envelope(t[:100], v[:100], 1400)
+    assert np.array_equal(short_v, v[:100])
 
 
 def main(argv):

@@ -3,8 +3,10 @@ The paper's figures F1-F4 of a run, overlays of observers, Monte-Carlo bands, sw
 
 Call :func:`use_agg` (or import this module inside a command handler only):
 matplotlib is imported lazily and always with the Agg backend. Long series
-are drawn through a min/max envelope, so chattering shows as it would at full
-resolution without drawing every tick.
+are drawn through a min/max envelope (the min and max sample of each column,
+in time order), so chattering shows as it would at full resolution without
+drawing every tick. The PNGs and report.html draw the same :class:`Figure`
+specs.
 """
 from dataclasses import dataclass, field
 import os
@@ -33,24 +35,44 @@ def use_agg():
     return plt
 
 
-def envelope(t, v, points=POINTS):
+def envelope(t, v, n=POINTS):
     """
-    Decimate ``(t, v)`` to at most ``2*points`` samples keeping each bucket's min and max.
+    Decimate ``(t, v)`` to the minimum and maximum sample of each of ``n`` columns.
+
+    The samples kept are real ones, at their own times and in time order, so a
+    peak of one tick survives where a stride would drop it.
+
+    Parameters
+    ----------
+    t, v : array_like
+        Sample times (increasing) and values.
+    n : int
+        Columns.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        The kept times and values (at most ``2 n`` of each).
     """
-    t = np.asarray(t)
+    t = np.asarray(t, dtype=float)
     v = np.asarray(v, dtype=float)
-    if len(t) <= 2 * points:
+    if len(t) <= 2 * n:
         return t, v
-    m = -(-len(t) // points)
+    m = -(-len(t) // n)
     rows = -(-len(t) // m)
-    vv = np.full(rows * m, np.nan)
-    vv[:len(v)] = v
-    vv = vv.reshape(rows, m)
-    with warnings.catch_warnings():
-        warnings.simplefilter('ignore', RuntimeWarning)
-        lo, hi = np.nanmin(vv, axis=1), np.nanmax(vv, axis=1)
-    tt = t[::m]
-    return np.repeat(tt, 2), np.column_stack([lo, hi]).ravel()
+    lo = np.full(rows * m, np.inf)
+    hi = np.full(rows * m, -np.inf)
+    ok = np.isfinite(v)
+    lo[:len(v)][ok] = v[ok]
+    hi[:len(v)][ok] = v[ok]
+    base = np.arange(rows) * m
+    i_lo = base + np.argmin(lo.reshape(rows, m), axis=1)
+    i_hi = base + np.argmax(hi.reshape(rows, m), axis=1)
+    idx = np.column_stack([np.minimum(i_lo, i_hi), np.maximum(i_lo, i_hi)]).ravel()
+    idx = np.minimum(idx, len(v) - 1)
+    # A column with no finite sample keeps its first one (NaN), so the line breaks there.
+    idx = idx[np.r_[True, np.diff(idx) != 0]]
+    return t[idx], v[idx]
 
 
 #: Start [s] of the late view: past the initial transient, the errors that matter show.

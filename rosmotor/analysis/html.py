@@ -18,53 +18,13 @@ import warnings
 
 import numpy as np
 
-from rosmotor.analysis.figures import LATE
+from rosmotor.analysis.figures import envelope, LATE
 
 #: Pixel columns of a figure's plotting area: each keeps its min and max sample.
 COLUMNS = 1400
 #: plotly dash names of the matplotlib line styles.
 _DASH = {'-': 'solid', '--': 'dash', ':': 'dot'}
 _ROW_HEIGHT = 210
-
-
-def columns(t, v, n=COLUMNS):
-    """
-    Decimate ``(t, v)`` to the minimum and maximum sample of each of ``n`` columns.
-
-    The samples kept are real ones, at their own times and in time order, so a
-    peak of one tick survives where a stride would drop it.
-
-    Parameters
-    ----------
-    t, v : array_like
-        Sample times (increasing) and values.
-    n : int
-        Columns.
-
-    Returns
-    -------
-    tuple of numpy.ndarray
-        The kept times and values (at most ``2 n`` of each).
-    """
-    t = np.asarray(t, dtype=float)
-    v = np.asarray(v, dtype=float)
-    if len(t) <= 2 * n:
-        return t, v
-    m = -(-len(t) // n)
-    rows = -(-len(t) // m)
-    lo = np.full(rows * m, np.inf)
-    hi = np.full(rows * m, -np.inf)
-    ok = np.isfinite(v)
-    lo[:len(v)][ok] = v[ok]
-    hi[:len(v)][ok] = v[ok]
-    base = np.arange(rows) * m
-    i_lo = base + np.argmin(lo.reshape(rows, m), axis=1)
-    i_hi = base + np.argmax(hi.reshape(rows, m), axis=1)
-    idx = np.column_stack([np.minimum(i_lo, i_hi), np.maximum(i_lo, i_hi)]).ravel()
-    idx = np.minimum(idx, len(v) - 1)
-    # A column with no finite sample keeps its first one (NaN), so the line breaks there.
-    idx = idx[np.r_[True, np.diff(idx) != 0]]
-    return t[idx], v[idx]
 
 
 def _range(values, log=False):
@@ -115,7 +75,7 @@ def figure_json(spec):
 
     def add(row, ln, v, name, dash=None):
         nonlocal t_end
-        tt, vv = columns(ln.t, v)
+        tt, vv = envelope(ln.t, v, COLUMNS)
         if len(ln.t):
             t_end = max(t_end, float(ln.t[-1]))
         first = ln.group not in seen
