@@ -30,6 +30,24 @@ class ConfigError(RosmotorError, ValueError):
     prefix = 'configuration error: '
 
 
+class PluginError(ConfigError):
+    """
+    A run names an observer plugin that is installed but unusable; the line says why.
+
+    Not the user's configuration at fault: printed without its prefix.
+    """
+
+    prefix = ''
+
+
+def check_plugin(name):
+    """
+    Raise PluginError if ``name`` is an installed observer plugin that cannot be used.
+    """
+    if name not in OBSERVERS and name in registry.broken():
+        raise PluginError(registry.problem(name))
+
+
 class Param(NamedTuple):
     """
     One node parameter: its kind, description and rule.
@@ -62,12 +80,14 @@ def _nonneg(v):
 def _int_min(n):
     def check(v):
         return None if v >= n else 'must be an integer >= %d' % n
+    check.rule = 'an integer >= %d' % n
     return check
 
 
 def _choice(*names):
     def check(v):
         return None if v in names else 'must be one of: %s' % ', '.join(names)
+    check.rule = 'one of: %s' % ', '.join(names)
     return check
 
 
@@ -80,6 +100,7 @@ def _vector(length, elem):
             if err:
                 return 'every element ' + err
         return None
+    check.rule = 'a list of %d numbers, each %s' % (length, elem.rule)
     return check
 
 
@@ -92,12 +113,21 @@ def _dt(v):
     return None
 
 
+def require_observer(name, what='--observer'):
+    """
+    Raise unless ``name`` is a usable registered observer (``what`` names the request).
+    """
+    check_plugin(name)
+    if name not in OBSERVERS:
+        raise ConfigError('%s %s: %s' % (what, name, registry.problem(name)))
+
+
 def _observer_list(v):
     if not v:
         return 'must name at least one observer'
     for name in v:
         if name not in OBSERVERS:
-            return 'unknown observer %r (known: %s)' % (name, ', '.join(OBSERVERS))
+            return registry.problem(name)
     if len(set(v)) != len(v):
         return 'must not repeat an observer'
     return None
@@ -124,7 +154,7 @@ def parse_schedule(text):
             raise ValueError('entry %r must be TIME:OBSERVER with TIME >= 0' % item)
         name = name.strip()
         if name not in OBSERVERS:
-            raise ValueError('unknown observer %r (known: %s)' % (name, ', '.join(OBSERVERS)))
+            raise ValueError(registry.problem(name))
         if out and t <= out[-1][0]:
             raise ValueError('times must increase (%g after %g)' % (t, out[-1][0]))
         out.append((t, name))
@@ -137,6 +167,43 @@ def _schedule(v):
     except ValueError as e:
         return str(e)
     return None
+
+
+# What each rule allows, for listings and parameter descriptors.
+_finite.rule = 'a finite number'
+_positive.rule = 'a finite number > 0'
+_nonneg.rule = 'a finite number >= 0'
+_dt.rule = 'a finite number > 0, a whole number of nanoseconds'
+_observer_list.rule = 'registered observers, at least one, none twice'
+_schedule.rule = "'TIME:OBSERVER, ...' with TIME >= 0 increasing"
+
+
+def rule_text(node, name):
+    """
+    What ``node.name`` allows, in words (empty when any value of its kind is allowed).
+    """
+    spec = SCHEMA[node][name]
+    check = spec.check
+    if check is None:
+        return ''
+    if hasattr(check, 'rule'):
+        return check.rule
+    op = getattr(check, '__self__', None)     # an observer plugin's ObserverParam.check
+    if op is None:
+        return ''
+    if op.kind == 'str':
+        return 'one of: %s' % ', '.join(op.choices) if op.choices else ''
+    bounds = []
+    if op.lo is not None:
+        bounds.append('%s %g' % ('>' if op.strict else '>=', op.lo))
+    if op.hi is not None:
+        bounds.append('<= %g' % op.hi)
+    what = 'an integer' if op.kind == 'int' else 'a finite number'
+    text = ' '.join([what] + [', '.join(bounds)] if bounds else [what])
+    if op.kind == 'float[]':
+        count = 'a list of %d numbers' % op.length if op.length is not None else 'a list'
+        return '%s, each %s' % (count, text)
+    return text
 
 
 _INF = float('inf')
@@ -323,6 +390,8 @@ def _sections(doc, path):
     out = {}
     for key, body in doc.items():
         node = str(key).lstrip('/') if key != WILDCARD else WILDCARD
+        if node in registry.broken():
+            continue    # an unusable plugin's section: refused only where a run uses it
         if node != WILDCARD and node not in SCHEMA:
             raise ConfigError('config file %s: unknown node %r (known: %s)'
                               % (path, key, ', '.join(NODES)))
@@ -387,6 +456,7 @@ def load(path=None, overrides=(), base=None):
     for item, value in overrides:
         node, _, name = item.partition('.')
         node = node.lstrip('/')
+        check_plugin(node)
         if node not in SCHEMA:
             raise ConfigError('--param %s: unknown parameter, no node %r (NODE.NAME with NODE '
                               'one of %s)' % (item, node, ', '.join(NODES)))
@@ -444,7 +514,10 @@ def with_observer(path, overrides, observer, base=None):
 def validate(cfg):
     """
     Check every value and every cross-parameter rule; raise ConfigError on the first.
+
+    An unusable observer plugin the run names is reported first, as what it is.
     """
+    _check_named_observers(cfg)
     for node, spec in SCHEMA.items():
         for name in spec:
             if name not in cfg[node]:
@@ -460,6 +533,18 @@ def validate(cfg):
         if len(values) > 1:
             raise ConfigError('%s differs between nodes (%s): it must be one value for the '
                               'whole graph' % (name, ', '.join(sorted(values))))
+
+
+def _check_named_observers(cfg):
+    for node, spec in SCHEMA.items():
+        if isinstance(cfg[node].get('observers'), list):
+            for name in cfg[node]['observers']:
+                check_plugin(name)
+    ctrl = cfg['controller']
+    check_plugin(ctrl.get('active_observer'))
+    text = ctrl.get('swap_schedule')
+    for item in text.split(',') if isinstance(text, str) else ():
+        check_plugin(item.partition(':')[2].strip())
 
 
 def parse_override(text):
