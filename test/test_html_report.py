@@ -88,7 +88,8 @@ def md_tables(text):
             if cur is None:
                 cur = []
                 tables.append(cur)
-            cells = [c.strip() for c in line.strip()[1:-1].split('|')]
+            cells = [c.strip().replace('\\|', '|')
+                     for c in re.split(r'(?<!\\)\|', line.strip()[1:-1])]
             if all(re.fullmatch(r':?-+:?', c) for c in cells):
                 continue
             cur.append([re.sub(r'\*\*|`', '', c) for c in cells])
@@ -295,6 +296,10 @@ def test_the_tables_are_those_of_report_md(page, report, tmp_path):
         "    return Array.prototype.map.call(r.children, function (c) {"
         "      return c.textContent.trim(); }); }); });")
     assert len(want) >= 3  # metrics, claims, batch
+    # A '|' inside a cell (|th1 - theta1|) is escaped, so every row has the header's cells.
+    for table in want:
+        assert all(len(row) == len(table[0]) for row in table), table
+    assert any('|th1 - theta1|' in c for table in want for row in table for c in row)
     assert got == want
     for heading in ('## Metrics', "## The paper's claims", '## Beyond the paper',
                     '## The EKF against I&I and SM'):

@@ -194,9 +194,10 @@ def _inline(text):
 
 def table_cells(line):
     """
-    The cells of one markdown table row (``| a | b |``), stripped.
+    The cells of one markdown table row (``| a | b |``), stripped; ``\\|`` is a ``|`` in a cell.
     """
-    return [c.strip() for c in line.strip().strip('|').split('|')]
+    inner = line.strip()[1:-1] if line.strip().endswith('|') else line.strip()[1:]
+    return [c.strip().replace('\\|', '|') for c in re.split(r'(?<!\\)\|', inner)]
 
 
 def _table(lines):

@@ -37,6 +37,11 @@ def _fmt(v, spec='%.3g'):
     return spec % v
 
 
+def _cell(text):
+    # A '|' in a table cell (|th1 - theta1|) would end the cell: markdown escapes it.
+    return str(text).replace('|', '\\|')
+
+
 def _obs(name):
     return '->'.join(registry.label(n) for n in name.split('->'))
 
@@ -430,7 +435,8 @@ def claims_section(metrics):
           '| claim | criterion | we see | verdict |', '|---|---|---|---|']
     for c in rows:
         verdict = 'holds' if c['holds'] else '**differs**'
-        md.append('| %s | %s | %s | %s |' % (c['claim'], c['criterion'], c['observed'], verdict))
+        md.append('| %s | %s | %s | %s |' % tuple(
+            _cell(x) for x in (c['claim'], c['criterion'], c['observed'], verdict)))
     held = sum(c['holds'] for c in rows)
     md += ['', '%d of %d claims hold on these runs.' % (held, len(rows)), '']
     return md
