@@ -4,6 +4,7 @@
 import sys
 import time
 
+from rosmotor import signals
 from rosmotor.cli.common import add_run_flags, default_bag, run_config
 from rosmotor.progress import TickProgress
 
@@ -18,8 +19,17 @@ def cmd_reference(args):
     bag = args.bag or default_bag('reference', cfg)
     t0 = time.monotonic()
     prog = None if args.quiet else TickProgress(sys.stderr, cfg['sim_clock']['dt'], 'reference')
+
+    def progress(done, total):
+        if prog is not None:
+            prog(done, total)
+        # After a whole block is in the bag: SIGTERM stops the run here.
+        signals.check()
+
     try:
-        n = run_to_bag(cfg, bag, progress=prog)
+        with signals.stop_on_sigterm():
+            n = run_to_bag(cfg, bag, progress=progress)
+            signals.check()
     except BagWriteError as e:
         # The bag names the path, the cause and what stays readable; a full disk has a
         # code of its own (as the recorder's).
@@ -27,8 +37,24 @@ def cmd_reference(args):
             sys.stderr.write('\n')
         print('rosmotor: reference: %s' % e, file=sys.stderr)
         return EXIT_DISK if e.disk_full else 2
+    except KeyboardInterrupt as e:
+        return stopped('reference', e, bag, cfg['controller']['observers'])
     print('reference: %d ticks in %.1f s wall -> %s' % (n, time.monotonic() - t0, bag))
     return 0
+
+
+def stopped(label, interrupt, bag, observers):
+    """
+    One line for a run stopped by Ctrl-C or SIGTERM, read from its bag; the exit code.
+    """
+    import os
+    from rosmotor.graph.launch import describe_bag
+    from rosmotor.wire.bag import bag_holds
+    term = isinstance(interrupt, signals.Terminated)
+    holds = bag_holds(bag, observers) if os.path.isdir(bag) else None
+    print('%s: stopped by %s; %s' % (label, 'SIGTERM' if term else 'Ctrl-C',
+                                     describe_bag(bag, holds)), file=sys.stderr)
+    return signals.EXIT_SIGTERM if term else 130
 
 
 def register(sub):

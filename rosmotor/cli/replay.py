@@ -1,7 +1,7 @@
 """
 ``rosmotor replay``: a bag on the sim clock, or an observer re-run on its data.
 """
-from rosmotor import config as config_mod
+from rosmotor import config as config_mod, signals
 from rosmotor.cli.common import UsageError
 
 
@@ -14,8 +14,13 @@ def cmd_replay(args):
         if not args.out_bag:
             raise UsageError('replay --observer needs --bag OUT for what the observer '
                              'estimates')
-        return replay.reestimate(args.input, args.observer, args.param, args.out_bag,
-                                 show_progress=not args.quiet)
+        try:
+            with signals.stop_on_sigterm():
+                return replay.reestimate(args.input, args.observer, args.param, args.out_bag,
+                                         show_progress=not args.quiet)
+        except KeyboardInterrupt as e:
+            from rosmotor.cli.reference import stopped
+            return stopped('replay', e, args.out_bag, [args.observer])
     return replay.publish(args.input, topics=args.topic or None, rate=args.rate,
                           show_progress=not args.quiet, wait=args.wait)
 

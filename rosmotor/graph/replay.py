@@ -11,12 +11,11 @@ this observer have estimated on this very data?".
 import copy
 import math
 import os
-import shutil
 import signal
 import tempfile
 import time
 
-from rosmotor import config as config_mod
+from rosmotor import config as config_mod, signals
 from rosmotor.core.loop import Clock
 from rosmotor.graph import domains, processes
 from rosmotor.wire import msgs
@@ -68,6 +67,8 @@ def _spin(context, node, timeout=None):
     try:
         while context.ok() and not node.done:
             ex.spin_once(timeout_sec=0.05 if wake is None else min(wake, 0.05))
+            # Between callbacks: every tick written so far is whole.
+            signals.check()
             wake = node.poll()
             if t_end is not None and time.monotonic() > t_end:
                 raise BagError('replay: no progress within %.0f s' % timeout)
@@ -171,10 +172,6 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     state = raw['/plant/state']
     torque = raw['/controller/torque']
     strings = {t: d for t, d in raw.get('/controller/active_observer', [])}
-    workdir = tempfile.mkdtemp(prefix='rosmotor-replay-')
-    params_file = os.path.join(workdir, 'params.yaml')
-    with open(params_file, 'w', encoding='utf-8') as f:
-        f.write(config_mod.to_params_yaml(new_cfg))
     stored = copy.deepcopy(new_cfg)
     info = {'source': 'replay', 'observer': observer, 'ticks': n,
             'replay_of': os.path.abspath(path), 'params': list(params), 'config': stored}
@@ -237,7 +234,11 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
                                % (observer, self.k, timeout))
             return None
 
-    with _Session() as s:
+    # Whatever ends the replay (a refusal, a failure, SIGTERM), its directory goes.
+    with _Session() as s, tempfile.TemporaryDirectory(prefix='rosmotor-replay-') as workdir:
+        params_file = os.path.join(workdir, 'params.yaml')
+        with open(params_file, 'w', encoding='utf-8') as f:
+            f.write(config_mod.to_params_yaml(new_cfg))
         try:
             cmd = executable(observer)
             if '--ros-args' not in cmd:
@@ -246,19 +247,18 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
             proc = processes.start(observer, cmd, domains.child_env(s.domain),
                                    log=os.path.join(workdir, observer + '.log'))
         except OSError as e:
-            shutil.rmtree(workdir, ignore_errors=True)
             raise BagError('replay: %s failed to start: %s' % (observer, e))
         t0 = time.monotonic()
-        writer = BagWriter(out, [observer], info)
-        node = Driver(s.context, writer)
         try:
-            _spin(s.context, node)
+            with BagWriter(out, [observer], info) as writer:
+                node = Driver(s.context, writer)
+                try:
+                    _spin(s.context, node)
+                finally:
+                    done = node.k + 1 if node.done else max(node.k, 0)
+                    node.destroy_node()
         finally:
-            done = node.k + 1 if node.done else max(node.k, 0)
-            node.destroy_node()
-            writer.close()
             processes.stop([proc], signal.SIGINT, 10.0)
-            shutil.rmtree(workdir, ignore_errors=True)
     wall = time.monotonic() - t0
     if show_progress:
         print('replay: %s re-estimated %d ticks of %s in %.1f s -> %s'

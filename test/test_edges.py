@@ -1,0 +1,90 @@
+"""
+Edges a hostile user or a scheduler meets: SIGTERM, bad input, claims out of range.
+
+SIGTERM is sent to the PID of the process the test started; the bag must then be
+closed (``bag info`` exits 0, rosbags reads it) and the exit code be 143.
+"""
+import glob
+import os
+import signal
+import time
+
+import pytest
+
+from graphutil import rosmotor, running
+from rosmotor.wire.bag import read_raw, run_info
+
+
+def _wait_until(cond, proc, timeout, what):
+    # Polls a condition (not a sleep standing in for it); the process must still run.
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if cond():
+            return
+        assert proc.poll() is None, 'ended before %s: %s' % (what, proc.communicate())
+        time.sleep(0.05)
+    raise AssertionError('no %s within %.0f s' % (what, timeout))
+
+
+def _mcap_size(bag):
+    files = glob.glob(os.path.join(str(bag), '*.mcap'))
+    return os.path.getsize(files[0]) if files else 0
+
+
+def _grows(bag):
+    # The MCAP file grew past its header: whole chunks of ticks are being written.
+    first = []
+
+    def cond():
+        size = _mcap_size(bag)
+        if size and not first:
+            first.append(size)
+        return bool(first) and size > first[0]
+    return cond
+
+
+def _assert_closed(bag, env, ticks_at_least=1):
+    info = rosmotor(['bag', 'info', str(bag)], env)
+    assert 'NOT CLOSED' not in info.stdout.upper(), info.stdout
+    assert os.path.isfile(os.path.join(str(bag), 'metadata.yaml'))
+    raw = read_raw(str(bag))
+    n = len(raw['/plant/state'])
+    assert n >= ticks_at_least
+    return n
+
+
+@pytest.mark.timeout(240)
+def test_sigterm_closes_the_reference_bag(tmp_path, ros_env):
+    bag = tmp_path / 'ref'
+    with running(['reference', '--duration', '3000', '--bag', str(bag)], ros_env) as p:
+        _wait_until(_grows(bag), p, 180, 'bag growing')
+        os.kill(p.pid, signal.SIGTERM)
+        out, err = p.communicate(timeout=60)
+    assert p.returncode == 143, (out, err)
+    last = err.strip().splitlines()[-1]
+    assert last.startswith('reference: stopped by SIGTERM; bag %s holds' % bag), err
+    n = _assert_closed(bag, ros_env)
+    assert ' %d complete ticks' % n in last
+    assert n < 3000000
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+def test_sigterm_closes_the_replay_bag_and_removes_its_directory(tmp_path, ros_env):
+    src, out = tmp_path / 'src', tmp_path / 'out'
+    rosmotor(['reference', '--duration', '30', '--quiet', '--bag', str(src)], ros_env)
+    tmp = tmp_path / 'tmp'
+    tmp.mkdir()
+    env = dict(ros_env, TMPDIR=str(tmp))
+    with running(['replay', str(src), '--observer', 'ii_observer', '--bag', str(out)],
+                 env) as p:
+        _wait_until(_grows(out), p, 180, 'replay bag growing')
+        os.kill(p.pid, signal.SIGTERM)
+        stdout, err = p.communicate(timeout=60)
+    assert p.returncode == 143, (stdout, err)
+    last = err.strip().splitlines()[-1]
+    assert last.startswith('replay: stopped by SIGTERM; bag %s holds' % out), err
+    n = _assert_closed(out, ros_env)
+    assert n < 30000
+    assert run_info(str(out))['observer'] == 'ii_observer'
+    assert not glob.glob(str(tmp / 'rosmotor-replay-*'))
