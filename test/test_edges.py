@@ -7,11 +7,13 @@ closed (``bag info`` exits 0, rosbags reads it) and the exit code be 143.
 import glob
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
 
-from graphutil import rosmotor, running
+from graphutil import BIN, rosmotor, running
 from rosmotor.wire.bag import read_raw, run_info
 
 
@@ -88,3 +90,60 @@ def test_sigterm_closes_the_replay_bag_and_removes_its_directory(tmp_path, ros_e
     assert n < 30000
     assert run_info(str(out))['observer'] == 'ii_observer'
     assert not glob.glob(str(tmp / 'rosmotor-replay-*'))
+
+
+@pytest.fixture(scope='module')
+def short_bag(tmp_path_factory):
+    """
+    A 0.5 s reference bag to replay.
+    """
+    bag = tmp_path_factory.mktemp('short') / 'bag'
+    r = subprocess.run([BIN, 'reference', '--duration', '0.5', '--quiet', '--bag', str(bag)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return str(bag)
+
+
+def _one_line(r, code, *words):
+    assert r.returncode == code, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('value', ['abc', '999', '-1', '1.5'])
+def test_a_bad_ros_domain_id_is_refused_in_one_line(value, short_bag, tmp_path, ros_env):
+    env = dict(ros_env, ROS_DOMAIN_ID=value)
+    for args in (['launch', '--duration', '0.1', '--bag', str(tmp_path / 'g')],
+                 ['replay', short_bag, '--rate', '0', '--wait', '0'],
+                 ['replay', short_bag, '--observer', 'ii_observer', '--bag',
+                  str(tmp_path / 'r')],
+                 ['param', 'set', '/controller', 'active_observer', 'sm_observer']):
+        r = rosmotor(args, env, check=False, timeout=60)
+        _one_line(r, 2, 'ROS_DOMAIN_ID=%r' % value, 'unset it')
+    assert not os.path.exists(str(tmp_path / 'g')) and not os.path.exists(str(tmp_path / 'r'))
+
+
+@pytest.mark.timeout(120)
+def test_a_refused_reestimation_leaves_no_directory_behind(short_bag, tmp_path, ros_env, domain):
+    # Another graph holds the user's domain: replay --observer is refused before it starts.
+    tmp = tmp_path / 'tmp'
+    tmp.mkdir()
+    env = dict(ros_env, TMPDIR=str(tmp))
+    holder = subprocess.Popen(
+        [sys.executable, '-c', 'import sys; from rosmotor.graph import domains; '
+         'lease = domains.hold_graph(%d); print("held", flush=True); sys.stdin.read()'
+         % domain], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == 'held'
+        r = rosmotor(['replay', short_bag, '--observer', 'ii_observer', '--bag',
+                      str(tmp_path / 'out')], env, check=False, timeout=60)
+        _one_line(r, 2, 'ROS_DOMAIN_ID=%d is in use' % domain)
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    assert not glob.glob(str(tmp / 'rosmotor-replay-*'))
+    assert not os.path.exists(str(tmp_path / 'out'))

@@ -14,9 +14,12 @@ from rosmotor.cli import (bag, bench, compare, grid, launch, paper, paper_report
                           reference, replay, sweep)
 from rosmotor.core.loop import DivergenceError
 from rosmotor.errors import RosmotorError
+from rosmotor.graph import domains
 
 COMMANDS = (reference, launch, paper, param, bag, replay, compare, sweep, grid, paper_report,
             bench)
+# Commands that join the user's ROS domain (``ROS_DOMAIN_ID``) in this process.
+JOIN_USER_DOMAIN = ('launch', 'replay', 'param')
 
 
 def build_parser():
@@ -39,6 +42,8 @@ def main(argv=None):
     """
     args = build_parser().parse_args(argv)
     try:
+        if args.command in JOIN_USER_DOMAIN:
+            domains.user_domain()   # a bad value is refused before anything starts
         return args.func(args) or 0
     except DivergenceError as e:
         print('rosmotor: %s; run stopped' % e, file=sys.stderr)

@@ -11,9 +11,13 @@ import os
 import random
 import tempfile
 
+from rosmotor.errors import RosmotorError
+
 # Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
 DOMAIN_RANGE = range(1, 102)
 LOCALHOST = 'LOCALHOST'
+#: The largest domain id Fast DDS maps to UDP ports on Linux.
+DOMAIN_MAX = 232
 # Exit code of a node that found another graph in its domain (it then stops the run).
 EXIT_FOREIGN_GRAPH = 5
 
@@ -69,6 +73,35 @@ def lease(exclude=()):
     raise RuntimeError('no free ROS_DOMAIN_ID in %d..%d' % (DOMAIN_RANGE[0], DOMAIN_RANGE[-1]))
 
 
+class DomainError(RosmotorError):
+    """
+    ``ROS_DOMAIN_ID`` holds something that is not a ROS domain id.
+    """
+
+
+def user_domain():
+    """
+    The domain the user set in ``ROS_DOMAIN_ID``, or None when it is unset or empty.
+
+    Raises
+    ------
+    DomainError
+        If it is not a whole number from 0 to :data:`DOMAIN_MAX`.
+    """
+    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
+    if not text:
+        return None
+    try:
+        value = int(text, 10)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= DOMAIN_MAX:
+        raise DomainError('ROS_DOMAIN_ID=%r: not a ROS domain id (a whole number from 0 to %d); '
+                          'unset it to get a free domain, or export another one'
+                          % (os.environ['ROS_DOMAIN_ID'], DOMAIN_MAX))
+    return value
+
+
 class DomainInUse(RuntimeError):
     """
     Another rosmotor graph runs in the same ROS domain on this machine.
@@ -114,8 +147,8 @@ class GraphDomain:
     """
 
     def __init__(self, domain_id=None):
-        if domain_id is None and 'ROS_DOMAIN_ID' in os.environ:
-            domain_id = int(os.environ['ROS_DOMAIN_ID'])
+        if domain_id is None:
+            domain_id = user_domain()
         self._held = []
         if domain_id is not None:
             self._held.append(hold_graph(domain_id))
