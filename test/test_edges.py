@@ -147,3 +147,11 @@ def test_a_refused_reestimation_leaves_no_directory_behind(short_bag, tmp_path, 
         holder.wait(timeout=30)
     assert not glob.glob(str(tmp / 'rosmotor-replay-*'))
     assert not os.path.exists(str(tmp_path / 'out'))
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('wait', ['nan', '-1', 'inf'])
+def test_replay_wait_must_be_finite_and_not_negative(wait, short_bag, ros_env):
+    r = rosmotor(['replay', short_bag, '--rate', '0', '--wait', wait], ros_env, check=False,
+                 timeout=60)
+    _one_line(r, 2, '--wait', 'finite number >= 0')

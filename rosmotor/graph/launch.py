@@ -119,6 +119,7 @@ class Graph:
         self.bag_lease = None
         self.run_marker = None
         self.ended = set()
+        self.never_started = set()
         self.stalled = False
         self.stall_timeout = 60.0
         self.warnings = []
@@ -217,6 +218,10 @@ class Graph:
         """
         observers = self.cfg['controller']['observers']
         if node not in observers or self.procs[node].returncode == 3:
+            return False
+        if node == self.cfg['controller']['active_observer'] and self._progress() == 0:
+            # It never ran: a run without the observer it was asked for is no run at all.
+            self.never_started.add(node)
             return False
         return any(self.procs[o].poll() is None for o in observers if o != node)
 
@@ -364,7 +369,11 @@ class Graph:
             for node in self.failed:
                 rc = self.procs[node].returncode
                 why = self.foreign_graph_line(node)
-                if why:
+                if node in self.never_started:
+                    self.stream.write('launch: the active observer %s ended (exit code %s) '
+                                      'before the recorder reported any tick: the run is '
+                                      'stopped\n%s\n' % (node, rc, self.tail(node)))
+                elif why:
                     self.stream.write('launch: %s\n' % why)
                 else:
                     self.stream.write('launch: node %s exited with code %s\n%s\n'

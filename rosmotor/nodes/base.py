@@ -3,11 +3,13 @@ What every rosmotor node shares: parameters from the schema, lockstep QoS,
 raw CDR publishing, and the Jazzy-style ``main()``.
 """
 import argparse
+import math
 import sys
 
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -71,8 +73,21 @@ def descriptor(node, name):
         d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
                                                      to_value=float(spec.hi), step=0.0)]
     elif spec.lo is not None and spec.kind == 'int':
-        d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=0)]
+        d.integer_range = [IntegerRange(from_value=_int64(math.ceil, spec.lo),
+                                        to_value=_int64(math.floor, spec.hi), step=0)]
     return d
+
+
+_INT64 = (-2 ** 63, 2 ** 63 - 1)
+
+
+def _int64(rounding, bound):
+    """
+    A range bound as a ROS integer parameter's int64 (an open end becomes its limit).
+    """
+    if bound is None or not math.isfinite(bound):
+        return _INT64[bound is None or bound > 0]
+    return min(max(int(rounding(bound)), _INT64[0]), _INT64[1])
 
 
 class RosmotorNode(Node):
@@ -118,9 +133,14 @@ class RosmotorNode(Node):
         ensure_localhost()
         self.kind = name if name in config_mod.SCHEMA else kwargs.get('kind', name)
         defaults = _defaults()[self.kind]
+        self._check_overrides()
         self.cfg = {}
         for pname in config_mod.SCHEMA[self.kind]:
-            p = self.declare_parameter(pname, defaults[pname], descriptor(self.kind, pname))
+            try:
+                p = self.declare_parameter(pname, defaults[pname], descriptor(self.kind, pname))
+            except (InvalidParameterTypeException, InvalidParameterValueException) as e:
+                raise config_mod.ConfigError('%s.%s: %s' % (self.kind, pname, ' '.join(
+                    str(e).split())))
             self.cfg[pname] = config_mod.coerce(self.kind, pname, p.value)
         for pname, value in self.cfg.items():
             err = config_mod.check_value(self.kind, pname, value)
@@ -135,6 +155,20 @@ class RosmotorNode(Node):
         self.add_post_set_parameters_callback(self._apply)
         self.done = False
         self.exit_code = 0
+
+    def _check_overrides(self):
+        """
+        Refuse a value from ``--params-file`` or ``-p`` by the schema's rule, as the launcher does.
+
+        rclpy would otherwise refuse it first, by the descriptor's range, with an exception.
+        """
+        given = getattr(self, '_parameter_overrides', {})
+        for pname in config_mod.SCHEMA[self.kind]:
+            if pname in given:
+                v = config_mod.coerce(self.kind, pname, given[pname].value)
+                err = config_mod.check_value(self.kind, pname, v)
+                if err:
+                    raise config_mod.ConfigError('%s.%s = %r: %s' % (self.kind, pname, v, err))
 
     def _validate(self, params):
         values = dict(self.cfg)
