@@ -155,3 +155,17 @@ def test_replay_wait_must_be_finite_and_not_negative(wait, short_bag, ros_env):
     r = rosmotor(['replay', short_bag, '--rate', '0', '--wait', wait], ros_env, check=False,
                  timeout=60)
     _one_line(r, 2, '--wait', 'finite number >= 0')
+
+
+@pytest.mark.timeout(60)
+def test_bag_info_on_a_directory_that_is_no_bag_says_what_it_is(tmp_path, ros_env):
+    empty, mcap_only = tmp_path / 'empty', tmp_path / 'only'
+    empty.mkdir()
+    mcap_only.mkdir()
+    (mcap_only / 'x.mcap').write_bytes(b'')
+    line = _one_line(rosmotor(['bag', 'info', str(empty)], ros_env, check=False), 2,
+                     str(empty), 'empty directory')
+    assert 'bag info' not in line
+    line = _one_line(rosmotor(['bag', 'info', str(mcap_only)], ros_env, check=False), 2,
+                     str(mcap_only), 'no metadata.yaml', 'not a rosmotor bag')
+    assert 'bag info' not in line
