@@ -169,3 +169,39 @@ def test_bag_info_on_a_directory_that_is_no_bag_says_what_it_is(tmp_path, ros_en
     line = _one_line(rosmotor(['bag', 'info', str(mcap_only)], ros_env, check=False), 2,
                      str(mcap_only), 'no metadata.yaml', 'not a rosmotor bag')
     assert 'bag info' not in line
+
+
+@pytest.fixture(scope='module')
+def plugin_site(tmp_path_factory):
+    """
+    The example plugin (``hg_observer``) installed into a directory of its own.
+    """
+    target = tmp_path_factory.mktemp('plugin') / 'site'
+    example = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                           'examples', 'rosmotor_hg_observer')
+    r = subprocess.run([sys.executable, '-m', 'pip', 'install', '-q', '--no-deps',
+                        '--no-build-isolation', '--disable-pip-version-check', '--target',
+                        str(target), example], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return str(target)
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+def test_reestimating_needs_only_the_observer_being_rerun(plugin_site, tmp_path, ros_env):
+    # Recorded with the plugin active and I&I as standby; the plugin is then gone.
+    src, out = str(tmp_path / 'src'), str(tmp_path / 'out')
+    rosmotor(['reference', '--observer', 'hg_observer', '--noise', '3e-4', '--duration', '1',
+              '--quiet', '--bag', src], dict(ros_env, PYTHONPATH=plugin_site))
+    gone = dict(ros_env, PYTHONPATH='')
+    rosmotor(['replay', src, '--observer', 'ii_observer', '--quiet', '--bag', out], gone)
+    a, b = read_raw(src), read_raw(out)
+    assert len(b['/ii_observer/estimate']) == 1000
+    for topic in ('/ii_observer/estimate', '/ii_observer/parameters'):
+        assert list(a[topic]) == list(b[topic]), topic
+    assert run_info(out)['config']['controller']['observers'] == [
+        'ii_observer', 'sm_observer', 'hg_observer']
+    # The missing plugin itself cannot be re-run: one line.
+    r = rosmotor(['replay', src, '--observer', 'hg_observer', '--bag', str(tmp_path / 'x')],
+                 gone, check=False)
+    assert r.returncode == 2 and 'hg_observer' in r.stderr and 'Traceback' not in r.stderr

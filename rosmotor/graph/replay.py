@@ -149,6 +149,29 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
     return 0
 
 
+def _runnable(cfg, observer):
+    """
+    The recorded configuration, loadable where only ``observer`` is installed.
+
+    The recorded loop may have run an observer (a plugin) that is no longer
+    installed; re-estimating needs only the observer being re-run. Its loop is
+    then described as running ``observer`` alone, which no replay reads.
+    """
+    base = copy.deepcopy(cfg)
+    ctl = base['controller']
+    try:
+        names = [n for _, n in config_mod.parse_schedule(ctl.get('swap_schedule') or '')]
+    except ValueError:
+        names = [None]
+    names += list(ctl.get('observers', [])) + [ctl.get('active_observer')]
+    if any(n not in config_mod.OBSERVERS for n in names):
+        ctl.update(active_observer=observer, swap_schedule='')
+        for section in base.values():
+            if isinstance(section, dict) and 'observers' in section:
+                section['observers'] = [observer]
+    return base
+
+
 def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     """
     Drive a fresh ``observer`` node with the recorded inputs; record its outputs.
@@ -165,7 +188,7 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
         if not key.startswith(observer + '.'):
             raise config_mod.ConfigError('--param %s: replay sets parameters of %s only'
                                          % (key, observer))
-    new_cfg = config_mod.load(None, overrides, base=copy.deepcopy(cfg))
+    new_cfg = config_mod.load(None, overrides, base=_runnable(cfg, observer))
     clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
     est_topic, par_topic = msgs.observer_topics(observer)
     meas = raw['/plant/measurement']
@@ -173,6 +196,11 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     torque = raw['/controller/torque']
     strings = {t: d for t, d in raw.get('/controller/active_observer', [])}
     stored = copy.deepcopy(new_cfg)
+    for node, section in cfg.items():
+        # The loop as recorded, whatever _runnable made of it.
+        for key in ('observers', 'active_observer', 'swap_schedule'):
+            if key in section and node in stored:
+                stored[node][key] = copy.deepcopy(section[key])
     info = {'source': 'replay', 'observer': observer, 'ticks': n,
             'replay_of': os.path.abspath(path), 'params': list(params), 'config': stored}
 
