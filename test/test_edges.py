@@ -205,3 +205,27 @@ def test_reestimating_needs_only_the_observer_being_rerun(plugin_site, tmp_path,
     r = rosmotor(['replay', src, '--observer', 'hg_observer', '--bag', str(tmp_path / 'x')],
                  gone, check=False)
     assert r.returncode == 2 and 'hg_observer' in r.stderr and 'Traceback' not in r.stderr
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('duration', ['1e9', '1e300'])
+@pytest.mark.parametrize('command', ['reference', 'launch', 'paper'])
+def test_a_bag_that_cannot_fit_on_the_disk_is_refused_before_tick_0(command, duration,
+                                                                     tmp_path, ros_env):
+    out = tmp_path / 'out'
+    where = ['--out', str(out)] if command == 'paper' else ['--bag', str(out)]
+    r = rosmotor([command, '--duration', duration] + where, ros_env, check=False, timeout=60)
+    _one_line(r, 2, 'sim_clock.duration %g s' % float(duration), 'would take at least',
+              'free', str(tmp_path))
+    assert not out.exists()
+
+
+def test_the_least_bag_size_is_below_a_real_bag(tmp_path):
+    from rosmotor import config
+    from rosmotor.cli.diskspace import bag_bytes_at_least
+    from rosmotor.sim.reference import run_to_bag
+    cfg = config.load(None, [('sim_clock.duration', 3.0), ('plant.noise', 0.0)])
+    run_to_bag(cfg, str(tmp_path / 'b'))
+    size = sum(f.stat().st_size for f in (tmp_path / 'b').iterdir())
+    least = bag_bytes_at_least(cfg)
+    assert 0.5 * size < least < size

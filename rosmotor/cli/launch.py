@@ -6,6 +6,7 @@ import signal
 import sys
 
 from rosmotor.cli.common import add_run_flags, default_bag, run_config
+from rosmotor.cli.diskspace import check_room
 from rosmotor.graph import processes
 from rosmotor.graph.launch import describe_bag, Graph
 from rosmotor.wire.bag import bag_holds
@@ -21,6 +22,7 @@ def cmd_launch(args):
         base = run_info(args.from_bag)['config']
     cfg = run_config(args, base=base)
     bag = args.bag or default_bag('graph', cfg)
+    check_room([(cfg, bag)])
     # Orphans of the nodes (a node whose ``ros2 run`` ended) come back here to be reaped.
     processes.become_subreaper()
     g = Graph(cfg, bag, composed=args.composed)

@@ -9,6 +9,7 @@ import time
 
 from rosmotor import config as config_mod
 from rosmotor.analysis.report import PAPER_EXTRAS_DURATION, PAPER_SEEDS
+from rosmotor.cli.diskspace import check_room
 from rosmotor.graph import processes
 from rosmotor.graph.launch import LaunchError
 
@@ -26,6 +27,7 @@ def cmd_paper(args):
     if args.duration is not None:
         overrides.append(('sim_clock.duration', args.duration))
     runs = paper_configs(args.config, overrides)   # refuses bad values before any output
+    check_room([(cfg, os.path.join(out, 'bags', name)) for name, cfg in runs])
     os.makedirs(os.path.join(out, 'bags'))
     from rosmotor.graph import cluster
     address = cluster.scheduler_address(args.scheduler)

@@ -6,6 +6,7 @@ import time
 
 from rosmotor import signals
 from rosmotor.cli.common import add_run_flags, default_bag, run_config
+from rosmotor.cli.diskspace import check_room
 from rosmotor.progress import TickProgress
 
 
@@ -17,6 +18,7 @@ def cmd_reference(args):
     from rosmotor.wire.bag import BagWriteError, EXIT_DISK
     cfg = run_config(args)
     bag = args.bag or default_bag('reference', cfg)
+    check_room([(cfg, bag)])
     t0 = time.monotonic()
     prog = None if args.quiet else TickProgress(sys.stderr, cfg['sim_clock']['dt'], 'reference')
 
