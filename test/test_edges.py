@@ -210,8 +210,7 @@ def test_reestimating_needs_only_the_observer_being_rerun(plugin_site, tmp_path,
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('duration', ['1e9', '1e300'])
 @pytest.mark.parametrize('command', ['reference', 'launch', 'paper'])
-def test_a_bag_that_cannot_fit_on_the_disk_is_refused_before_tick_0(command, duration,
-                                                                     tmp_path, ros_env):
+def test_a_bag_that_cannot_fit_is_refused_before_tick_0(command, duration, tmp_path, ros_env):
     out = tmp_path / 'out'
     where = ['--out', str(out)] if command == 'paper' else ['--bag', str(out)]
     r = rosmotor([command, '--duration', duration] + where, ros_env, check=False, timeout=60)
