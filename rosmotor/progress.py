@@ -87,3 +87,44 @@ class TickProgress:
             self.last_line = now
             self.stream.write(self._text(done, total) + '\n')
             self.stream.flush()
+
+
+class RunsProgress:
+    """
+    Progress of several runs at once (the paper's graph runs): one line every few seconds.
+
+    Parameters
+    ----------
+    stream : file
+        Where the lines go.
+    label : str
+        What is running (``paper``, ...).
+    period : float
+        Seconds between lines.
+    """
+
+    def __init__(self, stream=None, label='runs', period=LINE_PERIOD_S):
+        self.stream = stream if stream is not None else sys.stderr
+        self.label, self.period = label, period
+        self.last_line = time.monotonic()
+
+    def due(self):
+        """
+        Whether a line is due (call :meth:`__call__` then).
+        """
+        return time.monotonic() - self.last_line >= self.period
+
+    def __call__(self, running, finished, total):
+        """
+        Show ``running``: ``[(name, ticks done, ticks, dt), ...]``.
+
+        ``finished`` of ``total`` runs have ended.
+        """
+        self.last_line = time.monotonic()
+        if not running:
+            return
+        parts = ['%s t = %.1f / %.1f s' % (name, done * dt, n * dt)
+                 for name, done, n, dt in running]
+        self.stream.write('%s: %s (%d of %d runs done)\n'
+                          % (self.label, ', '.join(parts), finished, total))
+        self.stream.flush()

@@ -6,9 +6,12 @@ closed (``bag info`` exits 0, rosbags reads it) and the exit code be 143.
 """
 import glob
 import os
+import queue
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -228,3 +231,35 @@ def test_the_least_bag_size_is_below_a_real_bag(tmp_path):
     size = sum(f.stat().st_size for f in (tmp_path / 'b').iterdir())
     least = bag_bytes_at_least(cfg)
     assert 0.5 * size < least < size
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+def test_paper_off_a_terminal_prints_progress_while_a_run_goes(tmp_path, ros_env):
+    lines = queue.Queue()
+    p = subprocess.Popen([BIN, 'paper', '--duration', '60', '--jobs', '1', '--no-extras',
+                          '--out', str(tmp_path / 'p')], env=ros_env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        threading.Thread(target=lambda: [lines.put(x) for x in p.stderr], daemon=True).start()
+        seen = []
+        t_end = time.monotonic() + 200
+        while time.monotonic() < t_end:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                assert p.poll() is None, seen
+                continue
+            seen.append(line)
+            assert ' done in ' not in line, 'no progress line before a run ended: %s' % seen
+            m = re.match(r'paper: ii_observer-noise0 t = ([0-9.]+) / 60\.0 s \(0 of 6 runs '
+                         r'done\)$', line.strip())
+            if m and float(m.group(1)) > 0.0:
+                break
+        else:
+            raise AssertionError('no progress line within 200 s: %s' % seen)
+    finally:
+        # Ctrl-C: paper stops its launch, which closes its bag.
+        p.send_signal(signal.SIGINT)
+        code = p.wait(timeout=90)
+    assert code == 130

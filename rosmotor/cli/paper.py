@@ -10,7 +10,8 @@ import time
 from rosmotor import config as config_mod
 from rosmotor.analysis.report import PAPER_EXTRAS_DURATION, PAPER_SEEDS
 from rosmotor.cli.diskspace import check_room
-from rosmotor.graph import processes
+from rosmotor.progress import RunsProgress
+from rosmotor.graph import domains, processes
 from rosmotor.graph.launch import LaunchError
 
 
@@ -80,6 +81,9 @@ def _runs_here(runs, out, args):
     bags, failed = [], []
     env = dict(os.environ)
     env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
+    show = RunsProgress(sys.stderr, 'paper')
+    sizes = {name: (config_mod.ticks(cfg), cfg['sim_clock']['dt']) for name, cfg in runs}
+    seen = {}
     try:
         while pending or active:
             while pending and len(active) < jobs:
@@ -106,6 +110,8 @@ def _runs_here(runs, out, args):
                     print('paper: run %s done in %.0f s (%s)'
                           % (name, time.monotonic() - started, p.tail(1).strip()),
                           file=sys.stderr)
+            if show.due():
+                show(_progress(active, sizes, seen), len(bags) + len(failed), len(runs))
             time.sleep(0.2)
     finally:
         # Ctrl-C: each launch stops its graph in order and closes its bag.
@@ -113,6 +119,15 @@ def _runs_here(runs, out, args):
     if failed:
         raise LaunchError('paper: run(s) %s failed; the report needs them all' % ', '.join(failed))
     return bags
+
+
+def _progress(active, sizes, seen):
+    # Ticks recorded by each running launch, from the marker it keeps up to date (gone
+    # once its run ends: the last value seen stays).
+    done = {os.path.abspath(bag): ticks for _, _, bag, ticks in domains.active_runs()}
+    for name, (_, bag, _) in active.items():
+        seen[name] = max(seen.get(name, 0), done.get(os.path.abspath(bag), 0))
+    return [(name, seen[name]) + sizes[name] for name in active]
 
 
 def register(sub):
