@@ -10,9 +10,9 @@ import time
 from rosmotor import config as config_mod
 from rosmotor.analysis.report import PAPER_EXTRAS_DURATION, PAPER_SEEDS
 from rosmotor.cli.diskspace import check_room
-from rosmotor.progress import RunsProgress
 from rosmotor.graph import domains, processes
 from rosmotor.graph.launch import LaunchError
+from rosmotor.progress import RunsProgress
 
 
 def cmd_paper(args):
