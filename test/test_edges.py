@@ -263,3 +263,59 @@ def test_paper_off_a_terminal_prints_progress_while_a_run_goes(tmp_path, ros_env
         p.send_signal(signal.SIGINT)
         code = p.wait(timeout=90)
     assert code == 130
+
+
+@pytest.fixture(scope='module')
+def short_paper_metrics():
+    """
+    Metrics of the paper's runs shortened to 2 s (reference loop).
+    """
+    from rosmotor.analysis.metrics import run_metrics, RunData
+    from rosmotor.analysis.report import paper_configs
+    return [run_metrics(RunData.from_simulation(cfg, name))
+            for name, cfg in paper_configs(overrides=[('sim_clock.duration', 2.0)])]
+
+
+def test_claims_are_not_judged_on_runs_shorter_than_the_paper(short_paper_metrics):
+    from rosmotor.analysis import claims
+    rows = claims.table(short_paper_metrics)
+    assert len(rows) == 18
+    assert claims.evaluate(short_paper_metrics) == []
+    for r in rows:
+        assert (r['judged'], r['holds'], r['verdict']) == (False, None, 'not judged'), r
+        assert r['window'] == (10.0, 150.0)
+        assert r['observed'].startswith('not judged: the run'), r['observed']
+        assert 'end at t = 2 s' in r['observed'] or 'ends at t = 2 s' in r['observed']
+    text = claims.summary(rows)
+    assert text.startswith('No claim is judged on these runs. 18 not judged')
+    assert 'ii_tracking_noise' in text and 'sm_theta2_noisy' in text
+
+
+def test_a_claim_is_judged_when_its_own_runs_cover_the_window(short_paper_metrics):
+    # Only I&I's runs long enough: its claims are judged, those that need SM are not.
+    from rosmotor.analysis import claims
+    ms = [dict(m, duration=150.0) if m['observer'] == claims.II else m
+          for m in short_paper_metrics]
+    rows = {r['id']: r for r in claims.table(ms)}
+    judged = {i for i, r in rows.items() if r['judged']}
+    assert judged == {'ii_tracking_noise', 'ii_noise', 'ii_perfect', 'ii_perfect_noisy',
+                      'ii_torque_noise', 'ii_theta1_noise-free', 'ii_theta2_noise-free',
+                      'ii_theta1_noisy', 'ii_theta2_noisy'}
+    for i in judged:
+        assert isinstance(rows[i]['holds'], bool)
+        assert rows[i]['verdict'] == ('holds' if rows[i]['holds'] else 'differs')
+    assert rows['ii_beats_sm_noisy']['observed'].startswith('not judged: the run ends at '
+                                                            't = 2 s')
+    assert [r['id'] for r in claims.evaluate(ms)] == [i for i in rows if i in judged]
+    assert claims.summary(list(rows.values())).startswith(
+        '%d of 9 claims hold on these runs. 9 not judged'
+        % sum(rows[i]['holds'] for i in judged))
+
+
+@pytest.mark.timeout(600)
+def test_the_paper_report_of_short_runs_judges_no_claim(tmp_path, ros_env):
+    rosmotor(['paper-report', '--reference', '--duration', '2', '--no-extras', '--quiet',
+              '--out', str(tmp_path / 'r')], ros_env)
+    md = (tmp_path / 'r' / 'report.md').read_text()
+    claims_part = md.split("## The paper's claims")[1].split('\n## ')[0]
+    assert '| holds |' not in claims_part and '**differs**' not in claims_part
