@@ -265,9 +265,14 @@ def small_disk(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_reference_on_a_real_full_tmpfs(small_disk, rosmotor_bin):
-    """A 2 MB tmpfs fills mid-run; then a second run finds it full from the start."""
+    """
+    A 2 MB tmpfs fills mid-run; then a second run is refused before it starts.
+
+    12 s pass the check before tick 0 (their bag takes at least 1.7 MB) but need
+    about 3 MB.
+    """
     bag = os.path.join(small_disk, 'bag')
-    p = subprocess.run([rosmotor_bin, 'reference', '--duration', '30', '--bag', bag,
+    p = subprocess.run([rosmotor_bin, 'reference', '--duration', '12', '--bag', bag,
                         '--quiet'], capture_output=True, text=True, timeout=100)
     assert p.returncode == EXIT_DISK, p.stderr
     line = _one_line(p.stderr)
@@ -275,13 +280,13 @@ def test_reference_on_a_real_full_tmpfs(small_disk, rosmotor_bin):
     code, text = _info(bag)
     assert code == 1 and 'write error: No space left on device' in text
     n = _readable(text)
-    assert 0 < n < 30000 and '%d complete tick(s)' % n in line
+    assert 0 < n < 12000 and '%d complete tick(s)' % n in line
     bag2 = os.path.join(small_disk, 'bag2')
     p = subprocess.run([rosmotor_bin, 'reference', '--duration', '1', '--bag', bag2,
                         '--quiet'], capture_output=True, text=True, timeout=60)
     assert p.returncode == EXIT_DISK
     line = _one_line(p.stderr)
-    assert bag2 in line and 'No space left on device' in line
+    assert 'would take at least' in line and '%s has' % small_disk in line
     assert not os.path.exists(bag2)
 
 
@@ -291,7 +296,7 @@ def test_launch_on_a_real_full_tmpfs(small_disk, ros_env):
     """The graph's recorder meets a full disk: it names the bag and the cause, exits 4."""
     from graphutil import rosmotor
     bag = os.path.join(small_disk, 'bag')
-    p = rosmotor(['launch', '--duration', '30', '--bag', bag, '--quiet'], ros_env,
+    p = rosmotor(['launch', '--duration', '12', '--bag', bag, '--quiet'], ros_env,
                  timeout=170, check=False)
     assert p.returncode != 0
     assert 'Traceback' not in p.stderr, p.stderr

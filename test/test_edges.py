@@ -58,18 +58,29 @@ def _assert_closed(bag, env, ticks_at_least=1):
     return n
 
 
-@pytest.mark.timeout(240)
-def test_sigterm_closes_the_reference_bag(tmp_path, ros_env):
-    bag = tmp_path / 'ref'
-    with running(['reference', '--duration', '3000', '--bag', str(bag)], ros_env) as p:
+def _sigterm(args, bag, env, label):
+    """
+    Start ``args``, SIGTERM it once its bag grows; check its last line and exit code.
+
+    Returns the ticks of the closed bag.
+    """
+    with running(args, env) as p:
         _wait_until(_grows(bag), p, 180, 'bag growing')
         os.kill(p.pid, signal.SIGTERM)
         out, err = p.communicate(timeout=60)
     assert p.returncode == 143, (out, err)
     last = err.strip().splitlines()[-1]
-    assert last.startswith('reference: stopped by SIGTERM; bag %s holds' % bag), err
-    n = _assert_closed(bag, ros_env)
-    assert ' %d complete ticks' % n in last
+    assert last.startswith('%s: stopped by SIGTERM; bag %s holds' % (label, bag)), err
+    n = _assert_closed(bag, env)
+    assert last.endswith(' %d complete ticks' % n), last
+    return n
+
+
+@pytest.mark.timeout(240)
+def test_sigterm_closes_the_reference_bag(tmp_path, ros_env):
+    bag = tmp_path / 'ref'
+    n = _sigterm(['reference', '--duration', '3000', '--bag', str(bag)], bag, ros_env,
+                 'reference')
     assert n < 3000000
 
 
@@ -80,16 +91,8 @@ def test_sigterm_closes_the_replay_bag_and_removes_its_directory(tmp_path, ros_e
     rosmotor(['reference', '--duration', '30', '--quiet', '--bag', str(src)], ros_env)
     tmp = tmp_path / 'tmp'
     tmp.mkdir()
-    env = dict(ros_env, TMPDIR=str(tmp))
-    with running(['replay', str(src), '--observer', 'ii_observer', '--bag', str(out)],
-                 env) as p:
-        _wait_until(_grows(out), p, 180, 'replay bag growing')
-        os.kill(p.pid, signal.SIGTERM)
-        stdout, err = p.communicate(timeout=60)
-    assert p.returncode == 143, (stdout, err)
-    last = err.strip().splitlines()[-1]
-    assert last.startswith('replay: stopped by SIGTERM; bag %s holds' % out), err
-    n = _assert_closed(out, ros_env)
+    n = _sigterm(['replay', str(src), '--observer', 'ii_observer', '--bag', str(out)], out,
+                 dict(ros_env, TMPDIR=str(tmp)), 'replay')
     assert n < 30000
     assert run_info(str(out))['observer'] == 'ii_observer'
     assert not glob.glob(str(tmp / 'rosmotor-replay-*'))
@@ -217,7 +220,7 @@ def test_a_bag_that_cannot_fit_is_refused_before_tick_0(command, duration, tmp_p
     out = tmp_path / 'out'
     where = ['--out', str(out)] if command == 'paper' else ['--bag', str(out)]
     r = rosmotor([command, '--duration', duration] + where, ros_env, check=False, timeout=60)
-    _one_line(r, 2, 'sim_clock.duration %g s' % float(duration), 'would take at least',
+    _one_line(r, 4, 'sim_clock.duration %g s' % float(duration), 'would take at least',
               'free', str(tmp_path))
     assert not out.exists()
 

@@ -13,9 +13,18 @@ import os
 from rosmotor.cli.common import UsageError
 from rosmotor.config import ticks
 from rosmotor.wire import msgs
+from rosmotor.wire.bag import EXIT_DISK
 
 #: Bytes of the MCAP message index per message (log time and offset).
 INDEX_BYTES = 16
+
+
+class NoRoom(UsageError):
+    """
+    The bags of a run cannot fit on their disk (the exit code of a full disk).
+    """
+
+    exit_code = EXIT_DISK
 
 
 def bag_bytes_at_least(cfg):
@@ -53,7 +62,7 @@ def check_room(runs):
 
     Raises
     ------
-    UsageError
+    NoRoom
         Naming the duration, the least size of the bags and the free space.
     """
     need = {}
@@ -65,7 +74,7 @@ def check_room(runs):
     for where, (total, free, durations) in need.items():
         if total > free:
             n = len(runs)
-            raise UsageError(
+            raise NoRoom(
                 'sim_clock.duration %s s (--duration): %s would take at least %s for %.3g ticks, '
                 'and %s has %s free; give a shorter duration, or a --bag on a larger disk'
                 % (', '.join('%g' % d for d in sorted(durations)),
