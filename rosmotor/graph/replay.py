@@ -88,6 +88,9 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
     if not (rate >= 0.0 and math.isfinite(rate)):
         raise BagError('replay: --rate %r: must be a finite number >= 0 (simulated seconds per '
                        'wall second; 0 = as fast as possible)' % rate)
+    if not (wait >= 0.0 and math.isfinite(wait)):
+        raise BagError('replay: --wait %r: must be a finite number >= 0 (seconds to wait for '
+                       'subscribers)' % wait)
     run, raw, cfg, n = _load(path)
     known = {t.name: t for t in msgs.topics(cfg['controller']['observers'])}
     wanted = [t for t in raw if t in known and (topics is None or t in topics or t == '/clock')]
