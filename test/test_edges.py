@@ -322,3 +322,5 @@ def test_the_paper_report_of_short_runs_judges_no_claim(tmp_path, ros_env):
     md = (tmp_path / 'r' / 'report.md').read_text()
     claims_part = md.split("## The paper's claims")[1].split('\n## ')[0]
     assert '| holds |' not in claims_part and '**differs**' not in claims_part
+    assert claims_part.count('| not judged |') == 18
+    assert 'No claim is judged on these runs. 18 not judged' in claims_part

@@ -425,7 +425,7 @@ def claims_section(metrics):
         return ['## The paper\'s claims', '',
                 'Not checked: the claims need the four paper runs (I&I and SM, with and '
                 'without noise) among the bags.', '']
-    rows = claims_mod.evaluate(metrics)
+    rows = claims_mod.table(metrics)
     md = ['## The paper\'s claims (section 3.4)', '',
           'Each claim with a threshold taken from its wording ("barely" = within x%g, '
           '"several-fold" >= x%g, "almost perfectly" <= %g %% of rms(x2), converged = final '
@@ -434,11 +434,10 @@ def claims_section(metrics):
               100 * claims_mod.CONVERGED), '',
           '| claim | criterion | we see | verdict |', '|---|---|---|---|']
     for c in rows:
-        verdict = 'holds' if c['holds'] else '**differs**'
+        verdict = '**differs**' if c['verdict'] == 'differs' else c['verdict']
         md.append('| %s | %s | %s | %s |' % tuple(
             _cell(x) for x in (c['claim'], c['criterion'], c['observed'], verdict)))
-    held = sum(c['holds'] for c in rows)
-    md += ['', '%d of %d claims hold on these runs.' % (held, len(rows)), '']
+    md += ['', claims_mod.summary(rows), '']
     return md
 
 
