@@ -11,12 +11,11 @@ this observer have estimated on this very data?".
 import copy
 import math
 import os
-import shutil
 import signal
 import tempfile
 import time
 
-from rosmotor import config as config_mod
+from rosmotor import config as config_mod, signals
 from rosmotor.core.loop import Clock
 from rosmotor.graph import domains, processes
 from rosmotor.wire import msgs
@@ -68,6 +67,8 @@ def _spin(context, node, timeout=None):
     try:
         while context.ok() and not node.done:
             ex.spin_once(timeout_sec=0.05 if wake is None else min(wake, 0.05))
+            # Between callbacks: every tick written so far is whole.
+            signals.check()
             wake = node.poll()
             if t_end is not None and time.monotonic() > t_end:
                 raise BagError('replay: no progress within %.0f s' % timeout)
@@ -87,6 +88,9 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
     if not (rate >= 0.0 and math.isfinite(rate)):
         raise BagError('replay: --rate %r: must be a finite number >= 0 (simulated seconds per '
                        'wall second; 0 = as fast as possible)' % rate)
+    if not (wait >= 0.0 and math.isfinite(wait)):
+        raise BagError('replay: --wait %r: must be a finite number >= 0 (seconds to wait for '
+                       'subscribers)' % wait)
     run, raw, cfg, n = _load(path)
     known = {t.name: t for t in msgs.topics(cfg['controller']['observers'])}
     wanted = [t for t in raw if t in known and (topics is None or t in topics or t == '/clock')]
@@ -148,6 +152,29 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
     return 0
 
 
+def _runnable(cfg, observer):
+    """
+    The recorded configuration, loadable where only ``observer`` is installed.
+
+    The recorded loop may have run an observer (a plugin) that is no longer
+    installed; re-estimating needs only the observer being re-run. Its loop is
+    then described as running ``observer`` alone, which no replay reads.
+    """
+    base = copy.deepcopy(cfg)
+    ctl = base['controller']
+    try:
+        names = [n for _, n in config_mod.parse_schedule(ctl.get('swap_schedule') or '')]
+    except ValueError:
+        names = [None]
+    names += list(ctl.get('observers', [])) + [ctl.get('active_observer')]
+    if any(n not in config_mod.OBSERVERS for n in names):
+        ctl.update(active_observer=observer, swap_schedule='')
+        for section in base.values():
+            if isinstance(section, dict) and 'observers' in section:
+                section['observers'] = [observer]
+    return base
+
+
 def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
     """
     Drive a fresh ``observer`` node with the recorded inputs; record its outputs.
@@ -164,18 +191,19 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
         if not key.startswith(observer + '.'):
             raise config_mod.ConfigError('--param %s: replay sets parameters of %s only'
                                          % (key, observer))
-    new_cfg = config_mod.load(None, overrides, base=copy.deepcopy(cfg))
+    new_cfg = config_mod.load(None, overrides, base=_runnable(cfg, observer))
     clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
     est_topic, par_topic = msgs.observer_topics(observer)
     meas = raw['/plant/measurement']
     state = raw['/plant/state']
     torque = raw['/controller/torque']
     strings = {t: d for t, d in raw.get('/controller/active_observer', [])}
-    workdir = tempfile.mkdtemp(prefix='rosmotor-replay-')
-    params_file = os.path.join(workdir, 'params.yaml')
-    with open(params_file, 'w', encoding='utf-8') as f:
-        f.write(config_mod.to_params_yaml(new_cfg))
     stored = copy.deepcopy(new_cfg)
+    for node, section in cfg.items():
+        # The loop as recorded, whatever _runnable made of it.
+        for key in ('observers', 'active_observer', 'swap_schedule'):
+            if key in section and node in stored:
+                stored[node][key] = copy.deepcopy(section[key])
     info = {'source': 'replay', 'observer': observer, 'ticks': n,
             'replay_of': os.path.abspath(path), 'params': list(params), 'config': stored}
 
@@ -237,7 +265,11 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
                                % (observer, self.k, timeout))
             return None
 
-    with _Session() as s:
+    # Whatever ends the replay (a refusal, a failure, SIGTERM), its directory goes.
+    with _Session() as s, tempfile.TemporaryDirectory(prefix='rosmotor-replay-') as workdir:
+        params_file = os.path.join(workdir, 'params.yaml')
+        with open(params_file, 'w', encoding='utf-8') as f:
+            f.write(config_mod.to_params_yaml(new_cfg))
         try:
             cmd = executable(observer)
             if '--ros-args' not in cmd:
@@ -246,19 +278,18 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
             proc = processes.start(observer, cmd, domains.child_env(s.domain),
                                    log=os.path.join(workdir, observer + '.log'))
         except OSError as e:
-            shutil.rmtree(workdir, ignore_errors=True)
             raise BagError('replay: %s failed to start: %s' % (observer, e))
         t0 = time.monotonic()
-        writer = BagWriter(out, [observer], info)
-        node = Driver(s.context, writer)
         try:
-            _spin(s.context, node)
+            with BagWriter(out, [observer], info) as writer:
+                node = Driver(s.context, writer)
+                try:
+                    _spin(s.context, node)
+                finally:
+                    done = node.k + 1 if node.done else max(node.k, 0)
+                    node.destroy_node()
         finally:
-            done = node.k + 1 if node.done else max(node.k, 0)
-            node.destroy_node()
-            writer.close()
             processes.stop([proc], signal.SIGINT, 10.0)
-            shutil.rmtree(workdir, ignore_errors=True)
     wall = time.monotonic() - t0
     if show_progress:
         print('replay: %s re-estimated %d ticks of %s in %.1f s -> %s'
