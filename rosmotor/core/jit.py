@@ -23,7 +23,7 @@ import os
 import sys
 import tempfile
 import types
-from typing import Any, Callable, Dict, List, Optional, Set, Tuple
+from typing import Any, Callable, Dict, List, Optional, Set, Tuple, Type
 
 
 #: Set by each compiled function once it has found out whether numba compiles it.
@@ -73,7 +73,7 @@ def jit_enabled() -> bool:
     return not getattr(_numba().config, 'DISABLE_JIT')
 
 
-def jit_errors() -> Tuple[type, ...]:
+def jit_errors() -> Tuple[Type[Exception], ...]:
     """
     What a first call of a compiled function raises when numba cannot compile it.
     """
