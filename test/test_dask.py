@@ -311,7 +311,7 @@ def test_paper_report_batch_runs_on_cluster_equal_local(cluster, tmp_path):
     from distributed import Client
 
     from rosmotor.analysis.report import beyond
-    from rosmotor.graph.cluster import simulate_on
+    from rosmotor.analysis.sweep import simulate_batch
     local = tmp_path / 'local'
     remote = tmp_path / 'remote'
     for d in (local, remote):
@@ -319,7 +319,7 @@ def test_paper_report_batch_runs_on_cluster_equal_local(cluster, tmp_path):
     beyond(str(local), seeds=2, duration=0.5, jobs=1)
     with Client(cluster.address, timeout=30) as client:
         beyond(str(remote), seeds=2, duration=0.5,
-               simulate=functools.partial(simulate_on, client))
+               simulate=functools.partial(simulate_batch, client=client))
     rows = [json.loads((d / 'beyond.json').read_text())['rows'] for d in (local, remote)]
     assert len(rows[0]) == 2 * 3 * 2
     assert rows[0] == rows[1]

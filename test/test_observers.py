@@ -2,9 +2,8 @@
 Observers are plugins: the registry, the schema derived from it, the EKF in every loop.
 
 The EKF runs through the same interface as I&I and SM: in the reference loop,
-in the vectorised batch (its own array component), in the graph (multi-process
-and composed, bags equal to the reference loop's byte for byte), and in the
-batch's one-run-at-a-time path that any observer without an array model takes.
+in the batch (one trace per run), and in the graph (multi-process and composed,
+bags equal to the reference loop's byte for byte).
 """
 import os
 
@@ -13,14 +12,18 @@ import pytest
 
 from graphutil import assert_same_bag, rosmotor, scalar_rows as _scalar
 from rosmotor import config
+from rosmotor.analysis import sweep
 from rosmotor.observers import registry
 from rosmotor.observers.base import Observer, ObserverError
-from rosmotor.sim import batch as batch_mod
-from rosmotor.sim.batch import simulate_batch
 from rosmotor.wire.bag import Run
 
 SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
 THREE = ['ii_observer', 'sm_observer', 'ekf_observer']
+
+
+def simulate_batch(cfgs, **kw):
+    [res] = sweep.simulate_batch(cfgs, **kw)
+    return res
 
 
 def _cfg(duration, *over):
@@ -68,18 +71,20 @@ def test_ekf_batch_equals_the_scalar_loop():
 
 
 @pytest.mark.timeout(120)
-def test_one_run_at_a_time_path_gives_the_vectorised_metrics(monkeypatch):
-    """An observer without an array model is swept by the scalar loop, same metrics."""
+def test_batch_metrics_are_those_of_the_runs_compared_one_by_one():
+    """The batch's metrics of EKF runs are the comparison's metrics of each run."""
+    from rosmotor.analysis import metrics
     cfgs = [_cfg(1.5, ('plant.noise', 3e-4), ('plant.seed', s),
                  ('controller.active_observer', o)) for s, o in ((0, 'ii_observer'),
                                                                  (1, 'ekf_observer'))]
-    fast = simulate_batch(cfgs, record=SIGNALS, window_start=0.5)
-    monkeypatch.setattr(batch_mod, 'array_models', lambda cfgs: None)
-    slow = simulate_batch(cfgs, record=SIGNALS, window_start=0.5)
-    for key, v in fast.metrics.items():
-        np.testing.assert_allclose(slow.metrics[key], v, rtol=1e-9, atol=1e-12, err_msg=key)
-    for name in SIGNALS:
-        np.testing.assert_allclose(slow.series[name], fast.series[name], rtol=1e-9, atol=1e-9)
+    res = simulate_batch(cfgs, record=SIGNALS, window_start=0.5)
+    for i, cfg in enumerate(cfgs):
+        m = metrics.run_metrics(metrics.RunData.from_simulation(cfg, 'run'), window_start=0.5)
+        for key in ('rms_tracking_error', 'rms_velocity_error', 'chattering'):
+            assert res.metrics[key][i] == m[key], key
+        for o in THREE:
+            assert res.metrics['rms_velocity_error.%s' % o][i] == \
+                m['per_observer'][o]['rms_velocity_error']
 
 
 @pytest.mark.graph

@@ -1,4 +1,4 @@
-"""Batch loop against the scalar reference loop, divergence handling, rosmotor sweep."""
+"""The batch (one compiled trace per run) against the scalar loop, divergence, rosmotor sweep."""
 import json
 import os
 import subprocess
@@ -8,10 +8,9 @@ import pytest
 
 from graphutil import scalar_rows as _scalar
 from rosmotor import config
-from rosmotor.analysis import sweep
+from rosmotor.analysis import metrics, sweep
 from rosmotor.core.loop import DivergenceError
 from rosmotor.sim import batch as batch_mod
-from rosmotor.sim.batch import BatchError, simulate_batch
 from rosmotor.sim.reference import simulate
 
 
@@ -19,12 +18,25 @@ def _cfg(duration, *over):
     return config.load(None, [('sim_clock.duration', duration)] + list(over))
 
 
+def simulate_batch(cfgs, **kw):
+    [res] = sweep.simulate_batch(cfgs, **kw)
+    return res
+
+
 SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
+
+
+def _same_as_scalar(res, cfgs):
+    for i, cfg in enumerate(cfgs):
+        ref = _scalar(cfg)
+        assert len(ref) == res.series['x1'].shape[0]
+        for j, name in enumerate(SIGNALS):
+            assert np.array_equal(res.series[name][:, i], ref[:, j]), (i, name)
 
 
 @pytest.mark.timeout(120)
 def test_batch_equals_scalar_reference_loop():
-    """Runs that differ in gain, seed, observer and reference give the scalar loop's numbers."""
+    """Runs that differ in gain, seed, observer and reference give the scalar loop's floats."""
     cfgs = [
         _cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 3)),
         _cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 4), ('ii_observer.k1', 20.0)),
@@ -37,12 +49,8 @@ def test_batch_equals_scalar_reference_loop():
     ]
     res = simulate_batch(cfgs, record=SIGNALS, record_every=1)
     assert res.runs == 5 and not res.diverged.any()
-    for i, cfg in enumerate(cfgs):
-        ref = _scalar(cfg)
-        assert len(ref) == res.series['x1'].shape[0] == 2000
-        for j, name in enumerate(SIGNALS):
-            np.testing.assert_allclose(res.series[name][:, i], ref[:, j], rtol=1e-9,
-                                       atol=1e-9, err_msg='run %d, %s' % (i, name))
+    assert res.series['x1'].shape == (2000, 5)
+    _same_as_scalar(res, cfgs)
 
 
 @pytest.mark.timeout(120)
@@ -52,17 +60,12 @@ def test_batch_equals_scalar_with_estimate_sign_and_swaps():
         _cfg(1.5, ('sm_observer.velocity_sign_source', 'estimate'),
              ('controller.swap_schedule', '0.5:sm_observer, 1.0:ii_observer'),
              ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
-    res = simulate_batch(cfgs, record=SIGNALS, record_every=1)
-    for i, cfg in enumerate(cfgs):
-        ref = _scalar(cfg)
-        for j, name in enumerate(SIGNALS):
-            np.testing.assert_allclose(res.series[name][:, i], ref[:, j], rtol=1e-9,
-                                       atol=1e-9, err_msg='run %d, %s' % (i, name))
+    _same_as_scalar(simulate_batch(cfgs, record=SIGNALS, record_every=1), cfgs)
 
 
 @pytest.mark.timeout(120)
 def test_batch_metrics_match_the_series():
-    """The metrics accumulated on the fly equal those computed from the recorded series."""
+    """The metrics of a run equal those computed from its recorded series."""
     cfgs = [_cfg(3.0, ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
     res = simulate_batch(cfgs, record=('x1', 'x2', 'r', 'u', 'u_star', 'xh2', 'th1'),
                          record_every=1, window_start=1.0)
@@ -79,6 +82,30 @@ def test_batch_metrics_match_the_series():
 
 
 @pytest.mark.timeout(120)
+def test_batch_metrics_are_the_comparison_metrics_of_the_runs_bag(tmp_path):
+    """
+    One place for the metrics: a batch run's are `compare`'s of its bag, to the last bit.
+    """
+    from rosmotor.sim.reference import run_to_bag
+    cfgs = [_cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 5),
+                 ('controller.swap_schedule', '1.2:sm_observer')),
+            _cfg(2.0, ('controller.active_observer', 'sm_observer'),
+                 ('controller.reference', 'sines'))]
+    res = simulate_batch(cfgs, window_start=0.5)
+    for i, cfg in enumerate(cfgs):
+        bag = str(tmp_path / ('b%d' % i))
+        run_to_bag(cfg, bag)
+        m = metrics.run_metrics(metrics.RunData(bag), window_start=0.5)
+        for key in ('rms_tracking_error', 'rms_velocity_error', 'rms_torque_error',
+                    'chattering', 'max_velocity_error'):
+            assert res.metrics[key][i] == m[key], key
+        assert [res.metrics['theta%d_error_final' % j][i] for j in (1, 2)] == \
+            m['theta_error_final']
+        for o, per in m['per_observer'].items():
+            assert res.metrics['rms_velocity_error.%s' % o][i] == per['rms_velocity_error']
+
+
+@pytest.mark.timeout(120)
 def test_divergence_is_detected_per_run_without_poisoning_the_others():
     """A run that blows up is dropped with its time and variable; the others are unchanged."""
     good = [_cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', 1)),
@@ -90,9 +117,10 @@ def test_divergence_is_detected_per_run_without_poisoning_the_others():
     assert 0.0 <= mixed.diverge_time[1] < 0.1
     assert mixed.diverge_variable[1]
     assert np.isnan(mixed.metrics['rms_velocity_error'][1])
-    # After the divergence the run is masked, not carried along as inf/NaN.
+    # From the divergence on the run is masked, not carried along as inf/NaN.
     k = int(round(mixed.diverge_time[1] / 0.001))
-    assert np.isnan(mixed.series['x1'][k + 1:, 1]).all()
+    assert np.isnan(mixed.series['x1'][k:, 1]).all()
+    assert np.isfinite(mixed.series['x1'][:k, 1]).all()
     for name in ('x1', 'u'):
         np.testing.assert_array_equal(mixed.series[name][:, [0, 2]], alone.series[name])
     for key, v in alone.metrics.items():
@@ -111,57 +139,48 @@ def test_non_finite_state_counts_as_divergence():
     res = simulate_batch(cfgs)
     assert list(res.diverged) == [False, True]
     assert res.diverge_time[1] == 0.0
-    assert res.diverge_variable[1] == 'x2'
+    assert 'x2' in res.diverge_variable[1]
     assert np.isfinite(res.metrics['rms_tracking_error'][0])
 
 
 @pytest.mark.timeout(60)
-def test_batch_rejects_mixed_structure():
-    """Runs that differ in dt cannot share a batch; run_configs groups them instead."""
-    a, b = _cfg(0.02), _cfg(0.02, ('sim_clock.dt', 0.002))
-    with pytest.raises(BatchError, match='dt'):
-        simulate_batch([a, b])
+def test_runs_of_different_dt_share_a_batch():
+    """Every run is its own trace: runs that differ in dt or duration run in one batch."""
+    a, b = _cfg(0.02), _cfg(0.03, ('sim_clock.dt', 0.002))
     rows, stats = sweep.run_configs([a, b])
-    assert stats['batches'] == 2 and len(rows) == 2
+    assert stats['runs'] == 2 and stats['simulated_seconds'] == pytest.approx(0.05)
+    assert rows == [sweep.run_configs([c])[0][0] for c in (a, b)]
     assert not any(r['diverged'] for r in rows)
+    with pytest.raises(sweep.SweepError, match='share dt and duration'):
+        sweep.simulate_batch([a, b], record=('x1',))
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize('vectorise', [True, False], ids=['vectorised', 'one-at-a-time'])
-def test_parallel_batches_equal_one_batch(vectorise):
+def test_parallel_batches_equal_one_batch():
     """Splitting a batch over two processes changes nothing."""
-    cfgs = [_cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', s)) for s in range(4)]
-    one, _ = sweep.run_configs(cfgs, jobs=1, vectorise=vectorise)
-    two, stats = sweep.run_configs(cfgs, jobs=2, vectorise=vectorise)
+    cfgs = [_cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', s)) for s in range(5)]
+    one, _ = sweep.run_configs(cfgs, jobs=1)
+    two, stats = sweep.run_configs(cfgs, jobs=2)
     assert stats['jobs'] == 2
     assert one == two
+    assert [len(p) for p in batch_mod.pieces(5, 16)] == [1] * 5
+    assert [list(p) for p in batch_mod.pieces(5, 2)] == [[0, 1], [2, 3, 4]]
 
 
-@pytest.mark.timeout(120)
-def test_small_batches_run_one_at_a_time_with_the_nodes_floats(monkeypatch):
+@pytest.mark.timeout(300)
+def test_a_large_batch_gives_the_scalar_loops_floats():
     """
-    Below VECTORISE_FROM runs a batch takes the reference loop's floats, bit for bit.
-
-    The choice is made for the whole batch before it is split, so a split
-    batch gives the numbers of the unsplit one.
+    1024 runs (where the batch used to be vectorised, about 1e-5 off for SM) give
+    the floats of a batch of one, run for run.
     """
-    cfgs = [_cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
-    assert not batch_mod.vectorise_for(len(cfgs))
-    assert batch_mod.vectorise_for(batch_mod.VECTORISE_FROM)
-    [res] = batch_mod.simulate_parallel(cfgs, record=SIGNALS)
-    vec = simulate_batch(cfgs, record=SIGNALS)
-    for i, cfg in enumerate(cfgs):
-        ref = _scalar(cfg)
-        for j, name in enumerate(SIGNALS):
-            assert np.array_equal(res.series[name][:, i], ref[:, j]), (i, name)
-            np.testing.assert_allclose(vec.series[name][:, i], ref[:, j], rtol=1e-9, atol=1e-9)
-    for name, v in res.metrics.items():
-        np.testing.assert_allclose(v, vec.metrics[name], rtol=1e-9, atol=1e-12, err_msg=name)
-    monkeypatch.setattr(batch_mod, 'VECTORISE_FROM', 2)
-    halves = batch_mod.simulate_parallel(cfgs, jobs=2, record=SIGNALS)
-    for i, half in enumerate(halves):
-        for name in SIGNALS:
-            assert np.array_equal(half.series[name][:, 0], vec.series[name][:, i]), (i, name)
+    over = [('controller.active_observer', 'sm_observer'), ('plant.noise', 3e-4)]
+    cfgs = [_cfg(0.05, *over, ('plant.seed', s % 4)) for s in range(1024)]
+    rows, _ = sweep.run_configs(cfgs, jobs=2)
+    for s in range(4):
+        alone, _ = sweep.run_configs([cfgs[s]])
+        assert all(r == alone[0] for r in rows[s::4]), s
+    res = simulate_batch(cfgs[:4], record=SIGNALS)
+    _same_as_scalar(res, cfgs[:4])
 
 
 @pytest.mark.timeout(30)

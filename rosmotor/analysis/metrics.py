@@ -135,6 +135,30 @@ class RunData:
         tr = trace(cfg)
         if tr.error is not None:
             raise tr.error
+        return cls.from_trace(cfg, tr, label)
+
+    @classmethod
+    def from_trace(cls, cfg, tr, label, ticks=None):
+        """
+        The series of a :class:`rosmotor.sim.reference.Trace` of ``cfg``.
+
+        Parameters
+        ----------
+        cfg : dict
+            The configuration the trace ran.
+        tr : rosmotor.sim.reference.Trace
+            Its ticks (from tick 0).
+        label : str
+            Name of the run in tables and figures.
+        ticks : int, optional
+            Keep the first ``ticks`` ticks only (default: all).
+
+        Returns
+        -------
+        RunData
+            The same series a bag of those ticks would give (views of the trace).
+        """
+        n = tr.ticks if ticks is None else int(ticks)
         observers = list(tr.observers)
         self = cls.__new__(cls)
         self.path, self.label = label, label
@@ -143,15 +167,17 @@ class RunData:
         self.open_loop, self.estimator = False, None
         self.config = cfg
         dt = float(cfg['sim_clock']['dt'])
-        self.t = np.arange(tr.ticks) * dt
-        self.y, self.x1, self.x2, self.u = (tr.values[:, j].copy() for j in range(4))
-        self.r, self.dr = tr.refs[:, 0].copy(), tr.refs[:, 1].copy()
+        self.t = np.arange(n) * dt
+        v = tr.values[:n]
+        self.y, self.x1, self.x2, self.u = (v[:, j] for j in range(4))
+        self.r, self.dr = tr.refs[:n, 0], tr.refs[:n, 1]
         self.observers = observers
-        self.est = {o: {f: tr.estimate(o)[:, j].copy()
+        self.est = {o: {f: tr.estimate(o)[:n, j]
                         for j, f in enumerate(('xh1', 'xh2', 'th1', 'th2'))}
                     for o in observers}
-        self.active = np.array(observers, dtype=object)[tr.active]
-        self._derive()
+        self.active = np.array(observers, dtype=object)[tr.active[:n]]
+        self._codes_cache = (np.asarray(tr.active[:n], dtype=np.int64), observers)
+        self._derive(tr.refs[:n, 2])
         return self
 
     def _load(self, run):
@@ -200,12 +226,14 @@ class RunData:
         self.active = self._active(cache['/controller/torque'], run, stamps, rising)
         self._derive()
 
-    def _derive(self):
+    def _derive(self, ddr=None):
         cfg = self.config
         ctl = cfg['controller']
-        profile = reference_mod.make(ctl['reference'], ctl['reference_value'],
-                                     ctl['sines_amplitudes'], ctl['sines_frequencies'])
-        self.ddr = reference_mod.evaluate(profile, self.t)[2]
+        if ddr is None:
+            profile = reference_mod.make(ctl['reference'], ctl['reference_value'],
+                                         ctl['sines_amplitudes'], ctl['sines_frequencies'])
+            ddr = reference_mod.evaluate(profile, self.t)[2]
+        self.ddr = ddr
         p = cfg['plant']
         self.theta = (float(p['theta1']), float(p['theta2']))
         cp = ControlParams(ctl['alpha1'], ctl['alpha2'], ctl['vartheta'], ops=ARRAY)
@@ -242,6 +270,16 @@ class RunData:
                            'record' % (self.path, ', '.join(sorted(unknown))))
         return names
 
+    def _codes(self):
+        # The active observer of every tick as an index into `names` (once per run).
+        if getattr(self, '_codes_cache', None) is None:
+            names = list(self.observers)
+            names += sorted(set(self.active) - set(names), key=str)
+            code = {n: i for i, n in enumerate(names)}
+            self._codes_cache = (np.fromiter((code[a] for a in self.active), dtype=np.int64,
+                                             count=len(self.active)), names)
+        return self._codes_cache
+
     def active_estimate(self, field):
         """
         The active observer's ``field`` (xh1, xh2, th1, th2) at every tick.
@@ -249,8 +287,9 @@ class RunData:
         if self.open_loop:
             return self.est[self.estimator][field]
         out = np.full(len(self.t), np.nan)
-        for o in self.observers:
-            m = self.active == o
+        codes, _ = self._codes()
+        for j, o in enumerate(self.observers):
+            m = codes == j
             out[m] = self.est[o][field][m]
         return out
 
@@ -258,9 +297,10 @@ class RunData:
         """
         ``[(t_start, observer), ...]``: when the controller's observer changed.
         """
+        codes, names = self._codes()
         out = []
-        for i in np.flatnonzero(np.r_[True, self.active[1:] != self.active[:-1]]):
-            out.append((float(self.t[i]), str(self.active[i])))
+        for i in np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]]):
+            out.append((float(self.t[i]), str(names[codes[i]])))
         return out
 
     @property
@@ -416,6 +456,120 @@ def run_metrics(run, window_start=WINDOW_START):
 def _num(v):
     v = float(v)
     return v if math.isfinite(v) else None
+
+
+#: Magnitude beyond which a state or an output counts as diverged in a batch run.
+LIMIT = 1e10
+#: Signals a batch run can keep as series (the active observer's for xh1 .. th2).
+SIGNALS = ('y', 'x1', 'x2', 'r', 'dr', 'ddr', 'u', 'u_star', 'xh1', 'xh2', 'th1', 'th2')
+#: The per-run metrics of a batch, NaN for a run that diverged (and, per observer,
+#: ``rms_velocity_error.<observer>``).
+BATCH_METRICS = ('rms_tracking_error', 'rms_velocity_error', 'rms_torque_error', 'chattering',
+                 'max_velocity_error', 'theta1_error_final', 'theta2_error_final')
+
+
+class MetricsError(BagError):
+    """
+    A request for metrics that cannot be met (an unknown signal); the message says which.
+    """
+
+
+def check_signals(record):
+    """
+    Refuse a name of ``record`` that is not one of :data:`SIGNALS`.
+    """
+    for name in record:
+        if name not in SIGNALS:
+            raise MetricsError('unknown signal %r (known: %s)' % (name, ', '.join(SIGNALS)))
+
+
+def _beyond(tr, limit):
+    # The first tick where x1, x2, u or the active observer's xh2 exceeds the limit.
+    v = tr.values
+    act = v[np.arange(tr.ticks), 5 + 4 * tr.active]
+    cols = (('x1', v[:, 1]), ('x2', v[:, 2]), ('u', v[:, 3]), ('xh2', act))
+    bad = np.zeros(tr.ticks, dtype=bool)
+    for _, c in cols:
+        bad |= ~(np.abs(c) <= limit)
+    if not bad.any():
+        return None
+    k = int(np.argmax(bad))
+    name = next(n for n, c in cols if not abs(c[k]) <= limit)
+    if name == 'xh2':
+        name = '%s.xh2' % tr.observers[int(tr.active[k])]
+    return k, name
+
+
+def trace_row(cfg, tr, window_start=WINDOW_START, limit=LIMIT, record=(), record_every=1):
+    """
+    The metrics of one batch run, from its trace: :func:`run_metrics` of those ticks.
+
+    Parameters
+    ----------
+    cfg : dict
+        The run's configuration.
+    tr : rosmotor.sim.reference.Trace
+        Its trace (:func:`rosmotor.sim.reference.trace`).
+    window_start : float
+        Start [s] of the error window; the whole run if the run ends before it.
+    limit : float
+        A run diverges at the first tick where x1, x2, u or the active
+        observer's xh2 is non-finite or exceeds ``limit`` in magnitude, or
+        where the loop itself stopped on a non-finite value.
+    record : sequence of str
+        Signals of :data:`SIGNALS` to keep, every ``record_every``-th tick
+        (NaN from a divergence on).
+    record_every : int
+        Keep every ``record_every``-th tick of the recorded signals.
+
+    Returns
+    -------
+    dict
+        ``metrics`` (``{name: float}``, :data:`BATCH_METRICS` and
+        ``rms_velocity_error.<observer>``, NaN for a diverged run),
+        ``diverged``, ``diverge_time`` [s] (NaN if none), ``diverge_variable``
+        ('' if none), ``window_start`` and ``series`` (``{signal: array}``).
+    """
+    from rosmotor.config import ticks
+    check_signals(record)
+    n = ticks(cfg)
+    dt = float(cfg['sim_clock']['dt'])
+    if (n - 1) * dt < window_start:
+        window_start = 0.0
+    done, where = tr.ticks, None
+    hit = _beyond(tr, limit)
+    if hit is not None:
+        done, where = hit
+        tick = done
+    elif tr.error is not None:
+        where = '%s.%s' % (tr.error.node, tr.error.variable)
+        tick = tr.error.tick
+    run = RunData.from_trace(cfg, tr, 'batch', ticks=done)
+    observers = tuple(tr.observers)
+    metrics = dict.fromkeys(BATCH_METRICS + tuple('rms_velocity_error.%s' % o
+                                                  for o in observers), math.nan)
+    if where is None:
+        m = run_metrics(run, window_start)
+        nan = lambda v: math.nan if v is None else v  # noqa: E731
+        metrics.update((k, nan(m[k])) for k in BATCH_METRICS[:5])
+        metrics['theta1_error_final'], metrics['theta2_error_final'] = map(
+            nan, m['theta_error_final'])
+        for o in observers:
+            metrics['rms_velocity_error.%s' % o] = nan(
+                m['per_observer'][o]['rms_velocity_error'])
+    series = {}
+    if record:
+        rec = np.arange(0, n, max(1, int(record_every)))
+        keep = rec[rec < done]
+        for name in record:
+            col = np.full(len(rec), np.nan)
+            src = (run.active_estimate(name) if name in ('xh1', 'xh2', 'th1', 'th2')
+                   else getattr(run, name))
+            col[:len(keep)] = src[keep]
+            series[name] = col
+    return {'metrics': metrics, 'diverged': where is not None,
+            'diverge_time': math.nan if where is None else tick * dt,
+            'diverge_variable': where or '', 'window_start': window_start, 'series': series}
 
 
 def load_runs(paths, jobs=1):

@@ -455,7 +455,7 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None,
         Batch progress callback.
     simulate : callable, optional
         ``simulate(cfgs, progress=..., **kw)`` returning the batch results in
-        order (default :func:`rosmotor.sim.batch.simulate_parallel` on ``jobs``
+        order (default :func:`rosmotor.analysis.sweep.simulate_batch` on ``jobs``
         processes; ``rosmotor paper --scheduler`` passes the cluster's).
 
     Returns
@@ -464,14 +464,14 @@ def beyond(out_dir, config=None, seeds=8, duration=None, jobs=1, progress=None,
         Markdown lines of the section.
     """
     from rosmotor.analysis import figures
-    from rosmotor.sim.batch import simulate_parallel
+    from rosmotor.analysis.sweep import simulate_batch
     items = beyond_configs(config, seeds, duration)
     cfgs = [c for *_, c in items]
     n = config_mod.ticks(cfgs[0])
     every = max(1, n // 1500)
     if simulate is None:
         def simulate(cfgs, **kw):
-            return simulate_parallel(cfgs, jobs=jobs, **kw)
+            return simulate_batch(cfgs, jobs=jobs, **kw)
     results = simulate(cfgs, progress=progress, record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
                        record_every=every)
     t = results[0].t

@@ -1,19 +1,23 @@
 """
-Parameter sweeps of the reference loop (SPEC section 5), run as vectorised batches.
+Parameter sweeps of the reference loop (SPEC section 5), and batches of runs.
 
-A sweep is a grid of values of one parameter times a number of noise seeds;
-every run is a column of :func:`rosmotor.sim.batch.simulate_batch`. Runs
-that differ in a parameter that shapes the loop itself (dt, substeps,
-duration) are run as separate batches.
+A sweep is a grid of values of one parameter times a number of noise seeds.
+A batch runs one compiled trace per run (:mod:`rosmotor.sim.batch`), on this
+machine's cores or as chunks on a Dask cluster, and keeps of every run its
+metrics (:func:`rosmotor.analysis.metrics.trace_row`, the comparison's metrics)
+and, if asked, a few series.
 """
+import errno
 import json
 import math
 import os
 import time
+import uuid
 
 import numpy as np
 
 from rosmotor import config as config_mod
+from rosmotor.analysis import metrics as metrics_mod
 from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.sim import batch as batch_mod
@@ -144,66 +148,158 @@ def sweep_configs(param, values, noise=None, seeds=1, duration=None, config=None
     return out
 
 
-def _group_key(cfg):
-    return tuple(repr(cfg[n][k]) for n, k in batch_mod.STRUCTURAL)
+class BatchResult:
+    """
+    What a batch computed, one element (or column) per run.
+
+    Attributes
+    ----------
+    configs : list of dict
+        The runs' configurations.
+    observers : tuple of str
+        The observers of the first run.
+    t : numpy.ndarray
+        Times [s] of the recorded samples.
+    series : dict
+        ``{signal: array (len(t), runs)}`` for the recorded signals; NaN from a
+        run's divergence on.
+    metrics : dict
+        ``{name: array (runs,)}``: :data:`rosmotor.analysis.metrics.BATCH_METRICS`
+        and ``rms_velocity_error.<observer>``, from
+        :func:`rosmotor.analysis.metrics.trace_row`; NaN for a diverged run.
+    diverged : numpy.ndarray of bool
+    diverge_time : numpy.ndarray
+        Time [s] of the divergence (NaN if none).
+    diverge_variable : list of str
+        The variable that diverged ('' if none).
+    window_start : float
+        Start [s] of the metrics window.
+    wall : float
+        Wall seconds the batch took.
+    """
+
+    def __init__(self, cfgs, rows, record_every=1):
+        self.configs = list(cfgs)
+        first = self.configs[0]
+        self.observers = tuple(first['controller']['observers'])
+        self.dt = float(first['sim_clock']['dt'])
+        self.ticks = config_mod.ticks(first)
+        self.t = np.arange(0, self.ticks, max(1, int(record_every))) * self.dt
+        names = sorted({k for r in rows for k in r['metrics']})
+        self.metrics = {k: np.array([r['metrics'].get(k, np.nan) for r in rows], dtype=float)
+                        for k in names}
+        self.series = {k: np.column_stack([r['series'][k] for r in rows])
+                       for k in rows[0]['series']}
+        self.diverged = np.array([r['diverged'] for r in rows], dtype=bool)
+        self.diverge_time = np.array([r['diverge_time'] for r in rows], dtype=float)
+        self.diverge_variable = [r['diverge_variable'] for r in rows]
+        self.window_start = rows[0]['window_start']
+        self.wall = 0.0
+
+    @property
+    def runs(self):
+        """
+        Number of runs.
+        """
+        return len(self.configs)
+
+
+def _rows(cfgs, jobs=1, progress=None, client=None, **kw):
+    """
+    :func:`rosmotor.analysis.metrics.trace_row` of every run, locally or on ``client``.
+    """
+    metrics_mod.check_signals(kw.get('record', ()))
+    if int(jobs) < 1:
+        raise SweepError('jobs must be at least 1, not %r' % jobs)
+    if kw.get('record') and len({(config_mod.ticks(c), c['sim_clock']['dt'])
+                                 for c in cfgs}) > 1:
+        raise SweepError('runs whose series are kept must share dt and duration')
+    if client is not None:
+        from rosmotor.graph import cluster
+        return cluster.run_on(client, cfgs, metrics_mod.trace_row, chunks=jobs,
+                              progress=progress, **kw)
+    return batch_mod.run_local(cfgs, metrics_mod.trace_row, jobs=jobs, progress=progress,
+                               **kw)
+
+
+def simulate_batch(cfgs, jobs=1, progress=None, client=None, **kw):
+    """
+    Run every configuration of ``cfgs``: one compiled trace per run.
+
+    Parameters
+    ----------
+    cfgs : list of dict
+        Validated configurations; any parameter may differ between runs (runs
+        whose series are kept must share dt and duration).
+    jobs : int
+        Worker processes of this machine; with ``client``, chunks on the cluster.
+    progress : callable, optional
+        ``progress(done, total)`` in run-ticks.
+    client : distributed.Client, optional
+        Run the chunks as tasks on this Dask cluster.
+    **kw
+        ``record``, ``record_every``, ``window_start``, ``limit`` of
+        :func:`rosmotor.analysis.metrics.trace_row`.
+
+    Returns
+    -------
+    list of BatchResult
+        One, holding every run in the order of ``cfgs`` (a list, as the
+        report's batch section takes it).
+    """
+    cfgs = list(cfgs)
+    if not cfgs:
+        raise SweepError('a batch needs at least one run')
+    t0 = time.perf_counter()
+    rows = _rows(cfgs, jobs, progress, client, **kw)
+    res = BatchResult(cfgs, rows, kw.get('record_every', 1))
+    res.wall = time.perf_counter() - t0
+    return [res]
 
 
 def run_configs(cfgs, jobs=1, progress=None, client=None, **kw):
     """
-    Run configurations as batches (one per group of equal loop structure).
+    Run configurations as a batch and give one row of metrics per run.
 
     Parameters
     ----------
     cfgs : list of dict
         Configurations.
     jobs : int
-        Worker processes; each takes a share of every batch.
+        Worker processes; with ``client``, the number of chunks on the cluster
+        (:func:`rosmotor.graph.cluster.run_on`). The rows are the same either
+        way: every run carries its own seed.
     progress : callable, optional
-        ``progress(done, total)`` in ticks of the largest batch.
+        ``progress(done, total)`` in run-ticks.
     client : distributed.Client, optional
-        Run the batches on this Dask cluster instead, in chunks of about
-        ``len(batch) / jobs`` runs (:func:`rosmotor.graph.cluster.simulate_on`).
-        The rows are the same: every run carries its own seed.
+        Run the batch on this Dask cluster.
     **kw
-        Passed to :func:`rosmotor.sim.batch.simulate_batch`.
+        Passed to :func:`rosmotor.analysis.metrics.trace_row`.
 
     Returns
     -------
     list of dict
-        Per run, in the order of ``cfgs``: the metrics of the batch loop plus
-        ``diverged``, ``diverge_time``, ``diverge_variable``.
+        Per run, in the order of ``cfgs``: the metrics plus ``diverged``,
+        ``diverge_time``, ``diverge_variable``, ``window_start``.
     stats : dict
         ``runs``, ``simulated_seconds`` (summed over runs), ``wall``,
-        ``throughput`` (run-seconds per wall second), ``batches``, ``jobs``.
+        ``throughput`` (run-seconds per wall second), ``jobs``.
     """
-    groups = {}
-    for i, c in enumerate(cfgs):
-        groups.setdefault(_group_key(c), []).append(i)
-    rows = [None] * len(cfgs)
     t0 = time.perf_counter()
-    sim = 0.0
-    if client is not None:
-        from rosmotor.graph import cluster
-    for idx in groups.values():
-        if client is not None:
-            results = cluster.simulate_on(client, [cfgs[i] for i in idx], progress=progress,
-                                          chunks=jobs, **kw)
-        else:
-            results = batch_mod.simulate_parallel([cfgs[i] for i in idx], jobs=jobs,
-                                                  progress=progress, **kw)
-        for res in results:
-            sim += res.runs * res.ticks * res.dt
-        flat = [(res, j) for res in results for j in range(res.runs)]
-        for i, (res, j) in zip(idx, flat):
-            row = {k: _f(v[j]) for k, v in res.metrics.items()}
-            row.update(diverged=bool(res.diverged[j]), diverge_time=_f(res.diverge_time[j]),
-                       diverge_variable=res.diverge_variable[j],
-                       window_start=res.window_start)
-            rows[i] = row
+    raw = _rows(cfgs, jobs, progress, client, **kw)
     wall = time.perf_counter() - t0
+    rows = [_row(r) for r in raw]
+    sim = sum(config_mod.ticks(c) * float(c['sim_clock']['dt']) for c in cfgs)
     stats = {'runs': len(cfgs), 'simulated_seconds': sim, 'wall': wall,
-             'throughput': sim / max(wall, 1e-9), 'batches': len(groups), 'jobs': jobs}
+             'throughput': sim / max(wall, 1e-9), 'jobs': jobs}
     return rows, stats
+
+
+def _row(r):
+    row = {k: _f(v) for k, v in sorted(r['metrics'].items())}
+    row.update(diverged=bool(r['diverged']), diverge_time=_f(r['diverge_time']),
+               diverge_variable=r['diverge_variable'], window_start=r['window_start'])
+    return row
 
 
 def _f(v):
@@ -328,15 +424,29 @@ def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, ov
         ``param``, ``values``, ``setup`` (dt, substeps, duration, noise, noise
         model, seeds, observers), ``runs`` (one row per run with its value and
         seed), ``table`` (:func:`summarise`), ``window`` (:func:`window`, with
-        the paper's claim when the parameter is the I&I gain k1) and ``stats``.
+        the paper's claim when the parameter is the I&I gain k1), ``stats``,
+        ``complete`` and ``missing_runs``. A sweep whose scheduler went away
+        keeps the runs that had finished (``complete`` False, ``stopped`` says
+        why) and judges no window.
     """
+    from rosmotor.graph.cluster import ClusterLost
     items = sweep_configs(param, values, noise, seeds, duration, config, overrides, observer)
     cfgs = [c for _, _, c in items]
-    rows, stats = run_configs(cfgs, jobs=jobs, progress=progress, client=client)
+    stopped = None
+    try:
+        rows, stats = run_configs(cfgs, jobs=jobs, progress=progress, client=client)
+    except ClusterLost as e:
+        stopped = str(e)
+        rows = [None if r is None else _row(r) for r in e.done]
+        stats = {'runs': sum(r is not None for r in rows), 'simulated_seconds': 0.0,
+                 'wall': 0.0, 'throughput': 0.0, 'jobs': jobs}
+    kept = []
     for (v, s, _), r in zip(items, rows):
-        r['value'], r['seed'] = v, s
-    vals = [v for v, _, _ in items]
-    table = summarise(vals, rows)
+        if r is not None:
+            r['value'], r['seed'] = v, s
+            kept.append(r)
+    vals = [r['value'] for r in kept]
+    table = summarise(vals, kept)
     c = cfgs[0]
     setup = {'dt': c['sim_clock']['dt'], 'substeps': c['plant']['substeps'],
              'duration': c['sim_clock']['duration'], 'noise': c['plant']['noise'],
@@ -345,11 +455,21 @@ def run_sweep(param, values, noise=None, seeds=1, duration=None, config=None, ov
              'active_observer': c['controller']['active_observer'],
              'observers': c['controller']['observers'],
              'reference': c['controller']['reference'],
-             'divergence_limit': batch_mod.LIMIT}
+             'divergence_limit': metrics_mod.LIMIT}
     claimed = PAPER_K1_WINDOW if param.lstrip('/') == '%s.k1' % registry.by_label('I&I') \
         else None
-    return {'param': param, 'values': sorted(set(vals)), 'setup': setup, 'runs': rows,
-            'table': table, 'window': window(table, claimed), 'stats': stats}
+    win = window(table, claimed)
+    missing = len(items) - len(kept)
+    if stopped is not None and 'claimed' in win:
+        win['reproduces'] = None
+        win['verdict'] = 'not judged: %d of %d runs are missing' % (missing, len(items))
+    out = {'param': param, 'values': sorted(set(v for v, _, _ in items)), 'setup': setup,
+           'runs': kept, 'table': table, 'window': win, 'stats': stats,
+           'complete': stopped is None, 'missing_runs': missing,
+           'window_start': kept[0]['window_start'] if kept else None}
+    if stopped is not None:
+        out['stopped'] = stopped
+    return out
 
 
 def _fmt(v, spec='%.3g'):
@@ -368,14 +488,20 @@ def markdown(result):
              % (s['dt'], s['substeps'], s['duration'], s['noise'], s['noise_model'],
                 ', '.join(map(str, s['seeds'])), s['active_observer'],
                 ', '.join(s['observers']), s['reference'], s['divergence_limit'],
-                result['runs'][0]['window_start']), '']
-    lines.append('%d runs in %d batch(es), %d process(es): %.1f s wall, %.1f run-seconds '
-                 'simulated per wall second.' % (st['runs'], st['batches'], st['jobs'],
-                                                 st['wall'], st['throughput']))
+                result['window_start'] or 0.0), '']
+    if not result.get('complete', True):
+        lines += ['**Partial sweep**: %s; %d of %d runs are missing and the table holds the '
+                  'finished ones only.' % (result['stopped'], result['missing_runs'],
+                                           result['missing_runs'] + len(result['runs'])), '']
+    lines.append('%d runs, one compiled trace each, %d process(es) or chunk(s): %.1f s wall, '
+                 '%.1f run-seconds simulated per wall second.'
+                 % (st['runs'], st['jobs'], st['wall'], st['throughput']))
     lines.append('')
-    if w['first_diverged'] is None:
+    if not result['runs']:
+        lines.append('No run finished.')
+    elif w['first_diverged'] is None:
         lines.append('**No run diverged** on this grid (largest value %g).'
-                     % result['values'][-1])
+                     % max(r['value'] for r in result['table']))
     else:
         # The grid brackets the onset; it does not pin it to the first diverging value.
         lines.append('**First divergence on this grid at %s = %g**; %s.'
@@ -404,22 +530,101 @@ def markdown(result):
     return '\n'.join(lines)
 
 
+#: The files a sweep writes into its ``--out``.
+OUTPUTS = ('sweep.json', 'sweep.md', 'sweep.png')
+#: Exit code of a sweep whose files did not fit on the disk (as ``reference``'s).
+EXIT_DISK = 4
+
+
+class SweepWriteError(SweepError):
+    """
+    The sweep's files could not be written; names the file, the cause and what was written.
+    """
+
+    def __init__(self, text, disk_full):
+        super().__init__(text)
+        self.disk_full = disk_full
+        self.exit_code = EXIT_DISK if disk_full else 2
+
+
+def check_out(out_dir):
+    """
+    Refuse an ``--out`` that is a file, already holds a sweep or cannot be written.
+
+    Called before anything is computed, so a refused sweep costs nothing; the
+    directory itself is made when the files are written.
+    """
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise SweepError('--out %s: is a file, not a directory' % out_dir)
+    taken = [n for n in OUTPUTS if os.path.lexists(os.path.join(out_dir, n))]
+    if taken:
+        raise SweepError('--out %s: already holds %s (choose a new directory)'
+                         % (out_dir, ', '.join(taken)))
+    d = os.path.abspath(out_dir)
+    while not os.path.exists(d):
+        d = os.path.dirname(d)
+    if not os.path.isdir(d) or not os.access(d, os.W_OK | os.X_OK):
+        raise SweepError('--out %s: cannot be created or written (%s is not a writable '
+                         'directory)' % (out_dir, d))
+
+
+def _atomic(path, make):
+    # `make(tmp)` writes the whole file under a hidden name; one rename publishes it.
+    d, name = os.path.split(path)
+    base, ext = os.path.splitext(name)
+    tmp = os.path.join(d, '.%s.part-%s%s' % (base, uuid.uuid4().hex[:8], ext))
+    try:
+        make(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _write_text(text):
+    def make(tmp):
+        with open(tmp, 'w', encoding='utf-8') as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+    return make
+
+
 def write(result, out_dir):
     """
     Write ``sweep.json``, ``sweep.md`` and ``sweep.png`` into ``out_dir``; returns their paths.
+
+    Each file appears whole or not at all (written under a hidden name, then
+    renamed), the table first, so a disk that fills keeps what came before.
+
+    Raises
+    ------
+    SweepWriteError
+        On a write error (exit code 4 for a full disk), naming the file and
+        what was written.
     """
     from rosmotor.analysis import figures
     os.makedirs(out_dir, exist_ok=True)
-    pj = os.path.join(out_dir, 'sweep.json')
-    with open(pj, 'w', encoding='utf-8') as f:
-        json.dump(result, f, indent=1)
-    pm = os.path.join(out_dir, 'sweep.md')
-    with open(pm, 'w', encoding='utf-8') as f:
-        f.write(markdown(result))
     s = result['setup']
-    pp = figures.sweep_figure(result['table'], result['param'],
-                              os.path.join(out_dir, 'sweep.png'),
-                              'sweep of %s: dt = %g s, %d substeps, %g s, noise %g, %d seed(s)'
-                              % (result['param'], s['dt'], s['substeps'], s['duration'],
-                                 s['noise'], len(s['seeds'])))
-    return [pj, pm, pp]
+    title = ('sweep of %s: dt = %g s, %d substeps, %g s, noise %g, %d seed(s)'
+             % (result['param'], s['dt'], s['substeps'], s['duration'], s['noise'],
+                len(s['seeds'])))
+    steps = [('sweep.json', _write_text(json.dumps(result, indent=1))),
+             ('sweep.md', _write_text(markdown(result))),
+             ('sweep.png', lambda tmp: figures.sweep_figure(result['table'], result['param'],
+                                                            tmp, title))]
+    paths = []
+    for name, make in steps:
+        path = os.path.join(out_dir, name)
+        try:
+            _atomic(path, make)
+        except OSError as e:
+            full = e.errno in (errno.ENOSPC, errno.EDQUOT)
+            kept = ('; written: %s' % ', '.join(paths)) if paths else '; nothing written'
+            raise SweepWriteError('sweep: cannot write %s (%s)%s' % (
+                path, e.strerror or e, kept), full) from None
+        paths.append(path)
+    return paths

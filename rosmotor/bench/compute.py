@@ -366,7 +366,7 @@ def scalar_loop(duration, dt=1e-3, substeps=10):
 
 def batch_sweep(runs, duration, jobs=1):
     """
-    Throughput of the vectorised batch (rosmotor.analysis.sweep.run_configs).
+    Throughput of the batch (rosmotor.analysis.sweep.run_configs).
 
     ``runs`` paper-scenario runs with the I&I gain k1 spread over [0.5, 2], all
     observers, run in ``jobs`` worker processes.
@@ -420,7 +420,7 @@ def report_time(durations, extras_duration, jobs=None):
     matplotlib.use('Agg')
     from rosmotor.analysis import figures  # noqa: F401  (imports outside the timing)
     from rosmotor.analysis.report import beyond_configs, paper_report
-    from rosmotor.sim.batch import simulate_parallel
+    from rosmotor.analysis.sweep import simulate_batch
     jobs = jobs or os.cpu_count() or 1
     points = []
     for d in durations:
@@ -439,8 +439,8 @@ def report_time(durations, extras_duration, jobs=None):
     cfgs = [c for *_, c in beyond_configs(seeds=PAPER_SEEDS, duration=extras_duration)]
     n = int(round(extras_duration / cfgs[0]['sim_clock']['dt']))
     t0 = time.perf_counter()
-    simulate_parallel(cfgs, jobs=jobs, record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
-                      record_every=max(1, n // 1500))
+    simulate_batch(cfgs, jobs=jobs, record=('x1', 'x2', 'r', 'xh2', 'th1', 'th2'),
+                   record_every=max(1, n // 1500))
     w_extras = time.perf_counter() - t0
     # `rosmotor paper` runs these for PAPER_EXTRAS_DURATION simulated seconds.
     extras = w_extras * PAPER_EXTRAS_DURATION / extras_duration

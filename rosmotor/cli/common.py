@@ -2,6 +2,7 @@
 What the commands share: the run flags, the run configuration, the usage error.
 """
 import os
+import re
 import time
 
 from rosmotor import config as config_mod
@@ -67,3 +68,36 @@ def overrides(items):
     ``[('NODE.NAME', value), ...]`` from ``NODE.NAME=VALUE`` items.
     """
     return [config_mod.parse_override(p) for p in items]
+
+
+def check_jobs(value):
+    """
+    ``--jobs``: None or 0 when not given (the command's default), else at least 1.
+    """
+    if value is None:
+        return 0
+    if value < 1:
+        raise UsageError('--jobs %d: must be at least 1 (or left out for one per core)'
+                         % value)
+    return value
+
+
+#: Flags whose value may start with a minus sign (a negative number), e.g. ``--values -5,10``.
+NEGATIVE_OK = ('--values',)
+_NEGATIVE = re.compile(r'^-(\d|\.\d|inf)')
+
+
+def join_negative_values(argv):
+    """
+    ``['--values', '-5,10']`` as ``['--values=-5,10']``, so argparse takes it as the value.
+
+    argparse reads an argument that starts with ``-`` as a flag unless it is a
+    single negative number; a list of them (``-5,10``) would be refused.
+    """
+    out = list(argv)
+    i = 0
+    while i < len(out) - 1:
+        if out[i] in NEGATIVE_OK and _NEGATIVE.match(out[i + 1]):
+            out[i:i + 2] = ['%s=%s' % (out[i], out[i + 1])]
+        i += 1
+    return out

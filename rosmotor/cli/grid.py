@@ -7,6 +7,7 @@ import sys
 import time
 
 from rosmotor import config as config_mod
+from rosmotor.cli.common import check_jobs
 from rosmotor.errors import RosmotorError
 
 #: Keys of one run of a grid file.
@@ -151,6 +152,7 @@ def cmd_grid(args):
     """
     from rosmotor.analysis.report import compare
     from rosmotor.graph import cluster
+    jobs = check_jobs(args.jobs)
     runs = load_grid(args.file, args.config)
     out = os.path.abspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
@@ -159,7 +161,7 @@ def cmd_grid(args):
     if taken:
         raise GridError('--out %s: already holds %s (choose a new directory)'
                         % (args.out, ', '.join(taken)))
-    jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
+    jobs = jobs or min(len(runs), os.cpu_count() or 1)
     t0 = time.monotonic()
     client, where = make_client(args.scheduler, jobs)
     try:

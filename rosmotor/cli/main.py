@@ -10,8 +10,8 @@ import argparse
 import os
 import sys
 
-from rosmotor.cli import (bag, bench, compare, grid, launch, paper, paper_report, param,
-                          reference, replay, sweep)
+from rosmotor.cli import (bag, bench, common, compare, grid, launch, paper, paper_report,
+                          param, reference, replay, sweep)
 from rosmotor.core.loop import DivergenceError
 from rosmotor.errors import RosmotorError
 
@@ -37,7 +37,8 @@ def main(argv=None):
     """
     Entry point of the ``rosmotor`` console script.
     """
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(common.join_negative_values(argv))
     try:
         return args.func(args) or 0
     except DivergenceError as e:

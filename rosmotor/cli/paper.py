@@ -18,6 +18,7 @@ def cmd_paper(args):
     ``rosmotor paper``: the paper runs through the ROS 2 graph, then the report.
     """
     from rosmotor.analysis.report import paper_configs, paper_report
+    from rosmotor.analysis.sweep import simulate_batch
     out = os.path.abspath(args.out or os.path.join(
         'paper', time.strftime('%Y%m%d-%H%M%S')))
     if os.path.exists(os.path.join(out, 'bags')):
@@ -35,7 +36,7 @@ def cmd_paper(args):
         if address is not None:
             client = cluster.connect(address)
             bags = _runs_on_cluster(client, address, runs, out, args.multi_process)
-            simulate = functools.partial(cluster.simulate_on, client)
+            simulate = functools.partial(simulate_batch, client=client)
         else:
             bags = _runs_here(runs, out, args)
         wall_runs = time.monotonic() - t0

@@ -5,7 +5,7 @@ import os
 import sys
 
 from rosmotor import config as config_mod
-from rosmotor.cli.common import overrides, UsageError
+from rosmotor.cli.common import check_jobs, overrides, UsageError
 from rosmotor.progress import TickProgress
 
 
@@ -14,33 +14,42 @@ def cmd_sweep(args):
     ``rosmotor sweep --param NODE.NAME --values V1,V2,... --out DIR``.
     """
     from rosmotor.analysis import sweep
-    from rosmotor.sim.batch import BatchError
     try:
         values = sweep.parse_values(args.values)
         sweep.check_param(args.param)
+        jobs = check_jobs(args.jobs)
+        # Every configuration is built (and refused) before anything runs or connects.
+        sweep.sweep_configs(args.param, values, args.noise, args.seeds, args.duration,
+                            args.config, overrides(args.set), args.observer)
+        sweep.check_out(args.out)
     except sweep.SweepError as e:
         raise UsageError(str(e))
     from rosmotor.graph import cluster
     address = cluster.scheduler_address(args.scheduler)
-    client, jobs = None, args.jobs or os.cpu_count() or 1
+    client = None
+    jobs = jobs or os.cpu_count() or 1
     if address is not None:
         # Batch chunks go to the cluster: by default one per worker thread.
-        sweep.sweep_configs(args.param, values, args.noise, args.seeds, args.duration,
-                            args.config, overrides(args.set), args.observer)
         client = cluster.connect(address)
-        jobs = args.jobs or cluster.worker_threads(client)
     prog = None if args.quiet else TickProgress(sys.stderr, label='sweep')
     try:
+        if client is not None:
+            jobs = args.jobs or cluster.worker_threads(client)
         result = sweep.run_sweep(args.param, values, noise=args.noise, seeds=args.seeds,
                                  duration=args.duration, config=args.config,
                                  overrides=overrides(args.set), observer=args.observer,
                                  jobs=jobs, progress=prog, client=client)
-    except (sweep.SweepError, BatchError) as e:
+    except sweep.SweepError as e:
         raise UsageError(str(e))
     finally:
         if client is not None:
             cluster.close(client)
+    if prog is not None and not prog.closed and not result['complete']:
+        sys.stderr.write('\n')
     paths = sweep.write(result, args.out)
+    if not result['complete']:
+        raise cluster.ClusterError('%s; %d finished run(s) kept in %s' % (
+            result['stopped'], len(result['runs']), paths[0]))
     w, st = result['window'], result['stats']
     text = ('no run diverged' if w['first_diverged'] is None
             else 'first divergence on the grid at %g' % w['first_diverged'])
@@ -57,14 +66,17 @@ def register(sub):
     Add ``sweep`` to the subcommand parsers ``sub``.
     """
     p = sub.add_parser('sweep', help='batch runs of the reference loop over a parameter grid',
-                       description='Runs the reference loop (vectorised over the batch from '
-                       '1024 runs) for every value and noise seed; writes DIR/sweep.json, '
+                       description='Runs the compiled reference loop once for every value '
+                       'and noise seed, spread over the cores (or a Dask cluster); writes '
+                       'DIR/sweep.json, '
                        'sweep.md and sweep.png (observer error and divergence against the '
                        'parameter).')
     p.add_argument('--param', required=True, metavar='NODE.NAME',
-                   help='numeric parameter to sweep, e.g. %s.k1' % config_mod.OBSERVERS[0])
+                   help='numeric parameter to sweep, e.g. %s.k1, or one element of a list '
+                   'parameter, e.g. controller.sines_amplitudes[1]' % config_mod.OBSERVERS[0])
     p.add_argument('--values', required=True, metavar='V1,V2,...',
-                   help='values (items may be LO:HI:N for N evenly spaced values)')
+                   help='values (items may be LO:HI:N for N evenly spaced values; negative '
+                   'values as they are: --values -5,10)')
     p.add_argument('--noise', type=float, metavar='A', help='noise amplitude a')
     p.add_argument('--seeds', type=int, default=1, metavar='N',
                    help='noise seeds per value (seed, seed+1, ...; default 1)')
@@ -74,7 +86,7 @@ def register(sub):
                    help='active observer (default: the swept one, else the config\'s)')
     p.add_argument('--set', action='append', default=[], metavar='NODE.NAME=VALUE',
                    help='fixed setting for every run, e.g. sim_clock.dt=1e-4 (repeatable)')
-    p.add_argument('--jobs', type=int, default=0, metavar='N',
+    p.add_argument('--jobs', type=int, metavar='N',
                    help='worker processes (default: one per CPU); with --scheduler, batch '
                    'chunks (default: one per worker thread)')
     p.add_argument('--scheduler', metavar='ADDRESS',

@@ -12,7 +12,7 @@ it is complete, so an interrupted or failed run never leaves a partial bag
 where a finished one is expected.
 
 Batch chunks of the sweeps go to the cluster as tasks of
-:func:`rosmotor.sim.batch.simulate_batch`; every run carries its own seed, so
+:func:`rosmotor.sim.batch.run_chunk`; every run carries its own seed, so
 the results do not depend on which worker runs which chunk.
 
 Everything scheduling, transport and retrying is Dask's: futures,
@@ -30,8 +30,6 @@ import tempfile
 import threading
 import time
 import uuid
-
-import numpy as np
 
 from rosmotor import config as config_mod
 from rosmotor.errors import RosmotorError
@@ -164,44 +162,96 @@ def worker_threads(client):
 
 # --- batch chunks ------------------------------------------------------------------------
 
-def simulate_on(client, cfgs, progress=None, chunks=None, **kw):
+def _lost(client):
+    # The scheduler has gone away: the client no longer runs (it reconnects, or closed).
+    return getattr(client, 'status', 'running') != 'running'
+
+
+def run_on(client, cfgs, reduce, chunks=None, progress=None, **kw):
     """
-    :func:`rosmotor.sim.batch.simulate_batch` over ``cfgs``, in chunks on the cluster.
+    :func:`rosmotor.sim.batch.run_chunk` over ``cfgs``, in chunks, as tasks on the cluster.
 
     Parameters
     ----------
     client : distributed.Client
     cfgs : list of dict
-        Configurations of one batch structure.
-    progress : callable, optional
-        ``progress(done, total)`` in ticks, advanced as chunks finish.
+        Configurations.
+    reduce : callable
+        What is kept of each run (see :func:`rosmotor.sim.batch.run_chunk`).
     chunks : int, optional
         Number of chunks (default: one per worker thread).
+    progress : callable, optional
+        ``progress(done, total)`` in run-ticks, advanced as chunks finish.
     **kw
-        Passed to :func:`simulate_batch`; ``vectorise`` defaults to
-        :func:`rosmotor.sim.batch.vectorise_for` of the whole batch, as on this machine.
+        Keyword arguments of ``reduce``.
 
     Returns
     -------
-    list of BatchResult
-        One per chunk, in the order of ``cfgs`` (as
-        :func:`rosmotor.sim.batch.simulate_parallel` returns them).
+    list
+        One result per run, in the order of ``cfgs``.
+
+    Raises
+    ------
+    ClusterLost
+        If the scheduler goes away before every chunk is back; it holds the
+        results that came back (``done``: one per run, None for the others).
     """
     from distributed import as_completed
-    from rosmotor.sim.batch import simulate_batch, vectorise_for
-    kw.setdefault('vectorise', vectorise_for(len(cfgs)))
-    n = max(1, min(int(chunks or worker_threads(client)), len(cfgs)))
-    bounds = np.linspace(0, len(cfgs), n + 1).round().astype(int)
-    futures = [client.submit(simulate_batch, cfgs[a:b], pure=False, retries=1, **kw)
-               for a, b in zip(bounds[:-1], bounds[1:])]
-    ticks = config_mod.ticks(cfgs[0])
+    from rosmotor.sim.batch import pieces, run_chunk
+    cfgs = list(cfgs)
+    parts = pieces(len(cfgs), chunks or worker_threads(client))
+    lengths = [config_mod.ticks(c) for c in cfgs]
+    total = sum(lengths)
+    address = _address(client)
+    futures = [client.submit(run_chunk, [cfgs[i] for i in p], reduce, kw, pure=False,
+                             retries=1) for p in parts]
+    which = {f.key: p for f, p in zip(futures, parts)}
+    out = [None] * len(cfgs)
+    finished = 0
     try:
-        for i, _ in enumerate(as_completed(futures, loop=client.loop), 1):
+        for fut in as_completed(futures, loop=client.loop):
+            try:
+                res = fut.result()
+            except Exception as e:
+                if _lost(client) or _is_cancelled(e):
+                    raise ClusterLost(address, 'sweep', finished, len(cfgs), out) from None
+                raise ClusterError('scheduler %s: a batch chunk failed on a worker (%s: %s)'
+                                   % (address, type(e).__name__,
+                                      (str(e) or '-').splitlines()[0])) from None
+            p = which[fut.key]
+            for i, r in zip(p, res):
+                out[i] = r
+            finished += len(p)
             if progress is not None:
-                progress(ticks * i // n, ticks)
-        return client.gather(futures)
+                progress(sum(lengths[i] for i, r in enumerate(out) if r is not None), total)
+    except (OSError, TimeoutError) as e:
+        raise ClusterLost(address, 'sweep', finished, len(cfgs), out) from e
     finally:
-        client.cancel(futures)
+        if not _lost(client):
+            client.cancel(futures)
+    return out
+
+
+def _is_cancelled(e):
+    return type(e).__name__ in ('CancelledError', 'FutureCancelledError')
+
+
+def _address(client):
+    try:
+        return client.scheduler.address
+    except AttributeError:
+        return '?'
+
+
+class ClusterLost(ClusterError):
+    """
+    The scheduler went away mid-run; ``done`` holds what finished before (None: not run).
+    """
+
+    def __init__(self, address, what, finished, total, done):
+        super().__init__('scheduler %s: lost mid-%s; %d of %d run(s) had finished'
+                         % (address, what, finished, total))
+        self.address, self.finished, self.total, self.done = address, finished, total, done
 
 
 # --- graph runs ----------------------------------------------------------------------------
