@@ -279,3 +279,93 @@ def test_sweep_bad_requests(tmp_path, rosmotor_bin, argv, words):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and words in lines[0], p.stderr
     assert not os.path.exists(tmp_path / 'o' / 'sweep.json')
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize('text', ['1,,2', '1,2,', ',1'])
+def test_parse_values_refuses_empty_items(text):
+    """`--values 1,,2` is a typo, not the list 1, 2."""
+    with pytest.raises(sweep.SweepError, match='empty item'):
+        sweep.parse_values(text)
+
+
+@pytest.mark.timeout(120)
+def test_sweep_of_one_element_of_a_list_parameter(tmp_path, rosmotor_bin):
+    """`controller.sines_amplitudes[1]` sweeps that element; the others keep their values."""
+    base = config.load(None, [('controller.reference', 'sines')])['controller']
+    items = sweep.sweep_configs('controller.sines_amplitudes[1]', [0.0, 0.25], duration=0.2,
+                                overrides=[('controller.reference', 'sines')])
+    amps = [c['controller']['sines_amplitudes'] for _, _, c in items]
+    first = base['sines_amplitudes']
+    assert amps == [[first[0], 0.0] + first[2:], [first[0], 0.25] + first[2:]]
+    rows, _ = sweep.run_configs([c for _, _, c in items])
+    assert rows[0]['rms_tracking_error'] != rows[1]['rms_tracking_error']
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'controller.sines_amplitudes[1]',
+                        '--values', '-0.1,0.1', '--set', 'controller.reference=sines',
+                        '--duration', '0.2', '--out', str(out), '--quiet', '--jobs', '1'],
+                       capture_output=True, text=True, timeout=110)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((out / 'sweep.json').read_text())
+    assert [r['value'] for r in res['table']] == [-0.1, 0.1]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('param, words', [
+    ('controller.sines_amplitudes', 'sweep one element of it, e.g. '
+     'controller.sines_amplitudes[0]'),
+    ('controller.sines_amplitudes[9]', 'indices 0 to'),
+    ('controller.sines_amplitudes[x]', 'whole number'),
+    ('ii_observer.k1[0]', 'only a list of numbers'),
+])
+def test_bad_element_sweeps_are_one_line(tmp_path, rosmotor_bin, param, words):
+    """A list without an index, an index beyond it, an index on a scalar: one line each."""
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', param, '--values', '1',
+                        '--out', str(tmp_path / 'o'), '--quiet'],
+                       capture_output=True, text=True, timeout=50)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], p.stderr
+    assert not (tmp_path / 'o').exists()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('argv', [['--values', '-5,10'], ['--values', '-5'],
+                                  ['--values', '-1:1:3']])
+def test_negative_values_are_values_not_flags(argv):
+    """`--values -5,10` is read as the values -5 and 10, as users write them."""
+    from rosmotor.cli import common, main
+    args = main.build_parser().parse_args(common.join_negative_values(
+        ['sweep', '--param', 'plant.x1_0'] + argv + ['--out', 'o']))
+    assert sweep.parse_values(args.values)[0] < 0
+    assert common.join_negative_values(['--param', '-x']) == ['--param', '-x']
+
+
+@pytest.mark.timeout(120)
+def test_negative_values_sweep_from_the_command_line(tmp_path, rosmotor_bin):
+    """The whole command with a negative grid: runs, and the table has the values."""
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'plant.x1_0', '--values', '-0.2,0.1',
+                        '--duration', '0.1', '--out', str(out), '--quiet', '--jobs', '1'],
+                       capture_output=True, text=True, timeout=110)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((out / 'sweep.json').read_text())
+    assert [r['value'] for r in res['table']] == [-0.2, 0.1]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('command', ['sweep', 'grid'])
+@pytest.mark.parametrize('jobs', ['0', '-3'])
+def test_jobs_below_one_is_refused(tmp_path, rosmotor_bin, command, jobs):
+    """`--jobs 0` and `--jobs -3` are refused in one line, before anything runs."""
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text('- observer: ii_observer\n  duration: 0.1\n')
+    args = (['grid', str(grid)] if command == 'grid' else
+            ['sweep', '--param', 'ii_observer.k1', '--values', '1,2', '--duration', '0.1'])
+    p = subprocess.run([rosmotor_bin] + args + ['--jobs', jobs, '--out', str(tmp_path / 'o'),
+                                                '--quiet'],
+                       capture_output=True, text=True, timeout=50)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and '--jobs %s: must be at least 1' % jobs in lines[0], p.stderr
+    assert not (tmp_path / 'o').exists()

@@ -11,6 +11,7 @@ import errno
 import json
 import math
 import os
+import re
 import time
 import uuid
 
@@ -41,7 +42,13 @@ def parse_values(text):
     Several comma-separated items may mix both forms: ``1,10:80:8,88,100``.
     """
     out = []
-    for item in filter(None, (s.strip() for s in str(text).split(','))):
+    items = [s.strip() for s in str(text).split(',')]
+    if not any(items):
+        raise SweepError('--values: no values given')
+    for item in items:
+        if not item:
+            raise SweepError('--values %s: an empty item (two commas in a row, or one at an '
+                             'end)' % text)
         try:
             if ':' in item:
                 lo, hi, n = item.split(':')
@@ -60,21 +67,55 @@ def parse_values(text):
     return out
 
 
-def check_param(param):
+_ELEMENT = re.compile(r'^(?P<name>[^\[\]]+)\[(?P<index>[^\]]*)\]$')
+
+
+def check_param(param, cfg=None):
     """
-    Split and check ``NODE.NAME``; it must be a numeric parameter.
+    Split and check ``NODE.NAME`` (a numeric parameter) or ``NODE.NAME[I]``.
+
+    ``NODE.NAME[I]`` sweeps element I (from 0) of a list parameter (``float[]``),
+    e.g. ``controller.sines_amplitudes[1]``; the other elements keep their
+    values. With ``cfg``, I is checked against the list's length there.
+
+    Returns
+    -------
+    tuple
+        ``(node, name, index)``; ``index`` is None for a scalar parameter.
     """
     node, _, name = param.partition('.')
     node = node.lstrip('/')
+    index = None
+    m = _ELEMENT.match(name)
+    if m is not None:
+        name = m.group('name')
+        try:
+            index = int(m.group('index'))
+            if index < 0:
+                raise ValueError
+        except ValueError:
+            raise SweepError('--param %s: the index in [] must be a whole number from 0'
+                             % param) from None
     if node not in config_mod.SCHEMA:
         raise SweepError('--param %s: unknown parameter, no node %r (NODE.NAME, NODE one of %s)'
                          % (param, node, ', '.join(config_mod.NODES)))
     if name not in config_mod.SCHEMA[node]:
         raise SweepError('--param %s: unknown parameter, %s has no %r (its parameters: %s)'
                          % (param, node, name, ', '.join(config_mod.SCHEMA[node])))
-    if config_mod.SCHEMA[node][name].kind not in ('float', 'int'):
+    kind = config_mod.SCHEMA[node][name].kind
+    if index is None and kind == 'float[]':
+        raise SweepError('--param %s: a list of numbers; sweep one element of it, e.g. '
+                         '%s.%s[0]' % (param, node, name))
+    if index is not None and kind != 'float[]':
+        raise SweepError('--param %s: only a list of numbers (float[]) has elements [I]; '
+                         '%s.%s is %s' % (param, node, name, kind))
+    if index is None and kind not in ('float', 'int'):
         raise SweepError('--param %s: only numeric parameters can be swept' % param)
-    return node, name
+    if index is not None and cfg is not None and index >= len(cfg[node][name]):
+        raise SweepError('--param %s: %s.%s has %d element(s) (indices 0 to %d)'
+                         % (param, node, name, len(cfg[node][name]),
+                            len(cfg[node][name]) - 1))
+    return node, name, index
 
 
 def needed_observers(cfg, node):
@@ -100,7 +141,7 @@ def sweep_configs(param, values, noise=None, seeds=1, duration=None, config=None
     Parameters
     ----------
     param : str
-        NODE.NAME of a numeric parameter.
+        NODE.NAME of a numeric parameter, or NODE.NAME[I]: element I of a list.
     values : sequence of float
         Its values.
     noise : float, optional
@@ -123,7 +164,7 @@ def sweep_configs(param, values, noise=None, seeds=1, duration=None, config=None
     list of tuple
         ``(value, seed, cfg)``.
     """
-    node, name = check_param(param)
+    node, name, index = check_param(param)
     over = list(overrides)
     if noise is not None:
         over.append(('plant.noise', noise))
@@ -141,9 +182,15 @@ def sweep_configs(param, values, noise=None, seeds=1, duration=None, config=None
     n_seeds = int(seeds) if base['plant']['noise'] != 0.0 else 1
     seed0 = int(base['plant']['seed'])
     out = []
+    check_param(param, base)
+    key = '%s.%s' % (node, name)
     for v in values:
+        value = v
+        if index is not None:
+            value = list(base[node][name])
+            value[index] = float(v)
         for s in range(n_seeds):
-            cfg = config_mod.load(None, [(param, v), ('plant.seed', seed0 + s)], base=base)
+            cfg = config_mod.load(None, [(key, value), ('plant.seed', seed0 + s)], base=base)
             out.append((float(v), seed0 + s, cfg))
     return out
 
