@@ -1,4 +1,5 @@
 """The batch (one compiled trace per run) against the scalar loop, divergence, rosmotor sweep."""
+import errno
 import json
 import os
 import subprocess
@@ -369,3 +370,98 @@ def test_jobs_below_one_is_refused(tmp_path, rosmotor_bin, command, jobs):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and '--jobs %s: must be at least 1' % jobs in lines[0], p.stderr
     assert not (tmp_path / 'o').exists()
+
+
+SWEEP = ['sweep', '--param', 'ii_observer.k1', '--values', '1,2', '--duration', '0.2',
+         '--quiet', '--jobs', '1']
+
+
+@pytest.mark.timeout(120)
+def test_second_sweep_into_the_same_out_is_refused_before_it_computes(tmp_path, rosmotor_bin):
+    """The first sweep's files stay; the second is refused at once (it would run for hours)."""
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin] + SWEEP + ['--out', str(out)], capture_output=True,
+                       text=True, timeout=100)
+    assert p.returncode == 0, p.stderr
+    before = {n: (out / n).read_bytes() for n in sweep.OUTPUTS}
+    long_sweep = [a if a != '0.2' else '1e5' for a in SWEEP]
+    p = subprocess.run([rosmotor_bin] + long_sweep + ['--out', str(out)], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'already holds sweep.json, sweep.md, sweep.png' in lines[0]
+    assert {n: (out / n).read_bytes() for n in sweep.OUTPUTS} == before
+    (tmp_path / 'file').write_text('x')
+    p = subprocess.run([rosmotor_bin] + long_sweep + ['--out', str(tmp_path / 'file')],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and 'is a file' in p.stderr
+
+
+@pytest.mark.timeout(120)
+def test_sweep_on_a_disk_full_from_the_start(tmp_path, capsys, monkeypatch):
+    """No room for sweep.json: one line naming it and the cause, exit 4, no 0-byte file."""
+    from rosmotor.cli import main as cli
+    real_open = open
+
+    def full_open(path, mode='r', *args, **kwargs):
+        f = real_open(path, mode, *args, **kwargs)
+        if 'w' in mode:
+            f.close()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return f
+    monkeypatch.setattr(sweep, 'open', full_open, raising=False)
+    out = tmp_path / 'sw'
+    code = cli.main(SWEEP + ['--out', str(out)])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == sweep.EXIT_DISK == 4
+    assert len(err) == 1, err
+    assert str(out / 'sweep.json') in err[0] and 'No space left on device' in err[0]
+    assert 'nothing written' in err[0]
+    assert os.listdir(out) == []
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A real 16 kB tmpfs (root only; skipped otherwise), unmounted afterwards."""
+    if os.geteuid() != 0:
+        pytest.skip('mounting a tmpfs needs root')
+    path = tmp_path / 'tiny'
+    path.mkdir()
+    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=16k', 'tmpfs', str(path)],
+                       capture_output=True, text=True, timeout=20)
+    if r.returncode != 0:
+        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
+    yield path
+    subprocess.run(['umount', str(path)], capture_output=True, timeout=20)
+
+
+@pytest.mark.timeout(180)
+def test_sweep_on_a_real_full_disk_keeps_the_table(tiny_disk, rosmotor_bin):
+    """
+    The figure does not fit: exit 4, one line; sweep.json holds every run, whole.
+
+    Then a disk already full: exit 4 again, and no empty sweep.json is left behind.
+    """
+    out = tiny_disk / 'sw'
+    p = subprocess.run([rosmotor_bin] + SWEEP + ['--out', str(out)], capture_output=True,
+                       text=True, timeout=150)
+    assert p.returncode == 4, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'Traceback' not in p.stderr, p.stderr
+    assert str(out / 'sweep.png') in lines[0] and 'No space left on device' in lines[0]
+    assert 'written: %s' % (out / 'sweep.json') in lines[0]
+    assert sorted(os.listdir(out)) == ['sweep.json', 'sweep.md']
+    assert len(json.loads((out / 'sweep.json').read_text())['runs']) == 2
+    with pytest.raises(OSError) as e:
+        with open(tiny_disk / 'filler', 'wb') as f:
+            while True:
+                f.write(b'\0' * 4096)
+                f.flush()
+    assert e.value.errno == errno.ENOSPC
+    out2 = tiny_disk / 'sw2'
+    p = subprocess.run([rosmotor_bin] + SWEEP + ['--out', str(out2)], capture_output=True,
+                       text=True, timeout=150)
+    assert p.returncode == 4, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not (out2 / 'sweep.json').exists()
+    assert not [n for n in os.listdir(out2) if n.startswith('.')]

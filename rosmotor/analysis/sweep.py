@@ -581,6 +581,7 @@ def markdown(result):
 OUTPUTS = ('sweep.json', 'sweep.md', 'sweep.png')
 #: Exit code of a sweep whose files did not fit on the disk (as ``reference``'s).
 EXIT_DISK = 4
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
 class SweepWriteError(SweepError):
@@ -654,7 +655,11 @@ def write(result, out_dir):
         what was written.
     """
     from rosmotor.analysis import figures
-    os.makedirs(out_dir, exist_ok=True)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as e:
+        raise SweepWriteError('sweep: --out %s: cannot be created (%s); nothing written'
+                              % (out_dir, e.strerror or e), e.errno in DISK_FULL) from None
     s = result['setup']
     title = ('sweep of %s: dt = %g s, %d substeps, %g s, noise %g, %d seed(s)'
              % (result['param'], s['dt'], s['substeps'], s['duration'], s['noise'],
@@ -669,7 +674,7 @@ def write(result, out_dir):
         try:
             _atomic(path, make)
         except OSError as e:
-            full = e.errno in (errno.ENOSPC, errno.EDQUOT)
+            full = e.errno in DISK_FULL
             kept = ('; written: %s' % ', '.join(paths)) if paths else '; nothing written'
             raise SweepWriteError('sweep: cannot write %s (%s)%s' % (
                 path, e.strerror or e, kept), full) from None
