@@ -46,6 +46,7 @@ class Cluster:
     """A dask scheduler and workers started from this environment, ended by PID."""
 
     def __init__(self, root):
+        os.makedirs(root, exist_ok=True)
         self.root, self.procs, self.workers = root, [], []
         sched_file = os.path.join(root, 'scheduler.json')
         self.procs.append(self._start('scheduler', [
@@ -57,30 +58,44 @@ class Cluster:
         with open(sched_file) as f:
             self.address = json.load(f)['address']
 
-    def _start(self, name, args):
+    def _start(self, name, args, wrap=()):
         log = open(os.path.join(self.root, name + '.log'), 'wb')
-        p = subprocess.Popen([os.path.join(BIN_DIR, 'dask')] + args, env=_env(), cwd=self.root,
+        p = subprocess.Popen(list(wrap) + [os.path.join(BIN_DIR, 'dask')] + args, env=_env(),
+                             cwd=self.root,
                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True)
         log.close()
         return p
 
-    def add_worker(self):
-        """Start one more worker; returns its Popen once the scheduler sees it."""
+    def add_worker(self, wrap=()):
+        """Start one more worker (under the command ``wrap``); its Popen once it has joined."""
         n = len(self.workers) + 1
         p = self._start('worker%d' % n, [
             'worker', self.address, '--host', '127.0.0.1', '--no-dashboard', '--no-nanny',
-            '--nworkers', '1', '--nthreads', '1', '--name', 'w%d-%d' % (n, os.getpid())])
+            '--nworkers', '1', '--nthreads', '1', '--name', 'w%d-%d' % (n, os.getpid())],
+            wrap)
         self.procs.append(p)
         self.workers.append(p)
         _wait(lambda: self.n_workers() >= len([w for w in self.workers if w.poll() is None]),
-              60, 'worker %d joining' % n)
+              90, 'worker %d joining' % n)
         return p
 
     def n_workers(self):
         from distributed import Client
         with Client(self.address, timeout='10s') as c:
             return len(c.scheduler_info()['workers'])
+
+    def tasks_done(self):
+        """How many tasks the scheduler holds finished (in memory)."""
+        from distributed import Client
+        with Client(self.address, timeout='10s') as c:
+            return c.run_on_scheduler(lambda dask_scheduler: sum(
+                ts.state == 'memory' for ts in dask_scheduler.tasks.values()))
+
+    def kill_scheduler(self):
+        """SIGKILL the scheduler, as a crash or an OOM kill would end it."""
+        self.procs[0].kill()
+        self.procs[0].wait(10)
 
     def close(self):
         # Workers first, each gone before the scheduler is (a worker's client would
@@ -196,9 +211,11 @@ def test_worker_killed_mid_grid_run_is_retried(cluster, tmp_path):
             os.killpg(p.pid, signal.SIGKILL)
             p.wait(10)
     assert p.returncode == 0, err
-    # The launch of the dead worker stops by itself (SIGTERM on its parent's death).
+    # The launch of the dead worker stops by itself (SIGTERM on its parent's death), and
+    # its work directory, with the bag it held, goes too.
     _wait(lambda: not os.path.exists('/proc/%d' % launch), 60, 'orphaned launch ending')
-    shutil.rmtree(os.path.dirname(staged), ignore_errors=True)
+    _wait(lambda: not os.path.exists(os.path.dirname(staged)), 60,
+          "the killed worker's work directory removed")
     starts = [line for line in err.splitlines() if 'run sm-noisy started on' in line]
     assert len(starts) == 2, err
     assert starts[0].rsplit(' ', 1)[1] != starts[1].rsplit(' ', 1)[1]
@@ -323,3 +340,132 @@ def test_paper_report_batch_runs_on_cluster_equal_local(cluster, tmp_path):
     rows = [json.loads((d / 'beyond.json').read_text())['rows'] for d in (local, remote)]
     assert len(rows[0]) == 2 * 3 * 2
     assert rows[0] == rows[1]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('command', ['grid', 'sweep'])
+@pytest.mark.parametrize('address', ['tcp://127.0.0.1:notaport', 'tcp://127.0.0.1:99999'])
+def test_bad_scheduler_address_is_one_line(tmp_path, command, address):
+    """An address that names no scheduler: one line naming it, at once, nothing else."""
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text(GRID % {'d1': 1, 'd2': 1})
+    args = (['grid', str(grid)] if command == 'grid' else
+            ['sweep', '--param', 'ii_observer.k1', '--values', '1,2', '--duration', '0.5'])
+    r = rosmotor(args + ['--out', str(tmp_path / 'out'), '--scheduler', address], _env(),
+                 timeout=50, check=False)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert 'scheduler %s: not a scheduler address' % address in lines[0]
+    assert not (tmp_path / 'out').exists()
+
+
+@pytest.fixture
+def own_cluster(tmp_path):
+    """A scheduler and one worker of this test's own (the test kills the scheduler)."""
+    c = Cluster(str(tmp_path / 'dask'))
+    try:
+        c.add_worker()
+        yield c
+    finally:
+        c.close()
+
+
+def _rosmotor_bg(args):
+    return subprocess.Popen([os.path.join(BIN_DIR, 'rosmotor')] + args, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def _finish(p, timeout):
+    try:
+        return p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+
+
+@pytest.mark.timeout(300)
+def test_scheduler_killed_mid_sweep_keeps_the_finished_runs(own_cluster, tmp_path):
+    """The scheduler dies with chunks done: one line naming it; the runs done are kept."""
+    args = ['sweep', '--param', 'ii_observer.k1', '--values', '1:2:12', '--duration', '2',
+            '--quiet']
+    rosmotor(args + ['--out', str(tmp_path / 'local'), '--jobs', '2'], _env())
+    p = _rosmotor_bg(args + ['--out', str(tmp_path / 'cl'), '--jobs', '12', '--scheduler',
+                             own_cluster.address])
+    try:
+        _wait(lambda: own_cluster.tasks_done() >= 2, 200, 'two chunks done')
+        own_cluster.kill_scheduler()
+    finally:
+        out, err = _finish(p, 120)
+    assert p.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert 'scheduler %s: lost mid-sweep' % own_cluster.address in lines[0]
+    assert 'a partial sweep' in lines[0] and 'Traceback' not in err
+    with open(tmp_path / 'cl' / 'sweep.json') as f:
+        part = json.load(f)
+    local, _, _ = _sweep_rows(tmp_path / 'local')
+    assert part['complete'] is False and part['window']['reproduces'] is None
+    assert 2 <= len(part['runs']) < 12
+    assert part['missing_runs'] == 12 - len(part['runs'])
+    by_value = {r['value']: r for r in local}
+    assert all(r == by_value[r['value']] for r in part['runs'])
+    assert 'Partial sweep' in (tmp_path / 'cl' / 'sweep.md').read_text()
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(400)
+def test_scheduler_killed_mid_grid_keeps_the_finished_bags(own_cluster, tmp_path):
+    """The scheduler dies while the second run runs: one line; the first bag stays whole."""
+    from rosmotor.wire.bag import bag_holds
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text(GRID % {'d1': 1, 'd2': 60})
+    out = tmp_path / 'cl'
+    p = _rosmotor_bg(['grid', str(grid), '--out', str(out), '--quiet', '--scheduler',
+                      own_cluster.address])
+    try:
+        first = out / '01-ii_observer-noise0-seed0'
+        _wait(lambda: first.is_dir(), 240, 'first bag')
+        own_cluster.kill_scheduler()
+    finally:
+        _, err = _finish(p, 120)
+    assert p.returncode == 2, err
+    lines = [line for line in err.strip().splitlines() if not line.startswith('grid: ')]
+    assert len(lines) == 1, err
+    assert 'scheduler %s: lost mid-grid; 1 of 2 run(s) had finished; their bags are in %s' % (
+        own_cluster.address, out) in lines[0]
+    assert 'Traceback' not in err and 'KeyError' not in err
+    assert bag_holds(str(first), ['ii_observer', 'sm_observer']) == (True, 1000)
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(400)
+def test_worker_that_reads_but_cannot_write_out_sends_the_bags_back(tmp_path):
+    """
+    --out mounted read-only on the worker (it reads the probe): the bags come back as bytes.
+    """
+    if os.geteuid() != 0 or not shutil.which('unshare'):
+        pytest.skip('a read-only mount for one process needs root and unshare')
+    out = tmp_path / 'cl'
+    out.mkdir()
+    # The worker runs in a mount namespace of its own where --out is read-only.
+    ro = ['unshare', '--mount', '--propagation', 'private', 'sh', '-c',
+          'mount --bind "$0" "$0" && mount -o remount,bind,ro "$0" && exec "$@"', str(out)]
+    c = Cluster(str(tmp_path / 'dask'))
+    try:
+        c.add_worker(wrap=ro)
+        grid = tmp_path / 'grid.yaml'
+        grid.write_text(GRID % {'d1': 1, 'd2': 1})
+        r = rosmotor(['grid', str(grid), '--out', str(out), '--scheduler', c.address,
+                      '--no-report'], _env(), timeout=300, check=False)
+    finally:
+        c.close()
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count('(bag sent back)') == 2, r.stderr
+    assert 'retried' not in r.stderr
+    from rosmotor.wire.bag import bag_holds
+    for name in ('01-ii_observer-noise0-seed0', 'sm-noisy'):
+        assert bag_holds(str(out / name), ['ii_observer', 'sm_observer']) == (True, 1000)
+    assert not [n for n in os.listdir(out) if n.startswith('.')]

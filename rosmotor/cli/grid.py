@@ -170,7 +170,11 @@ def cmd_grid(args):
         except OSError as e:
             raise GridError('--out %s: cannot be created (%s)' % (args.out, e.strerror or e))
         print('grid: %d run(s) on %s' % (len(runs), where), file=sys.stderr)
-        bags, failed = cluster.run_graphs(client, runs, out, quiet=args.quiet)
+        try:
+            bags, failed = cluster.run_graphs(client, runs, out, quiet=args.quiet)
+        except cluster.ClusterLost as e:
+            raise GridError('%s; %s' % (e, 'their bags are in %s' % out if e.done
+                                        else 'no bag was written')) from None
     finally:
         cluster.close(client)
     wall = time.monotonic() - t0

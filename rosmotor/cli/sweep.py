@@ -44,12 +44,14 @@ def cmd_sweep(args):
     finally:
         if client is not None:
             cluster.close(client)
-    if prog is not None and not prog.closed and not result['complete']:
-        sys.stderr.write('\n')
-    paths = sweep.write(result, args.out)
     if not result['complete']:
-        raise cluster.ClusterError('%s; %d finished run(s) kept in %s' % (
-            result['stopped'], len(result['runs']), paths[0]))
+        # The runs that finished are kept; the sweep says it is partial.
+        if not result['runs']:
+            raise cluster.ClusterError('%s; nothing written' % result['stopped'])
+        paths = sweep.write(result, args.out)
+        raise cluster.ClusterError('%s, kept in %s (a partial sweep)'
+                                   % (result['stopped'], paths[0]))
+    paths = sweep.write(result, args.out)
     w, st = result['window'], result['stats']
     text = ('no run diverged' if w['first_diverged'] is None
             else 'first divergence on the grid at %g' % w['first_diverged'])

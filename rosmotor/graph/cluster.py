@@ -4,12 +4,14 @@ Runs on a Dask cluster (SPEC section 8): the client, graph runs as tasks, bag tr
 A graph run is one task. On its worker it leases a ROS domain, runs
 ``rosmotor launch`` (composed or multi-process) as a subprocess with
 localhost-only discovery, and records the bag in a local temporary directory.
-When the worker can see the client's output directory (a probe file the client
-wrote there is readable with the right token), the finished bag is moved
-there; otherwise the bag directory comes back to the client as a tar archive in
-memory and the client writes it. A bag appears under its final name only once
-it is complete, so an interrupted or failed run never leaves a partial bag
-where a finished one is expected.
+When the worker can write the client's output directory (a probe file the
+client wrote there reads back with its token, and a file can be made next to
+it), the finished bag is copied there; otherwise the bag directory comes
+back to the client as a tar archive in memory and the client writes it. Should
+the worker be killed, a janitor process (:mod:`rosmotor.graph.janitor`)
+removes the run's temporary directory once the orphaned launch has ended. A
+bag appears under its final name only once it is complete, so an interrupted
+or failed run never leaves a partial bag where a finished one is expected.
 
 Batch chunks of the sweeps go to the cluster as tasks of
 :func:`rosmotor.sim.batch.run_chunk`; every run carries its own seed, so
@@ -83,6 +85,27 @@ def scheduler_address(address=None):
     return address or os.environ.get(SCHEDULER_ENV) or None
 
 
+def check_address(address):
+    """
+    Refuse a scheduler address that cannot name a scheduler (before any Client exists).
+
+    A ``distributed.Client`` made on such an address fails in its constructor
+    and then again, with a traceback and a 10 s wait, when it is collected.
+    """
+    from distributed.comm.addressing import parse_address, parse_host_port
+    try:
+        scheme, loc = parse_address(address)
+        if scheme in ('tcp', 'tls', 'ws', 'wss'):
+            _, port = parse_host_port(loc)
+            if not 0 < int(port) < 65536:
+                raise ValueError('port %s is out of range' % port)
+        elif scheme not in ('inproc', 'ucx'):
+            raise ValueError('unknown protocol %s://' % scheme)
+    except (ValueError, TypeError) as e:
+        raise ClusterError('scheduler %s: not a scheduler address (%s); expected '
+                           'tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786' % (address, e)) from None
+
+
 def connect(address, timeout=CONNECT_TIMEOUT_S):
     """
     A ``distributed.Client`` of the scheduler at ``address``.
@@ -94,22 +117,29 @@ def connect(address, timeout=CONNECT_TIMEOUT_S):
     """
     import logging
     from distributed import Client
+    check_address(address)
     # A refused connection is reported here as one line, not logged by distributed too.
-    quiet = [logging.getLogger(n) for n in ('distributed.client', 'distributed.comm.core',
-                                            'distributed.core')]
+    # So is a scheduler lost later (ClusterLost): the logs stay quiet until close().
+    quiet = [logging.getLogger(n) for n in _QUIET_LOGS]
     levels = [lg.level for lg in quiet]
     for lg in quiet:
         lg.setLevel(logging.CRITICAL)
     try:
-        return Client(address, timeout='%gs' % timeout, set_as_default=False)
+        client = Client(address, timeout='%gs' % timeout, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
+        for lg, lev in zip(quiet, levels):
+            lg.setLevel(lev)
         why = '' if isinstance(e, (OSError, TimeoutError)) else ' (%s)' % e
         raise ClusterError('scheduler %s: not reachable within %g s%s; start one with '
                            '`dask scheduler` or check --scheduler / %s'
                            % (address, timeout, why, SCHEDULER_ENV)) from None
-    finally:
-        for lg, lev in zip(quiet, levels):
-            lg.setLevel(lev)
+    _quieted[id(client)] = list(zip(quiet, levels))
+    return client
+
+
+_QUIET_LOGS = ('distributed.client', 'distributed.comm.core', 'distributed.core',
+               'distributed.comm.tcp')
+_quieted = {}
 
 
 def local_client(workers):
@@ -139,7 +169,17 @@ def close(client):
     Close ``client`` and, if it started one, its local cluster.
     """
     cluster = getattr(client, 'cluster', None)
-    client.close()
+    try:
+        # A client whose scheduler went away closes at once instead of waiting for it.
+        if _lost(client):
+            client.close(timeout=1)
+        else:
+            client.close()
+    except (OSError, TimeoutError):
+        pass
+    finally:
+        for lg, lev in _quieted.pop(id(client), ()):
+            lg.setLevel(lev)
     if cluster is not None:
         cluster.close()
 
@@ -249,20 +289,36 @@ class ClusterLost(ClusterError):
     """
 
     def __init__(self, address, what, finished, total, done):
-        super().__init__('scheduler %s: lost mid-%s; %d of %d run(s) had finished'
-                         % (address, what, finished, total))
+        super().__init__('scheduler %s: lost mid-%s; %s of %d run(s) had finished'
+                         % (address, what, finished or 'none', total))
         self.address, self.finished, self.total, self.done = address, finished, total, done
 
 
 # --- graph runs ----------------------------------------------------------------------------
 
 def _probe_ok(probe):
+    """
+    Whether this worker can write the client's output directory.
+
+    The probe file must read back with its token (the same directory, not one
+    of the same name elsewhere), and a file must be creatable next to it (a
+    directory mounted read-only here reads fine but takes nothing).
+    """
     if not probe:
         return False
     path, token = probe
     try:
         with open(path, encoding='utf-8') as f:
-            return f.read() == token
+            if f.read() != token:
+                return False
+        test = os.path.join(os.path.dirname(path), '%sw-%s' % (PROBE_PREFIX, uuid.uuid4().hex))
+        fd = os.open(test, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, token.encode())
+        finally:
+            os.close(fd)
+            os.remove(test)
+        return True
     except OSError:
         return False
 
@@ -361,6 +417,7 @@ def graph_run(name, cfg, composed, out_dir, probe=None, stop=None, topic=None):
     env['ROS_DOMAIN_ID'] = str(held.domain_id)
     work = tempfile.mkdtemp(prefix='rosmotor-grid-')
     t0 = time.monotonic()
+    janitor = None
     try:
         cfg_file = os.path.join(work, 'run.yaml')
         with open(cfg_file, 'w', encoding='utf-8') as f:
@@ -375,6 +432,7 @@ def graph_run(name, cfg, composed, out_dir, probe=None, stop=None, topic=None):
             cmd.append('--composed')
         report(0)
         child = processes.start(name, cmd, env, log=log)
+        janitor = _janitor(work, child.pid)
         last, last_report, stopped = 0, time.monotonic(), False
         try:
             while not child.gone():
@@ -403,14 +461,33 @@ def graph_run(name, cfg, composed, out_dir, probe=None, stop=None, topic=None):
                   'wall': time.monotonic() - t0, 'last_line': child.tail(1).strip()}
         final = os.path.join(out_dir, name)
         if _probe_ok(probe):
-            _publish(lambda tmp: shutil.copytree(bag, tmp), final)
-            result['written'] = final
+            try:
+                _publish(lambda tmp: shutil.copytree(bag, tmp), final)
+                result['written'] = final
+            except OSError:
+                # Writable at the probe, not now (a full or remounted disk): send it back.
+                result['tar'] = _tar_bytes(bag)
         else:
             result['tar'] = _tar_bytes(bag)
         return result
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        if janitor is not None:
+            janitor.kill()
+            janitor.wait()
         held.release()
+
+
+def _janitor(work, launch_pid):
+    # Removes `work` should this worker be killed before it can (rosmotor.graph.janitor).
+    import subprocess
+    try:
+        return subprocess.Popen([sys.executable, '-m', 'rosmotor.graph.janitor', work,
+                                 str(os.getpid()), str(launch_pid)],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError:
+        return None
 
 
 def write_returned(result, out_dir):
@@ -545,13 +622,17 @@ def run_graphs(client, runs, out_dir, stream=None, quiet=False):
                     name, res['worker'], res['wall'],
                     '' if 'written' in res else ' (bag sent back)'))
                 continue
+            if _lost(client) or fut.status == 'cancelled':
+                # The scheduler went away: no retry can run; the bags written stay.
+                raise ClusterLost(_address(client), 'grid', len(bags), len(runs), bags)
             err = fut.exception()
             where = getattr(err, 'worker', None) or getattr(err, 'last_worker', None)
             where = getattr(where, 'address', where)
             text = str(err) if isinstance(err, RunFailed) else 'run %s failed on %s: %s' % (
                 name, where or 'a worker', (str(err) or type(err).__name__).splitlines()[0])
             if attempt == 1:
-                others = [w for w in client.scheduler_info()['workers'] if w != where]
+                others = [w for w in client.scheduler_info().get('workers', {})
+                          if w != where]
                 show.say('grid: %s\ngrid: run %s retried%s' % (
                     text, name, ' on another worker' if others else ''))
                 ac.add(submit(name, 2, others or None))
@@ -566,9 +647,14 @@ def run_graphs(client, runs, out_dir, stream=None, quiet=False):
         finally:
             client.cancel(list(ac.futures))
         raise
+    except (OSError, TimeoutError):
+        if not _lost(client):
+            raise
+        raise ClusterLost(_address(client), 'grid', len(bags), len(runs), bags) from None
     finally:
         show.close()
-        client.unsubscribe_topic(topic)
+        if not _lost(client):
+            client.unsubscribe_topic(topic)
         try:
             os.remove(probe[0])
         except OSError:
