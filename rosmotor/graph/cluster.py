@@ -137,8 +137,8 @@ def connect(address, timeout=CONNECT_TIMEOUT_S):
     return client
 
 
-_QUIET_LOGS = ('distributed.client', 'distributed.comm.core', 'distributed.core',
-               'distributed.comm.tcp')
+_QUIET_LOGS = ('distributed', 'distributed.client', 'distributed.comm.core',
+               'distributed.core', 'distributed.comm.tcp', 'distributed.batched')
 _quieted = {}
 
 
@@ -250,14 +250,16 @@ def run_on(client, cfgs, reduce, chunks=None, progress=None, **kw):
     finished = 0
     try:
         for fut in as_completed(futures, loop=client.loop):
-            try:
-                res = fut.result()
-            except Exception as e:
-                if _lost(client) or _is_cancelled(e):
-                    raise ClusterLost(address, 'sweep', finished, len(cfgs), out) from None
+            if fut.status == 'error' and not _lost(client):
+                e = fut.exception()
                 raise ClusterError('scheduler %s: a batch chunk failed on a worker (%s: %s)'
                                    % (address, type(e).__name__,
                                       (str(e) or '-').splitlines()[0])) from None
+            try:
+                res = fut.result()
+            except Exception:
+                # Cancelled by a scheduler that went away, or its connection broke.
+                raise ClusterLost(address, 'sweep', finished, len(cfgs), out) from None
             p = which[fut.key]
             for i, r in zip(p, res):
                 out[i] = r
@@ -270,10 +272,6 @@ def run_on(client, cfgs, reduce, chunks=None, progress=None, **kw):
         if not _lost(client):
             client.cancel(futures)
     return out
-
-
-def _is_cancelled(e):
-    return type(e).__name__ in ('CancelledError', 'FutureCancelledError')
 
 
 def _address(client):
@@ -624,7 +622,7 @@ def run_graphs(client, runs, out_dir, stream=None, quiet=False):
                 continue
             if _lost(client) or fut.status == 'cancelled':
                 # The scheduler went away: no retry can run; the bags written stay.
-                raise ClusterLost(_address(client), 'grid', len(bags), len(runs), bags)
+                raise _grid_lost(client, runs, out_dir, bags)
             err = fut.exception()
             where = getattr(err, 'worker', None) or getattr(err, 'last_worker', None)
             where = getattr(where, 'address', where)
@@ -648,18 +646,47 @@ def run_graphs(client, runs, out_dir, stream=None, quiet=False):
             client.cancel(list(ac.futures))
         raise
     except (OSError, TimeoutError):
-        if not _lost(client):
-            raise
-        raise ClusterLost(_address(client), 'grid', len(bags), len(runs), bags) from None
+        # The client's connection to the scheduler broke (distributed's CommClosedError).
+        raise _grid_lost(client, runs, out_dir, bags) from None
     finally:
         show.close()
         if not _lost(client):
-            client.unsubscribe_topic(topic)
+            try:
+                client.unsubscribe_topic(topic)
+            except (OSError, TimeoutError):
+                pass
         try:
             os.remove(probe[0])
         except OSError:
             pass
     return bags, failed
+
+
+def _grid_lost(client, runs, out_dir, bags):
+    # Every bag under its final name is complete (published by one rename), including those
+    # a worker wrote whose task's end the client had not heard of yet.
+    done = dict(bags)
+    for name, _, _ in runs:
+        path = os.path.join(out_dir, name)
+        if name not in done and os.path.isdir(path):
+            done[name] = path
+    return ClusterLost(_address(client), 'grid', len(done), len(runs), done)
+
+
+def scheduler_listens(address, timeout=1.0):
+    """
+    Whether a TCP connection to the scheduler's port opens (False: it is gone).
+    """
+    import socket
+    from distributed.comm.addressing import parse_address, parse_host_port
+    try:
+        scheme, loc = parse_address(address)
+        if scheme != 'tcp':
+            return True
+        with socket.create_connection(parse_host_port(loc), timeout=timeout):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 def _drain(futures, names, out_dir, bags):
