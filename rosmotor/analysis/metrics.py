@@ -172,9 +172,10 @@ class RunData:
         self.y, self.x1, self.x2, self.u = (v[:, j] for j in range(4))
         self.r, self.dr = tr.refs[:n, 0], tr.refs[:n, 1]
         self.observers = observers
-        self.est = {o: {f: tr.estimate(o)[:n, j]
-                        for j, f in enumerate(('xh1', 'xh2', 'th1', 'th2'))}
-                    for o in observers}
+        self.est = {}
+        for o in observers:
+            e = tr.estimate(o)[:n]
+            self.est[o] = {f: e[:, j] for j, f in enumerate(('xh1', 'xh2', 'th1', 'th2'))}
         self.active = np.array(observers, dtype=object)[tr.active[:n]]
         self._codes_cache = (np.asarray(tr.active[:n], dtype=np.int64), observers)
         self._derive(tr.refs[:n, 2])
@@ -286,8 +287,12 @@ class RunData:
         """
         if self.open_loop:
             return self.est[self.estimator][field]
-        out = np.full(len(self.t), np.nan)
         codes, _ = self._codes()
+        if len(self.observers) and len(codes) and (codes == codes[0]).all() \
+                and codes[0] < len(self.observers):
+            # One observer throughout (no swap): its own series.
+            return self.est[self.observers[codes[0]]][field]
+        out = np.full(len(self.t), np.nan)
         for j, o in enumerate(self.observers):
             m = codes == j
             out[m] = self.est[o][field][m]
@@ -297,11 +302,11 @@ class RunData:
         """
         ``[(t_start, observer), ...]``: when the controller's observer changed.
         """
-        codes, names = self._codes()
-        out = []
-        for i in np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]]):
-            out.append((float(self.t[i]), str(names[codes[i]])))
-        return out
+        if getattr(self, '_segments', None) is None:
+            codes, names = self._codes()
+            cuts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]]) if len(codes) else []
+            self._segments = [(float(self.t[i]), str(names[codes[i]])) for i in cuts]
+        return list(self._segments)
 
     @property
     def observer(self):
@@ -326,8 +331,12 @@ class RunData:
 
 
 def _rms(v):
-    v = v[np.isfinite(v)]
-    return float(np.sqrt(np.mean(v * v))) if len(v) else None
+    # np.mean's own sum and division (the same floats), over the finite values only.
+    s = np.add.reduce(v * v)
+    if not np.isfinite(s):
+        v = v[np.isfinite(v)]
+        s = np.add.reduce(v * v)
+    return float(np.sqrt(s / len(v))) if len(v) else None
 
 
 def step_metrics(t, x1, r, segments, band=SETTLING_BAND):
@@ -404,6 +413,54 @@ def run_metrics(run, window_start=WINDOW_START):
         parameter errors of every recorded observer, active or not).
     """
     cfg = run.config
+    out = error_metrics(run, window_start)
+    w = run.t >= out['window_start'] - 1e-9
+    p = cfg['plant']
+    head = {
+        'bag': run.path,
+        'label': run.label,
+        'source': run.info.get('source'),
+        'observer': run.observer,
+        'open_loop': run.open_loop,
+        'loop_observer': run.loop_observer,
+        'replay_of': run.info.get('replay_of'),
+        'observer_segments': [[t, n] for t, n in run.segments()],
+        'noise': run.noise,
+        'noise_model': p['noise_model'],
+        'seed': p['seed'],
+        'reference': cfg['controller']['reference'],
+        'duration': run.duration,
+        'ticks': int(len(run.t)),
+    }
+    head.update(out)
+    head.update({
+        'rms_velocity': _rms(run.x2[w]),
+        'rms_ideal_torque': _rms(run.u_star[w]),
+        'theta_true': list(run.theta),
+        'steps': step_metrics(run.t, run.x1, run.r,
+                              step_segments(cfg['controller'], run.duration)),
+    })
+    return head
+
+
+def error_metrics(run, window_start=WINDOW_START):
+    """
+    The error metrics of one run: those of :func:`run_metrics`, and a batch's.
+
+    Parameters
+    ----------
+    run : RunData
+        The run.
+    window_start : float
+        Start [s] of the error window; the whole run if it ends before.
+
+    Returns
+    -------
+    dict
+        ``window_start``, ``rms_tracking_error``, ``rms_velocity_error``,
+        ``rms_torque_error``, ``chattering``, ``max_velocity_error``,
+        ``theta_error_final`` and ``per_observer`` (see :func:`run_metrics`).
+    """
     if run.t[-1] < window_start:
         window_start = 0.0
     w = run.t >= window_start - 1e-9
@@ -421,34 +478,14 @@ def run_metrics(run, window_start=WINDOW_START):
         per_obs[o] = {'rms_velocity_error': _rms((run.x2 - e['xh2'])[w]),
                       'theta_error_final': [_num(e['th1'][-1] - run.theta[0]),
                                             _num(e['th2'][-1] - run.theta[1])]}
-    p = cfg['plant']
     return {
-        'bag': run.path,
-        'label': run.label,
-        'source': run.info.get('source'),
-        'observer': run.observer,
-        'open_loop': run.open_loop,
-        'loop_observer': run.loop_observer,
-        'replay_of': run.info.get('replay_of'),
-        'observer_segments': [[t, n] for t, n in run.segments()],
-        'noise': run.noise,
-        'noise_model': p['noise_model'],
-        'seed': p['seed'],
-        'reference': cfg['controller']['reference'],
-        'duration': run.duration,
-        'ticks': int(len(run.t)),
         'window_start': window_start,
         'rms_tracking_error': _rms((run.r - run.x1)[w]),
         'rms_velocity_error': _rms(ev[w]),
         'rms_torque_error': _rms((run.u - run.u_star)[w]),
-        'rms_velocity': _rms(run.x2[w]),
-        'rms_ideal_torque': _rms(run.u_star[w]),
-        'theta_true': list(run.theta),
         'chattering': float(du.sum() / span) if span > 0 else None,
         'max_velocity_error': _num(np.nanmax(np.abs(ev[w]))) if w.any() else None,
         'theta_error_final': [_num(th[0]), _num(th[1])],
-        'steps': step_metrics(run.t, run.x1, run.r,
-                              step_segments(cfg['controller'], run.duration)),
         'per_observer': per_obs,
     }
 
@@ -487,6 +524,8 @@ def _beyond(tr, limit):
     # The first tick where x1, x2, u or the active observer's xh2 exceeds the limit.
     v = tr.values
     act = v[np.arange(tr.ticks), 5 + 4 * tr.active]
+    if not tr.ticks or (np.abs(v[:, 1:4]).max() <= limit and np.abs(act).max() <= limit):
+        return None
     cols = (('x1', v[:, 1]), ('x2', v[:, 2]), ('u', v[:, 3]), ('xh2', act))
     bad = np.zeros(tr.ticks, dtype=bool)
     for _, c in cols:
@@ -502,7 +541,7 @@ def _beyond(tr, limit):
 
 def trace_row(cfg, tr, window_start=WINDOW_START, limit=LIMIT, record=(), record_every=1):
     """
-    The metrics of one batch run, from its trace: :func:`run_metrics` of those ticks.
+    The metrics of one batch run, from its trace: :func:`error_metrics` of those ticks.
 
     Parameters
     ----------
@@ -549,7 +588,7 @@ def trace_row(cfg, tr, window_start=WINDOW_START, limit=LIMIT, record=(), record
     metrics = dict.fromkeys(BATCH_METRICS + tuple('rms_velocity_error.%s' % o
                                                   for o in observers), math.nan)
     if where is None:
-        m = run_metrics(run, window_start)
+        m = error_metrics(run, window_start)
         nan = lambda v: math.nan if v is None else v  # noqa: E731
         metrics.update((k, nan(m[k])) for k in BATCH_METRICS[:5])
         metrics['theta1_error_final'], metrics['theta2_error_final'] = map(
