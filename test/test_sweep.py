@@ -292,7 +292,11 @@ def test_parse_values_refuses_empty_items(text):
 
 @pytest.mark.timeout(120)
 def test_sweep_of_one_element_of_a_list_parameter(tmp_path, rosmotor_bin):
-    """`controller.sines_amplitudes[1]` sweeps that element; the others keep their values."""
+    """
+    `controller.sines_amplitudes[1]` sweeps that element; the others keep their values.
+
+    From the command line with negative values, as users write them (`--values -0.1,0.1`).
+    """
     base = config.load(None, [('controller.reference', 'sines')])['controller']
     items = sweep.sweep_configs('controller.sines_amplitudes[1]', [0.0, 0.25], duration=0.2,
                                 overrides=[('controller.reference', 'sines')])
@@ -340,18 +344,6 @@ def test_negative_values_are_values_not_flags(argv):
         ['sweep', '--param', 'plant.x1_0'] + argv + ['--out', 'o']))
     assert sweep.parse_values(args.values)[0] < 0
     assert common.join_negative_values(['--param', '-x']) == ['--param', '-x']
-
-
-@pytest.mark.timeout(120)
-def test_negative_values_sweep_from_the_command_line(tmp_path, rosmotor_bin):
-    """The whole command with a negative grid: runs, and the table has the values."""
-    out = tmp_path / 'sw'
-    p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'plant.x1_0', '--values', '-0.2,0.1',
-                        '--duration', '0.1', '--out', str(out), '--quiet', '--jobs', '1'],
-                       capture_output=True, text=True, timeout=110)
-    assert p.returncode == 0, p.stderr
-    res = json.loads((out / 'sweep.json').read_text())
-    assert [r['value'] for r in res['table']] == [-0.2, 0.1]
 
 
 @pytest.mark.timeout(60)
