@@ -14,9 +14,12 @@ from rosmotor.cli import (bag, bench, common, compare, grid, launch, paper, pape
                           param, reference, replay, sweep)
 from rosmotor.core.loop import DivergenceError
 from rosmotor.errors import RosmotorError
+from rosmotor.graph import domains
 
 COMMANDS = (reference, launch, paper, param, bag, replay, compare, sweep, grid, paper_report,
             bench)
+# Commands that join the user's ROS domain (``ROS_DOMAIN_ID``) in this process.
+JOIN_USER_DOMAIN = ('launch', 'replay', 'param')
 
 
 def build_parser():
@@ -40,6 +43,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(common.join_negative_values(argv))
     try:
+        if args.command in JOIN_USER_DOMAIN:
+            domains.user_domain()   # a bad value is refused before anything starts
         return args.func(args) or 0
     except DivergenceError as e:
         print('rosmotor: %s; run stopped' % e, file=sys.stderr)
