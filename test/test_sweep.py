@@ -1,4 +1,5 @@
-"""Batch loop against the scalar reference loop, divergence handling, rosmotor sweep."""
+"""The batch (one compiled trace per run) against the scalar loop, divergence, rosmotor sweep."""
+import errno
 import json
 import os
 import subprocess
@@ -8,10 +9,9 @@ import pytest
 
 from graphutil import scalar_rows as _scalar
 from rosmotor import config
-from rosmotor.analysis import sweep
+from rosmotor.analysis import metrics, sweep
 from rosmotor.core.loop import DivergenceError
 from rosmotor.sim import batch as batch_mod
-from rosmotor.sim.batch import BatchError, simulate_batch
 from rosmotor.sim.reference import simulate
 
 
@@ -19,12 +19,25 @@ def _cfg(duration, *over):
     return config.load(None, [('sim_clock.duration', duration)] + list(over))
 
 
+def simulate_batch(cfgs, **kw):
+    [res] = sweep.simulate_batch(cfgs, **kw)
+    return res
+
+
 SIGNALS = ('y', 'x1', 'x2', 'u', 'r', 'xh1', 'xh2', 'th1', 'th2')
+
+
+def _same_as_scalar(res, cfgs):
+    for i, cfg in enumerate(cfgs):
+        ref = _scalar(cfg)
+        assert len(ref) == res.series['x1'].shape[0]
+        for j, name in enumerate(SIGNALS):
+            assert np.array_equal(res.series[name][:, i], ref[:, j]), (i, name)
 
 
 @pytest.mark.timeout(120)
 def test_batch_equals_scalar_reference_loop():
-    """Runs that differ in gain, seed, observer and reference give the scalar loop's numbers."""
+    """Runs that differ in gain, seed, observer and reference give the scalar loop's floats."""
     cfgs = [
         _cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 3)),
         _cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 4), ('ii_observer.k1', 20.0)),
@@ -37,12 +50,8 @@ def test_batch_equals_scalar_reference_loop():
     ]
     res = simulate_batch(cfgs, record=SIGNALS, record_every=1)
     assert res.runs == 5 and not res.diverged.any()
-    for i, cfg in enumerate(cfgs):
-        ref = _scalar(cfg)
-        assert len(ref) == res.series['x1'].shape[0] == 2000
-        for j, name in enumerate(SIGNALS):
-            np.testing.assert_allclose(res.series[name][:, i], ref[:, j], rtol=1e-9,
-                                       atol=1e-9, err_msg='run %d, %s' % (i, name))
+    assert res.series['x1'].shape == (2000, 5)
+    _same_as_scalar(res, cfgs)
 
 
 @pytest.mark.timeout(120)
@@ -52,17 +61,12 @@ def test_batch_equals_scalar_with_estimate_sign_and_swaps():
         _cfg(1.5, ('sm_observer.velocity_sign_source', 'estimate'),
              ('controller.swap_schedule', '0.5:sm_observer, 1.0:ii_observer'),
              ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
-    res = simulate_batch(cfgs, record=SIGNALS, record_every=1)
-    for i, cfg in enumerate(cfgs):
-        ref = _scalar(cfg)
-        for j, name in enumerate(SIGNALS):
-            np.testing.assert_allclose(res.series[name][:, i], ref[:, j], rtol=1e-9,
-                                       atol=1e-9, err_msg='run %d, %s' % (i, name))
+    _same_as_scalar(simulate_batch(cfgs, record=SIGNALS, record_every=1), cfgs)
 
 
 @pytest.mark.timeout(120)
 def test_batch_metrics_match_the_series():
-    """The metrics accumulated on the fly equal those computed from the recorded series."""
+    """The metrics of a run equal those computed from its recorded series."""
     cfgs = [_cfg(3.0, ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
     res = simulate_batch(cfgs, record=('x1', 'x2', 'r', 'u', 'u_star', 'xh2', 'th1'),
                          record_every=1, window_start=1.0)
@@ -79,6 +83,30 @@ def test_batch_metrics_match_the_series():
 
 
 @pytest.mark.timeout(120)
+def test_batch_metrics_are_the_comparison_metrics_of_the_runs_bag(tmp_path):
+    """
+    One place for the metrics: a batch run's are `compare`'s of its bag, to the last bit.
+    """
+    from rosmotor.sim.reference import run_to_bag
+    cfgs = [_cfg(2.0, ('plant.noise', 3e-4), ('plant.seed', 5),
+                 ('controller.swap_schedule', '1.2:sm_observer')),
+            _cfg(2.0, ('controller.active_observer', 'sm_observer'),
+                 ('controller.reference', 'sines'))]
+    res = simulate_batch(cfgs, window_start=0.5)
+    for i, cfg in enumerate(cfgs):
+        bag = str(tmp_path / ('b%d' % i))
+        run_to_bag(cfg, bag)
+        m = metrics.run_metrics(metrics.RunData(bag), window_start=0.5)
+        for key in ('rms_tracking_error', 'rms_velocity_error', 'rms_torque_error',
+                    'chattering', 'max_velocity_error'):
+            assert res.metrics[key][i] == m[key], key
+        assert [res.metrics['theta%d_error_final' % j][i] for j in (1, 2)] == \
+            m['theta_error_final']
+        for o, per in m['per_observer'].items():
+            assert res.metrics['rms_velocity_error.%s' % o][i] == per['rms_velocity_error']
+
+
+@pytest.mark.timeout(120)
 def test_divergence_is_detected_per_run_without_poisoning_the_others():
     """A run that blows up is dropped with its time and variable; the others are unchanged."""
     good = [_cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', 1)),
@@ -90,9 +118,10 @@ def test_divergence_is_detected_per_run_without_poisoning_the_others():
     assert 0.0 <= mixed.diverge_time[1] < 0.1
     assert mixed.diverge_variable[1]
     assert np.isnan(mixed.metrics['rms_velocity_error'][1])
-    # After the divergence the run is masked, not carried along as inf/NaN.
+    # From the divergence on the run is masked, not carried along as inf/NaN.
     k = int(round(mixed.diverge_time[1] / 0.001))
-    assert np.isnan(mixed.series['x1'][k + 1:, 1]).all()
+    assert np.isnan(mixed.series['x1'][k:, 1]).all()
+    assert np.isfinite(mixed.series['x1'][:k, 1]).all()
     for name in ('x1', 'u'):
         np.testing.assert_array_equal(mixed.series[name][:, [0, 2]], alone.series[name])
     for key, v in alone.metrics.items():
@@ -111,57 +140,48 @@ def test_non_finite_state_counts_as_divergence():
     res = simulate_batch(cfgs)
     assert list(res.diverged) == [False, True]
     assert res.diverge_time[1] == 0.0
-    assert res.diverge_variable[1] == 'x2'
+    assert 'x2' in res.diverge_variable[1]
     assert np.isfinite(res.metrics['rms_tracking_error'][0])
 
 
 @pytest.mark.timeout(60)
-def test_batch_rejects_mixed_structure():
-    """Runs that differ in dt cannot share a batch; run_configs groups them instead."""
-    a, b = _cfg(0.02), _cfg(0.02, ('sim_clock.dt', 0.002))
-    with pytest.raises(BatchError, match='dt'):
-        simulate_batch([a, b])
+def test_runs_of_different_dt_share_a_batch():
+    """Every run is its own trace: runs that differ in dt or duration run in one batch."""
+    a, b = _cfg(0.02), _cfg(0.03, ('sim_clock.dt', 0.002))
     rows, stats = sweep.run_configs([a, b])
-    assert stats['batches'] == 2 and len(rows) == 2
+    assert stats['runs'] == 2 and stats['simulated_seconds'] == pytest.approx(0.05)
+    assert rows == [sweep.run_configs([c])[0][0] for c in (a, b)]
     assert not any(r['diverged'] for r in rows)
+    with pytest.raises(sweep.SweepError, match='share dt and duration'):
+        sweep.simulate_batch([a, b], record=('x1',))
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize('vectorise', [True, False], ids=['vectorised', 'one-at-a-time'])
-def test_parallel_batches_equal_one_batch(vectorise):
+def test_parallel_batches_equal_one_batch():
     """Splitting a batch over two processes changes nothing."""
-    cfgs = [_cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', s)) for s in range(4)]
-    one, _ = sweep.run_configs(cfgs, jobs=1, vectorise=vectorise)
-    two, stats = sweep.run_configs(cfgs, jobs=2, vectorise=vectorise)
+    cfgs = [_cfg(0.5, ('plant.noise', 3e-4), ('plant.seed', s)) for s in range(5)]
+    one, _ = sweep.run_configs(cfgs, jobs=1)
+    two, stats = sweep.run_configs(cfgs, jobs=2)
     assert stats['jobs'] == 2
     assert one == two
+    assert [len(p) for p in batch_mod.pieces(5, 16)] == [1] * 5
+    assert [list(p) for p in batch_mod.pieces(5, 2)] == [[0, 1], [2, 3, 4]]
 
 
-@pytest.mark.timeout(120)
-def test_small_batches_run_one_at_a_time_with_the_nodes_floats(monkeypatch):
+@pytest.mark.timeout(300)
+def test_a_large_batch_gives_the_scalar_loops_floats():
     """
-    Below VECTORISE_FROM runs a batch takes the reference loop's floats, bit for bit.
-
-    The choice is made for the whole batch before it is split, so a split
-    batch gives the numbers of the unsplit one.
+    1024 runs (where the batch used to be vectorised, about 1e-5 off for SM) give
+    the floats of a batch of one, run for run.
     """
-    cfgs = [_cfg(1.0, ('plant.noise', 3e-4), ('plant.seed', s)) for s in (0, 1)]
-    assert not batch_mod.vectorise_for(len(cfgs))
-    assert batch_mod.vectorise_for(batch_mod.VECTORISE_FROM)
-    [res] = batch_mod.simulate_parallel(cfgs, record=SIGNALS)
-    vec = simulate_batch(cfgs, record=SIGNALS)
-    for i, cfg in enumerate(cfgs):
-        ref = _scalar(cfg)
-        for j, name in enumerate(SIGNALS):
-            assert np.array_equal(res.series[name][:, i], ref[:, j]), (i, name)
-            np.testing.assert_allclose(vec.series[name][:, i], ref[:, j], rtol=1e-9, atol=1e-9)
-    for name, v in res.metrics.items():
-        np.testing.assert_allclose(v, vec.metrics[name], rtol=1e-9, atol=1e-12, err_msg=name)
-    monkeypatch.setattr(batch_mod, 'VECTORISE_FROM', 2)
-    halves = batch_mod.simulate_parallel(cfgs, jobs=2, record=SIGNALS)
-    for i, half in enumerate(halves):
-        for name in SIGNALS:
-            assert np.array_equal(half.series[name][:, 0], vec.series[name][:, i]), (i, name)
+    over = [('controller.active_observer', 'sm_observer'), ('plant.noise', 3e-4)]
+    cfgs = [_cfg(0.05, *over, ('plant.seed', s % 4)) for s in range(1024)]
+    rows, _ = sweep.run_configs(cfgs, jobs=2)
+    for s in range(4):
+        alone, _ = sweep.run_configs([cfgs[s]])
+        assert all(r == alone[0] for r in rows[s::4]), s
+    res = simulate_batch(cfgs[:4], record=SIGNALS)
+    _same_as_scalar(res, cfgs[:4])
 
 
 @pytest.mark.timeout(30)
@@ -260,3 +280,180 @@ def test_sweep_bad_requests(tmp_path, rosmotor_bin, argv, words):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and words in lines[0], p.stderr
     assert not os.path.exists(tmp_path / 'o' / 'sweep.json')
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize('text', ['1,,2', '1,2,', ',1'])
+def test_parse_values_refuses_empty_items(text):
+    """`--values 1,,2` is a typo, not the list 1, 2."""
+    with pytest.raises(sweep.SweepError, match='empty item'):
+        sweep.parse_values(text)
+
+
+@pytest.mark.timeout(120)
+def test_sweep_of_one_element_of_a_list_parameter(tmp_path, rosmotor_bin):
+    """
+    `controller.sines_amplitudes[1]` sweeps that element; the others keep their values.
+
+    From the command line with negative values, as users write them (`--values -0.1,0.1`).
+    """
+    base = config.load(None, [('controller.reference', 'sines')])['controller']
+    items = sweep.sweep_configs('controller.sines_amplitudes[1]', [0.0, 0.25], duration=0.2,
+                                overrides=[('controller.reference', 'sines')])
+    amps = [c['controller']['sines_amplitudes'] for _, _, c in items]
+    first = base['sines_amplitudes']
+    assert amps == [[first[0], 0.0] + first[2:], [first[0], 0.25] + first[2:]]
+    rows, _ = sweep.run_configs([c for _, _, c in items])
+    assert rows[0]['rms_tracking_error'] != rows[1]['rms_tracking_error']
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', 'controller.sines_amplitudes[1]',
+                        '--values', '-0.1,0.1', '--set', 'controller.reference=sines',
+                        '--duration', '0.2', '--out', str(out), '--quiet', '--jobs', '1'],
+                       capture_output=True, text=True, timeout=110)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((out / 'sweep.json').read_text())
+    assert [r['value'] for r in res['table']] == [-0.1, 0.1]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('param, words', [
+    ('controller.sines_amplitudes', 'sweep one element of it, e.g. '
+     'controller.sines_amplitudes[0]'),
+    ('controller.sines_amplitudes[9]', 'indices 0 to'),
+    ('controller.sines_amplitudes[x]', 'whole number'),
+    ('ii_observer.k1[0]', 'only a list of numbers'),
+])
+def test_bad_element_sweeps_are_one_line(tmp_path, rosmotor_bin, param, words):
+    """A list without an index, an index beyond it, an index on a scalar: one line each."""
+    p = subprocess.run([rosmotor_bin, 'sweep', '--param', param, '--values', '1',
+                        '--out', str(tmp_path / 'o'), '--quiet'],
+                       capture_output=True, text=True, timeout=50)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], p.stderr
+    assert not (tmp_path / 'o').exists()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('argv', [['--values', '-5,10'], ['--values', '-5'],
+                                  ['--values', '-1:1:3']])
+def test_negative_values_are_values_not_flags(argv):
+    """`--values -5,10` is read as the values -5 and 10, as users write them."""
+    from rosmotor.cli import common, main
+    args = main.build_parser().parse_args(common.join_negative_values(
+        ['sweep', '--param', 'plant.x1_0'] + argv + ['--out', 'o']))
+    assert sweep.parse_values(args.values)[0] < 0
+    assert common.join_negative_values(['--param', '-x']) == ['--param', '-x']
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('command', ['sweep', 'grid'])
+@pytest.mark.parametrize('jobs', ['0', '-3'])
+def test_jobs_below_one_is_refused(tmp_path, rosmotor_bin, command, jobs):
+    """`--jobs 0` and `--jobs -3` are refused in one line, before anything runs."""
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text('- observer: ii_observer\n  duration: 0.1\n')
+    args = (['grid', str(grid)] if command == 'grid' else
+            ['sweep', '--param', 'ii_observer.k1', '--values', '1,2', '--duration', '0.1'])
+    p = subprocess.run([rosmotor_bin] + args + ['--jobs', jobs, '--out', str(tmp_path / 'o'),
+                                                '--quiet'],
+                       capture_output=True, text=True, timeout=50)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and '--jobs %s: must be at least 1' % jobs in lines[0], p.stderr
+    assert not (tmp_path / 'o').exists()
+
+
+SWEEP = ['sweep', '--param', 'ii_observer.k1', '--values', '1,2', '--duration', '0.2',
+         '--quiet', '--jobs', '1']
+
+
+@pytest.mark.timeout(120)
+def test_second_sweep_into_the_same_out_is_refused_before_it_computes(tmp_path, rosmotor_bin):
+    """The first sweep's files stay; the second is refused at once (it would run for hours)."""
+    out = tmp_path / 'sw'
+    p = subprocess.run([rosmotor_bin] + SWEEP + ['--out', str(out)], capture_output=True,
+                       text=True, timeout=100)
+    assert p.returncode == 0, p.stderr
+    before = {n: (out / n).read_bytes() for n in sweep.OUTPUTS}
+    long_sweep = [a if a != '0.2' else '1e5' for a in SWEEP]
+    p = subprocess.run([rosmotor_bin] + long_sweep + ['--out', str(out)], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'already holds sweep.json, sweep.md, sweep.png' in lines[0]
+    assert {n: (out / n).read_bytes() for n in sweep.OUTPUTS} == before
+    (tmp_path / 'file').write_text('x')
+    p = subprocess.run([rosmotor_bin] + long_sweep + ['--out', str(tmp_path / 'file')],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and 'is a file' in p.stderr
+
+
+@pytest.mark.timeout(120)
+def test_sweep_on_a_disk_full_from_the_start(tmp_path, capsys, monkeypatch):
+    """No room for sweep.json: one line naming it and the cause, exit 4, no 0-byte file."""
+    from rosmotor.cli import main as cli
+    real_open = open
+
+    def full_open(path, mode='r', *args, **kwargs):
+        f = real_open(path, mode, *args, **kwargs)
+        if 'w' in mode:
+            f.close()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return f
+    monkeypatch.setattr(sweep, 'open', full_open, raising=False)
+    out = tmp_path / 'sw'
+    code = cli.main(SWEEP + ['--out', str(out)])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == sweep.EXIT_DISK == 4
+    assert len(err) == 1, err
+    assert str(out / 'sweep.json') in err[0] and 'No space left on device' in err[0]
+    assert 'nothing written' in err[0]
+    assert os.listdir(out) == []
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A real 16 kB tmpfs (root only; skipped otherwise), unmounted afterwards."""
+    if os.geteuid() != 0:
+        pytest.skip('mounting a tmpfs needs root')
+    path = tmp_path / 'tiny'
+    path.mkdir()
+    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=16k', 'tmpfs', str(path)],
+                       capture_output=True, text=True, timeout=20)
+    if r.returncode != 0:
+        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
+    yield path
+    subprocess.run(['umount', str(path)], capture_output=True, timeout=20)
+
+
+@pytest.mark.timeout(180)
+def test_sweep_on_a_real_full_disk_keeps_the_table(tiny_disk, rosmotor_bin):
+    """
+    The figure does not fit: exit 4, one line; sweep.json holds every run, whole.
+
+    Then a disk already full: exit 4 again, and no empty sweep.json is left behind.
+    """
+    out = tiny_disk / 'sw'
+    p = subprocess.run([rosmotor_bin] + SWEEP + ['--out', str(out)], capture_output=True,
+                       text=True, timeout=150)
+    assert p.returncode == 4, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'Traceback' not in p.stderr, p.stderr
+    assert str(out / 'sweep.png') in lines[0] and 'No space left on device' in lines[0]
+    assert 'written: %s' % (out / 'sweep.json') in lines[0]
+    assert sorted(os.listdir(out)) == ['sweep.json', 'sweep.md']
+    assert len(json.loads((out / 'sweep.json').read_text())['runs']) == 2
+    with pytest.raises(OSError) as e:
+        with open(tiny_disk / 'filler', 'wb') as f:
+            while True:
+                f.write(b'\0' * 4096)
+                f.flush()
+    assert e.value.errno == errno.ENOSPC
+    out2 = tiny_disk / 'sw2'
+    p = subprocess.run([rosmotor_bin] + SWEEP + ['--out', str(out2)], capture_output=True,
+                       text=True, timeout=150)
+    assert p.returncode == 4, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not (out2 / 'sweep.json').exists()
+    assert not [n for n in os.listdir(out2) if n.startswith('.')]
