@@ -51,14 +51,14 @@ def disk_room(monkeypatch):
     """
     ``set(n)``: from now on every MCAP file written has room for n bytes only.
     """
-    from rosbags.rosbag2 import storage_mcap
-    orig = storage_mcap.McapWriter.__init__
+    from rosmotor.wire import mcapfile
+    orig = mcapfile.ChunkWriter.__init__
 
     def room(n):
-        def init(self, *args):
-            orig(self, *args)
-            self.bio = _FullDisk(self.bio, n)
-        monkeypatch.setattr(storage_mcap.McapWriter, '__init__', init)
+        def init(self, *args, **kwargs):
+            orig(self, *args, **kwargs)
+            self.f = _FullDisk(self.f, n)
+        monkeypatch.setattr(mcapfile.ChunkWriter, '__init__', init)
     return room
 
 

@@ -17,7 +17,7 @@ from rosmotor import config
 from rosmotor.analysis import metrics
 from rosmotor.sim.reference import run_to_bag
 from rosmotor.wire import bag as bag_mod
-from rosmotor.wire import msgs
+from rosmotor.wire import mcapfile, msgs
 from rosmotor.wire.bag import BagError, BagWriter, Messages, read_messages, read_raw, Run
 
 OBSERVERS = ['ii_observer', 'sm_observer', 'ekf_observer']
@@ -57,9 +57,10 @@ def _library(path):
 def _fast_path_taken(path):
     r = bag_mod._reader(path)
     try:
-        return bag_mod._read_indexed(r, r.connections) is not None
+        topics = {c.topic for c in r.connections}
     finally:
         r.close()
+    return bag_mod._read_indexed(path, topics) is not None
 
 
 def _assert_same_series(fast, slow, topic):
@@ -166,7 +167,7 @@ def test_what_does_not_fit_is_left_to_the_general_paths(tmp_path):
 def test_a_chunk_the_index_does_not_describe_is_read_by_the_library(bags, monkeypatch):
     """Without a usable message index the bag is read by rosbags, with the same result."""
     lib = _library(bags['swaps'])
-    monkeypatch.setattr(bag_mod, '_message_index', lambda st, chunk: None)
+    monkeypatch.setattr(mcapfile, 'message_index', lambda f, chunk: None)
     assert not _fast_path_taken(bags['swaps'])
     packed = read_messages(bags['swaps'])
     assert {t: list(m) for t, m in packed.items()} == lib
@@ -185,11 +186,10 @@ def test_damaged_message_data_reads_as_the_library_reads_it(bags, tmp_path, wher
     path = str(tmp_path / 'damaged')
     shutil.copytree(bags['plain'], path)
     mcap = glob.glob(os.path.join(path, '*.mcap'))[0]
-    r = bag_mod._reader(path)
-    chunk = r.storage.storages[0].chunks[1]
-    r.close()
+    with open(mcap, 'rb') as f:
+        chunk = mcapfile.read_summary(f).chunks[1]
     with open(mcap, 'r+b') as f:
-        f.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression) + where)
+        f.seek(chunk.offset + 9 + 40 + len(chunk.compression) + where)
         f.write(b'\xff' * 64)
     try:
         lib = _library(path)
@@ -223,7 +223,7 @@ def test_messages_behave_as_the_list():
 def test_run_data_equals_the_one_of_the_general_paths(bags, name, monkeypatch):
     """RunData read by the fast paths holds the arrays the library and the decoder give."""
     fast = metrics.RunData(bags[name])
-    monkeypatch.setattr(bag_mod, '_read_indexed', lambda r, conns: None)
+    monkeypatch.setattr(bag_mod, '_read_indexed', lambda path, topics: None)
     monkeypatch.setattr(msgs, 'decode_joint_state_payloads', lambda data, bounds: None)
     slow = metrics.RunData(bags[name])
     for key in ('t', 'y', 'x1', 'x2', 'r', 'dr', 'ddr', 'u', 'u_star'):

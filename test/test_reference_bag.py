@@ -389,31 +389,71 @@ def test_bag_errors_name_the_problem(tmp_path):
         BagWriter(str(tmp_path / 'no' / 'such' / 'bag'), OBSERVERS, {'config': {}})
 
 
+def _rosbags_copy(src, dst):
+    """
+    The bag ``src`` written again by rosbags' own Writer: every message in file order.
+
+    The MCAP stream's record order is the order rosmotor's writer was given the
+    messages, so rosbags' writer gets the same calls; the topics, QoS, custom
+    data and compression are those rosmotor declares.
+    """
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    from rosbags.interfaces import (
+        Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime)
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+    inf = QosTime(9223372036, 854775807)
+    run = run_info(src)
+    w = Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    w.set_custom_data('rosmotor', open(os.path.join(src, RUN_FILE), encoding='utf-8').read())
+    w.open()
+    conns = {}
+    for t in msgs.topics(run['config']['controller']['observers']):
+        qos = Qos(QosHistory.KEEP_LAST, 1 if t.latched else 1000, QosReliability.RELIABLE,
+                  QosDurability.TRANSIENT_LOCAL, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+        conns[t.name] = w.add_connection(t.name, t.msgtype, typestore=TS,
+                                         offered_qos_profiles=[qos])
+    topic = {}
+    name = os.path.basename(src)
+    with open(os.path.join(src, name + '.mcap'), 'rb') as f:
+        for rec in StreamReader(f).records:
+            if isinstance(rec, Channel):
+                topic[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                w.write(conns[topic[rec.channel_id]], rec.log_time, rec.data)
+    w.close()
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('path', ['block', 'tick', 'message'])
-def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
+def test_bag_writer_writes_the_bytes_rosbags_writes(path, tmp_path, monkeypatch):
     """
-    BagWriter's own records give the bag rosbags' Writer.write gives, byte for byte.
+    BagWriter's own MCAP writer gives the bag rosbags' Writer.write gives, byte for byte.
 
     ``block``: the reference loop's blocks of packed ticks (a swap changes the
     torque's layout); ``tick``: the same ticks packed one at a time;
     ``message``: one record per write, as the recorder node writes.
     Long enough for several 1 MiB chunks, so chunks close within packed ticks;
     the file names (inside metadata records) are of equal length so that every
-    byte can be compared.
+    byte can be compared. rosbags' writer gets the same messages in the same
+    order (:func:`_rosbags_copy`).
     """
     from rosmotor.sim.reference import run_to_bag
-    from rosmotor.wire import bag as bag_mod
     cfg = config.load(None, [('sim_clock.duration', 4.0), ('plant.noise', 3e-4),
                              ('controller.swap_schedule', '1.5:sm_observer')])
     fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
     if path == 'message':
-        monkeypatch.setattr(BagWriter, 'tick_writer', lambda self, layout: None)
+        def by_message(self, layout):
+            def write(stamps, doubles):
+                for s, d in zip(stamps.tolist(), doubles.tolist()):
+                    for topic, data in _tick_records(layout, s, d):
+                        self.write(topic, s, data)
+            return write
+        monkeypatch.setattr(BagWriter, 'ticks_writer', by_message)
     if path == 'tick':
         def ticks_writer(self, layout):
             one = self.tick_writer(layout)
-            if one is None:
-                return None
 
             def write(stamps, doubles):
                 for s, d in zip(stamps.tolist(), doubles.tolist()):
@@ -421,11 +461,7 @@ def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
             return write
         monkeypatch.setattr(BagWriter, 'ticks_writer', ticks_writer)
     run_to_bag(cfg, fast)
-    real = bag_mod._appender
-    seen = []
-    monkeypatch.setattr(bag_mod, '_appender', lambda w: seen.append(real(w)))
-    run_to_bag(cfg, lib)
-    assert seen and seen[0] is not None, 'the fast path was not available'
+    _rosbags_copy(fast, lib)
 
     def files(d):
         name = os.path.basename(d)
@@ -434,7 +470,23 @@ def test_fast_write_paths_write_the_librarys_bytes(path, tmp_path, monkeypatch):
     a, b = files(fast), files(lib)
     assert sorted(a) == ['*.mcap', 'metadata.yaml', RUN_FILE]
     assert len(a['*.mcap']) > 3 * 2 ** 20 / 4   # several chunks (zstd takes about 4x)
+    del a[RUN_FILE]
     assert a == b
+
+
+def _tick_records(layout, stamp, doubles):
+    # One tick's messages of a lockstep layout, each encoded on its own.
+    out, i = [], 0
+    for topic, shape in layout:
+        if shape is None:
+            out.append((topic, msgs.encode_clock(stamp)))
+            continue
+        parts = []
+        for n in shape.n:
+            parts.append(doubles[i:i + n])
+            i += n
+        out.append((topic, shape.encode(stamp, *parts)))
+    return out
 
 
 def test_tick_messages_are_the_nodes_messages():

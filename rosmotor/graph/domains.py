@@ -6,10 +6,11 @@ A domain is held by an flock on ``$TMPDIR/rosmotor-domains/<id>.lock`` for the
 life of the holder, so two launches (or two test runs) never share one.
 """
 import fcntl
-import hashlib
 import os
 import random
 import tempfile
+
+from rosmotor.wire.bag import BagInUse, reserve_bag  # noqa: F401 - the launcher's
 
 # Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
 DOMAIN_RANGE = range(1, 102)
@@ -141,36 +142,6 @@ class GraphDomain:
         for h in self._held:
             h.release()
         self._held = []
-
-
-class BagInUse(RuntimeError):
-    """
-    Another rosmotor process on this machine is writing the same bag.
-    """
-
-
-def reserve_bag(path):
-    """
-    Hold the output bag ``path`` for this process, atomically.
-
-    Two runs started together into the same ``--bag`` both see it absent; only
-    one gets the reservation, so the other is refused before any node starts.
-    Returns a lease to release when the bag is closed.
-
-    Raises
-    ------
-    BagInUse
-        If another rosmotor process holds it.
-    """
-    real = os.path.realpath(path)
-    d = os.path.join(tempfile.gettempdir(), 'rosmotor-bags')
-    os.makedirs(d, exist_ok=True)
-    key = hashlib.sha256(real.encode('utf-8', 'surrogateescape')).hexdigest()[:32]
-    fd = _try_lock(os.path.join(d, key + '.lock'))
-    if fd is None:
-        raise BagInUse('bag %s: another rosmotor run is writing it (choose a new directory)'
-                       % path)
-    return DomainLease(None, fd)
 
 
 def child_env(domain_id=None, base=None):

@@ -1,28 +1,33 @@
 """
-rosmotor bags: rosbag2 directories with MCAP storage, written and read with rosbags.
+rosmotor bags: rosbag2 directories with MCAP storage.
 
-Every bag holds the run's full configuration twice: in metadata.yaml's
-``custom_data`` (written on close) and in ``rosmotor_run.yaml`` beside the
-MCAP file (written on open, so it survives a killed recorder).
+rosmotor writes them itself (:class:`BagWriter`, on the MCAP writer of
+:mod:`rosmotor.wire.mcapfile`), byte for byte as rosbags' writer would, and
+reads them with numpy through the MCAP summary, or with rosbags' reader
+where a bag is not one rosmotor writes. Every bag holds the run's full
+configuration twice: in metadata.yaml's ``custom_data`` (written on close)
+and in ``rosmotor_run.yaml`` beside the MCAP file (written on open, so it
+survives a killed recorder). A bag whose run failed is closed with
+``failed`` in both.
 """
-from collections import defaultdict
 from collections.abc import Sequence
 from contextlib import suppress
 import errno
+import fcntl
 import glob
-from io import BytesIO
-from itertools import chain
+import hashlib
+from io import StringIO
 import os
-import re
 import shutil
 import struct
+import tempfile
 
 import numpy as np
 import yaml
 
 from rosmotor.config import dump_yaml
 from rosmotor.errors import RosmotorError
-from rosmotor.wire import msgs
+from rosmotor.wire import mcapfile, msgs
 
 RUN_FILE = 'rosmotor_run.yaml'
 FORMAT = 'rosmotor-bag-1'
@@ -132,12 +137,23 @@ def write_error(path):
 def _qos(latched):
     # What the nodes offer (rosmotor.nodes.base): reliable and transient-local, depth
     # 1000 on lockstep topics and 1 on the latched one; `ros2 bag play` honours it.
-    from rosbags.interfaces import (
-        Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime)
     # rosbag2 (Jazzy) writes an infinite duration like this.
-    inf = QosTime(9223372036, 854775807)
-    return Qos(QosHistory.KEEP_LAST, 1 if latched else 1000, QosReliability.RELIABLE,
-               QosDurability.TRANSIENT_LOCAL, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+    inf = {'sec': 9223372036, 'nsec': 854775807}
+    return {'history': 'keep_last', 'depth': 1 if latched else 1000,
+            'reliability': 'reliable', 'durability': 'transient_local',
+            'deadline': dict(inf), 'lifespan': dict(inf), 'liveliness': 'automatic',
+            'liveliness_lease_duration': dict(inf), 'avoid_ros_namespace_conventions': False}
+
+
+def _yaml(data):
+    # rosbag2's YAML as rosbags writes it (ruamel's safe dumper, block style), so the
+    # bags' bytes do not depend on which library wrote them.
+    from ruamel.yaml import YAML
+    y = YAML(typ='safe')
+    y.default_flow_style = False
+    out = StringIO()
+    y.dump(data, out)
+    return out.getvalue()
 
 
 def check_bag_path(bag):
@@ -153,279 +169,191 @@ def check_bag_path(bag):
         raise BagError('bag %s: parent directory %s does not exist' % (bag, parent))
 
 
-# Message records go into rosbags' own MCAP writer with one struct pack each.
-_MESSAGE = struct.Struct('<BQHIQQ')   # opcode, length, channel id, sequence, log/publish time
-_MESSAGE_OP = 0x05
-_MESSAGE_FIXED = 2 + 4 + 8 + 8        # the record's fields before the data
-_CHUNK_BYTES = 2 ** 20                # rosbags closes a chunk beyond this many bytes
-_INDEX_HEAD = struct.Struct('<BQHI')   # opcode, length, channel id, entries' byte count
-_OFFSET = struct.Struct('<HQ')        # a chunk index's channel id and message index offset
-
-
-def _tick_format(items):
-    # The struct format of a tick's message records, the expression packing each
-    # of its fields ('t', 'sec', 'nsec', 'd[i]' or a constant's name), the
-    # constants, and the length of each record.
-    fmt, args, consts, sizes, n = ['<'], [], {}, [], 0
-
-    def const(value):
-        name = '_k%d' % len(consts)
-        consts[name] = value
-        return name
-
-    for cid, shape in items:
-        if shape is None:
-            body, head = msgs.clock_format()
-            values, size = [const(head), 'sec', 'nsec'], struct.calcsize('<' + body)
-        else:
-            body, size = shape.struct.format.lstrip('<'), shape.struct.size
-            c = [const(v) for v in shape.consts]
-            values = [c[0], 'sec', 'nsec']
-            for k, ck in zip(shape.n, c[1:]):
-                values += [ck] + ['d[%d]' % i for i in range(n, n + k)]
-                n += k
-        fmt.append('BQHIQQ' + body)
-        args += [str(_MESSAGE_OP), str(_MESSAGE_FIXED + size), str(cid), '0', 't', 't'] + values
-        sizes.append(_MESSAGE.size + size)
-    return ''.join(fmt), args, consts, sizes, n
-
-
-def _tick_packer(items):
+class BagInUse(BagError):
     """
-    One struct for the MCAP message records of one tick, every message stamped t.
+    Another rosmotor process on this machine is writing the same bag.
+    """
+
+
+#: The process whose reservations the processes it starts may write (see reserve_bag).
+HOLDER_ENV = 'ROSMOTOR_BAG_HOLDER'
+
+
+def _lock_path(path):
+    d = os.path.join(tempfile.gettempdir(), 'rosmotor-bags')
+    os.makedirs(d, exist_ok=True)
+    real = os.path.realpath(path)
+    return os.path.join(d, hashlib.sha256(real.encode('utf-8', 'surrogateescape'))
+                        .hexdigest()[:32] + '.lock')
+
+
+class BagReservation:
+    """
+    A held output bag path; :meth:`release` (or the process's exit) gives it back.
+
+    Attributes
+    ----------
+    path : str
+        The bag.
+    held : bool
+        False when a parent process holds the path (this one writes for it).
+    """
+
+    def __init__(self, path, lock, fd):
+        self.path, self._lock, self._fd = path, lock, fd
+        self.held = fd is not None
+
+    def release(self):
+        """
+        Give the bag back and remove its lock file.
+        """
+        if self._fd is not None:
+            # Removed while still held: a process that opened it meanwhile finds, once it
+            # gets the lock, that the path names another file, and starts again.
+            with suppress(OSError):
+                os.unlink(self._lock)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def reserve_bag(path, handed_over=False):
+    """
+    Hold the output bag ``path`` for this process, atomically.
+
+    Two runs started together into the same bag both see it absent; only one
+    gets the reservation, so the other is refused before anything is written.
+    The reservation is an flock on ``$TMPDIR/rosmotor-bags/<hash>.lock``, a
+    file removed on :meth:`BagReservation.release`. The processes this one
+    starts learn (through :data:`HOLDER_ENV`) that it holds its bags.
+
+    Parameters
+    ----------
+    handed_over : bool
+        Accept a bag held by the process named in :data:`HOLDER_ENV` (the
+        launcher of this recorder) instead of refusing it.
+
+    Raises
+    ------
+    BagInUse
+        If another rosmotor process holds it.
+    """
+    lock = _lock_path(path)
+    for _ in range(100):
+        fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 32, 0).strip()
+            os.close(fd)
+            if handed_over and holder and holder == os.environ.get(HOLDER_ENV, '').encode():
+                return BagReservation(path, lock, None)
+            raise BagInUse('bag %s: another rosmotor run is writing it (choose a new '
+                           'directory)' % path) from None
+        try:
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            me = str(os.getpid()).encode()
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, me + b'\n', 0)
+            os.environ[HOLDER_ENV] = me.decode()
+            return BagReservation(path, lock, fd)
+        # Its holder removed the file between our open and our lock: open it anew.
+        os.close(fd)
+    raise BagInUse('bag %s: its reservation %s keeps changing' % (path, lock))
+
+
+#: The rosbag2 header's library field, as rosbags writes it: the bags keep the bytes
+#: they had when rosbags' writer made them.
+LIBRARY = 'rosbags-0.11.9'
+#: The custom_data key and run-description key of a bag whose run failed.
+FAILED = 'failed'
+
+
+class _TickPacker:
+    """
+    The MCAP message records of many ticks of one layout at once, with numpy.
+
+    A template holds one tick's records with zero values; each tick is the
+    template with its log times, header stamps and doubles written in, at the
+    offsets the message layouts (:class:`rosmotor.wire.msgs.Shape`) give.
 
     Parameters
     ----------
     items : list of tuple
-        ``(channel_id, shape)`` per message, ``shape`` a :class:`msgs.Shape`
-        or None for a Clock.
-
-    Returns
-    -------
-    pack : callable
-        ``pack(t, sec, nsec, doubles)``: the records' bytes, ``doubles`` being
-        every message's position, velocity and effort values in turn.
-    sizes : list of int
-        The length of each record.
+        ``(channel_id, shape)`` per message, ``shape`` a Shape or None for a Clock.
     """
-    fmt, args, consts, sizes, _ = _tick_format(items)
-    namespace = dict(consts, _pack=struct.Struct(fmt).pack)
-    exec('def pack(t, sec, nsec, d):\n    return _pack(%s)\n' % ', '.join(args), namespace)
-    return namespace['pack'], sizes
 
+    def __init__(self, items):
+        recs, self.sizes, times, heads, doubles = [], [], [], [], []
+        at = 0
+        for cid, shape in items:
+            if shape is None:
+                data, offsets = msgs.encode_clock(0), ()
+            else:
+                data = shape.encode(0, *[(0.0,) * k for k in shape.n])
+                offsets = shape.double_offsets
+            recs.append(mcapfile.MESSAGE_HEAD.pack(mcapfile.OP_MESSAGE,
+                                                   mcapfile.MESSAGE_FIXED + len(data), cid, 0,
+                                                   0, 0) + data)
+            times.append(at + mcapfile.LOG_TIME_AT)
+            body = at + mcapfile.MESSAGE_HEAD.size
+            heads.append(body + msgs.STAMP_AT)
+            doubles += [body + o for o in offsets]
+            self.sizes.append(len(recs[-1]))
+            at += len(recs[-1])
+        self.template = np.frombuffer(b''.join(recs), dtype=np.uint8)
+        self.width = at
+        self.times, self.heads = times, heads
+        # Runs of doubles that lie end to end, each written with one copy.
+        self.runs = []
+        for j, off in enumerate(doubles):
+            if self.runs and self.runs[-1][0] + 8 * self.runs[-1][2] == off:
+                self.runs[-1][2] += 1
+            else:
+                self.runs.append([off, j, 1])
+        self.n = len(doubles)
 
-_FIELD = re.compile(r'(\d*)([xbBhHiIqQds])')
-
-
-def _tick_block_packer(items):
-    """
-    The records of many ticks at once: :func:`_tick_packer`'s bytes, tick after tick.
-
-    Returns
-    -------
-    pack : callable
-        ``pack(stamps, doubles)``: the records of ``len(stamps)`` ticks, tick i
-        stamped ``stamps[i]`` (int64 array) with the values ``doubles[i]``.
-    sizes : list of int
-        The length of each record of a tick.
-    """
-    fmt, args, _, _, n = _tick_format(items)
-    one, sizes = _tick_packer(items)
-    template = np.frombuffer(one(0, 0, 0, [0.0] * n), dtype=np.uint8)
-    fields = {'t': [], 'sec': [], 'nsec': []}
-    doubles = []
-    at, i = 0, 0
-    for count, code in _FIELD.findall(fmt[1:]):
-        count = int(count or 1)
-        if code == 'x':
-            at += count
-            continue
-        if code == 's':
-            at, i = at + count, i + 1
-            continue
-        size = struct.calcsize('<' + code)
-        for _ in range(count):
-            a = args[i]
-            if a in fields:
-                fields[a].append((at, '<' + {'t': 'u8', 'sec': 'i4', 'nsec': 'u4'}[a]))
-            elif a.startswith('d['):
-                doubles.append((at, int(a[2:-1])))
-            at, i = at + size, i + 1
-    if at != len(template) or i != len(args):
-        raise ValueError('tick record layout not understood')
-    width = len(template)
-
-    def pack(stamps, values):
+    def pack(self, stamps, values):
+        """
+        The records of ``len(stamps)`` ticks, tick i stamped ``stamps[i]`` with ``values[i]``.
+        """
         m = len(stamps)
-        buf = np.empty((m, width), dtype=np.uint8)
-        buf[:] = template
+        buf = np.empty((m, self.width), dtype=np.uint8)
+        buf[:] = self.template
         stamps = np.asarray(stamps, dtype=np.int64)
-        sec, nsec = np.divmod(stamps, _NS)
-        for name, column in (('t', stamps), ('sec', sec), ('nsec', nsec)):
-            for off, dtype in fields[name]:
-                col = column.astype(dtype)
-                buf[:, off:off + col.itemsize] = col.view(np.uint8).reshape(m, col.itemsize)
-        values = np.asarray(values, dtype='<f8')
-        for off, j in doubles:
-            buf[:, off:off + 8] = np.ascontiguousarray(values[:, j]).view(np.uint8).reshape(m, 8)
+        both = np.empty((m, 2), dtype='<u8')    # log time and publish time
+        both[:, 0] = stamps
+        both[:, 1] = stamps
+        both = both.view(np.uint8)
+        head = np.empty((m, 2), dtype='<i4')    # the header's sec and nsec
+        head[:, 0], head[:, 1] = np.divmod(stamps, _NS)
+        head = head.view(np.uint8)
+        for off in self.times:
+            buf[:, off:off + 16] = both
+        for off in self.heads:
+            buf[:, off:off + 8] = head
+        values = np.ascontiguousarray(values, dtype='<f8').reshape(m, self.n).view(np.uint8)
+        for off, j, k in self.runs:
+            buf[:, off:off + 8 * k] = values[:, 8 * j:8 * (j + k)]
         return buf.tobytes()
-    return pack, sizes
-
-
-def _close_chunk(st):
-    """
-    ``McapWriter.close_chunk`` of the pinned rosbags, its message index packed at once.
-
-    The chunk record, the message index records and the chunk index entry are
-    those of the library (tested byte for byte); only the index entries, one
-    pair of integers per message, are packed by one struct call per channel
-    instead of two writes per message.
-    """
-    from rosbags.rosbag2.storage_mcap import (
-        PendingChunk, write_record, write_string, write_uint32, write_uint64)
-    chunk = st.chunk
-    rec = BytesIO()
-    write_uint64(rec, chunk.message_start_time)
-    write_uint64(rec, chunk.message_end_time)
-    write_uint64(rec, chunk.bio.tell())
-    write_uint32(rec, 0)
-    compressed = st.compressor(chunk.bio.getvalue())
-    write_string(rec, st.compression)
-    write_uint64(rec, len(compressed))
-    rec.write(compressed)
-    bio = st.bio
-    chunk_start = bio.tell()
-    write_record(bio, 0x06, rec)
-    chunk_end = bio.tell()
-    offsets = []
-    for cid, entries in chunk.msgs.items():
-        offsets.append((cid, bio.tell()))
-        n = 16 * len(entries)
-        bio.write(_INDEX_HEAD.pack(0x07, 6 + n, cid, n))
-        bio.write(struct.pack('<%dQ' % (2 * len(entries)), *chain.from_iterable(entries)))
-    rec = BytesIO()
-    write_uint64(rec, chunk.message_start_time)
-    write_uint64(rec, chunk.message_end_time)
-    write_uint64(rec, chunk_start)
-    write_uint64(rec, chunk_end - chunk_start)
-    write_uint32(rec, len(offsets) * 10)
-    for cid, offset in offsets:
-        rec.write(_OFFSET.pack(cid, offset))
-    write_uint64(rec, bio.tell() - chunk_end)
-    write_string(rec, st.compression)
-    write_uint64(rec, len(compressed))
-    write_uint64(rec, chunk.bio.tell())
-    st.chunks.append(rec)
-    st.chunk = PendingChunk(2 ** 63 - 1, 0, BytesIO(), defaultdict(list))
-
-
-def _appender(writer):
-    """
-    ``(append, append_tick)`` into the open rosbags ``writer``, or None.
-
-    ``append(channel_id, log_time_ns, data)`` does per message exactly what
-    ``Writer.write`` and its ``McapWriter.write`` do in the pinned rosbags
-    (counts, time bounds, chunk index, the record, the chunk closed beyond
-    1 MiB) with one struct pack for the record's header instead of a record
-    built field by field, so the bag's bytes are the same (tested against the
-    library's own write). ``append_tick(log_time_ns, records, cids, sizes)``
-    does the same for the packed records of one tick (:func:`_tick_packer`),
-    ``append_ticks(stamps, records, cids, sizes, width)`` for the records of
-    whole ticks that fit in the open chunk (:func:`_tick_block_packer`), and
-    ``room()`` is the number of bytes the open chunk still takes. None, and
-    the library's write is used, when the writer is not that one.
-    """
-    from rosbags.rosbag2.enums import CompressionMode
-    from rosbags.rosbag2.storage_mcap import McapWriter
-    st = getattr(writer, 'storage', None)
-    if type(st) is not McapWriter or writer.compression_mode == CompressionMode.MESSAGE:
-        return None
-    needed = ('chunk', 'chunks', 'channel_stats', 'message_start_time', 'message_end_time',
-              'bio', 'compressor', 'compression')
-    if not all(hasattr(st, a) for a in needed) or not all(
-            hasattr(writer, a) for a in ('counts', 'min_timestamp', 'max_timestamp')):
-        return None
-    pack, stats, counts = _MESSAGE.pack, st.channel_stats, writer.counts
-
-    def append(cid, t, data):
-        if t < st.message_start_time:
-            st.message_start_time = t
-        if t > st.message_end_time:
-            st.message_end_time = t
-        stats[cid] += 1
-        chunk = st.chunk
-        if t < chunk.message_start_time:
-            chunk.message_start_time = t
-        if t > chunk.message_end_time:
-            chunk.message_end_time = t
-        bio = chunk.bio
-        chunk.msgs[cid].append((t, bio.tell()))
-        bio.write(pack(_MESSAGE_OP, _MESSAGE_FIXED + len(data), cid, 0, t, t))
-        bio.write(data)
-        if bio.tell() > _CHUNK_BYTES:
-            _close_chunk(st)
-        counts[cid] += 1
-        if t < writer.min_timestamp:
-            writer.min_timestamp = t
-        if t > writer.max_timestamp:
-            writer.max_timestamp = t
-
-    def append_tick(t, records, cids, sizes):
-        chunk = st.chunk
-        bio = chunk.bio
-        at = bio.tell()
-        if at + len(records) > _CHUNK_BYTES:
-            # A chunk closes within this tick: message by message, as the library does.
-            view = memoryview(records)
-            for cid, size in zip(cids, sizes):
-                append(cid, t, view[_MESSAGE.size:size])
-                view = view[size:]
-            return
-        index = chunk.msgs
-        for cid, size in zip(cids, sizes):
-            stats[cid] += 1
-            counts[cid] += 1
-            index[cid].append((t, at))
-            at += size
-        bio.write(records)
-        widen(t, t, chunk)
-
-    def widen(lo, hi, chunk):
-        # The time bounds of the file, the chunk and the writer take [lo, hi] in.
-        for obj in (st, chunk):
-            if lo < obj.message_start_time:
-                obj.message_start_time = lo
-            if hi > obj.message_end_time:
-                obj.message_end_time = hi
-        if lo < writer.min_timestamp:
-            writer.min_timestamp = lo
-        if hi > writer.max_timestamp:
-            writer.max_timestamp = hi
-
-    def append_ticks(stamps, records, cids, sizes, width):
-        # Whole ticks that all fit in the open chunk (the caller checks).
-        m = len(stamps)
-        bio = st.chunk.bio
-        at = bio.tell()
-        index = st.chunk.msgs
-        starts = (at + width * np.arange(m, dtype=np.int64)).tolist()
-        off = 0
-        for cid, size in zip(cids, sizes):
-            stats[cid] += m
-            counts[cid] += m
-            index[cid].extend(zip(stamps, [a + off for a in starts]))
-            off += size
-        bio.write(records)
-        widen(min(stamps), max(stamps), st.chunk)
-
-    def room():
-        return _CHUNK_BYTES - st.chunk.bio.tell()
-    return append, append_tick, append_ticks, room
 
 
 class BagWriter:
     """
     Streams messages into a new rosbag2/MCAP bag (chunked, zstd-compressed).
+
+    The MCAP file is written by :class:`rosmotor.wire.mcapfile.ChunkWriter`
+    and metadata.yaml on close, as rosbags' writer writes them (the same
+    bytes; tested). The bag path is reserved (:func:`reserve_bag`) for the
+    writer's life.
 
     Parameters
     ----------
@@ -439,41 +367,64 @@ class BagWriter:
     """
 
     def __init__(self, path, observers, run):
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+        from backports import zstd
         from rosbags.typesys import get_typestore, Stores
-        check_bag_path(path)
-        ts = get_typestore(Stores.ROS2_JAZZY)
         self.path = path
+        self._w = None
+        self._lease = reserve_bag(path, handed_over=True)
+        try:
+            check_bag_path(path)
+            try:
+                os.mkdir(path, 0o755)
+            except OSError as e:
+                raise BagError('bag %s: cannot be created (%s)' % (path, describe_os_error(e)))
+        except BaseException:
+            self._lease.release()
+            raise
         self.lockstep = [t.name for t in msgs.topics(observers) if t.lockstep]
-        self._w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
-        self._w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        run = dict(run, format=FORMAT)
-        text = dump_yaml(run)
-        self._w.set_custom_data('rosmotor', text)
+        self.run = dict(run, format=FORMAT)
+        self.mcap_name = os.path.basename(os.path.normpath(path)) + '.mcap'
         try:
-            self._w.open()
-        except Exception as e:  # noqa: B902 - rosbags raises several types here
-            raise BagError('bag %s: cannot be created (%s)' % (path, e))
-        try:
-            with open(os.path.join(path, RUN_FILE), 'w', encoding='utf-8') as f:
-                f.write(text)
+            f = open(os.path.join(path, self.mcap_name), 'xb')
+            try:
+                self._w = mcapfile.ChunkWriter(f, 'ros2', LIBRARY, 'zstd', zstd.compress)
+                with open(os.path.join(path, RUN_FILE), 'w', encoding='utf-8') as run_file:
+                    run_file.write(dump_yaml(self.run))
+            except BaseException:
+                f.close()
+                raise
         except OSError as e:
             # Nothing of the run is written yet: leave no half-made bag behind.
-            w, self._w = self._w, None
-            with suppress(Exception):
-                w.abort()
+            self._w = None
             shutil.rmtree(path, ignore_errors=True)
+            self._lease.release()
             raise BagWriteError(path, e, 0, 'bag %s: cannot be written (%s); nothing '
                                 'recorded' % (path, describe_os_error(e))) from None
-        self.conn = {}
-        for t in msgs.topics(observers):
-            self.conn[t.name] = self._w.add_connection(
-                t.name, t.msgtype, typestore=ts, offered_qos_profiles=[_qos(t.latched)])
-        fast = _appender(self._w)
-        self._append, self._append_tick, self._append_ticks, self._room = (
-            fast if fast is not None else (None,) * 4)
-        self._cid = {topic: c.id for topic, c in self.conn.items()}
+        ts = get_typestore(Stores.ROS2_JAZZY)
+        self.topics = msgs.topics(observers)
+        self._cid, schemas = {}, {}
+        for cid, t in enumerate(self.topics, 1):
+            if t.msgtype not in schemas:
+                msgdef, _ = ts.generate_msgdef(t.msgtype, ros_version=2)
+                schemas[t.msgtype] = (len(schemas) + 1, ts.hash_rihs01(t.msgtype))
+                idl = msgdef.startswith('=' * 80 + '\nIDL: ')
+                self._w.add_schema(schemas[t.msgtype][0], t.msgtype,
+                                   'ros2idl' if idl else 'ros2msg', msgdef.encode('utf-8'))
+            self._w.add_channel(cid, schemas[t.msgtype][0], t.name, 'cdr', [
+                ('offered_qos_profiles', _yaml([_qos(t.latched)]).strip())])
+            self._cid[t.name] = cid
+        self._digest = {t.name: schemas[t.msgtype][1] for t in self.topics}
+
+    def _rewrite_run_file(self):
+        name = os.path.join(self.path, RUN_FILE)
+        with open(name + '.tmp', 'w', encoding='utf-8') as f:
+            f.write(dump_yaml(self.run))
+        os.replace(name + '.tmp', name)
+
+    def _open(self):
+        if self._w is None:
+            raise BagError('bag %s: is closed' % self.path)
+        return self._w
 
     def write(self, topic, log_time_ns, data):
         """
@@ -485,19 +436,15 @@ class BagWriter:
             When the file cannot be written (full disk, I/O error); the bag
             is then given up, unclosed, with everything written before it.
         """
-        if self._w is None:
-            raise BagError('bag %s: is closed' % self.path)
+        w = self._open()
         try:
-            if self._append is not None:
-                self._append(self._cid[topic], log_time_ns, data)
-            else:
-                self._w.write(self.conn[topic], log_time_ns, data)
+            w.write(self._cid[topic], log_time_ns, data)
         except OSError as e:
             raise self._give_up(e) from None
 
     def tick_writer(self, layout):
         """
-        ``write(log_time_ns, doubles)``: a tick's messages of one fixed layout at once, or None.
+        ``write(log_time_ns, doubles)``: a tick's messages of one fixed layout at once.
 
         Parameters
         ----------
@@ -506,90 +453,111 @@ class BagWriter:
 
         Returns
         -------
-        callable or None
+        callable
             ``write`` gives the bag what :meth:`write` of each message, in
             order, gives it (same bytes; tested); ``doubles`` are the
-            messages' values in the layout's order. None where only
-            :meth:`write` is available.
+            messages' values in the layout's order.
         """
-        if self._append_tick is None:
-            return None
-        cids = [self._cid[topic] for topic, _ in layout]
-        pack, sizes = _tick_packer([(c, shape) for c, (_, shape) in zip(cids, layout)])
-        append_tick = self._append_tick
+        many = self._packed_writer(layout)
 
         def write(log_time_ns, doubles):
-            if self._w is None:
-                raise BagError('bag %s: is closed' % self.path)
-            sec, nsec = divmod(log_time_ns, _NS)
-            try:
-                append_tick(log_time_ns, pack(log_time_ns, sec, nsec, doubles), cids, sizes)
-            except OSError as e:
-                raise self._give_up(e) from None
+            many(np.array([log_time_ns], dtype=np.int64), np.asarray([doubles], dtype=float))
         return write
 
     def ticks_writer(self, layout):
         """
-        ``write(stamps, doubles)``: many ticks of one fixed layout at once, or None.
+        ``write(stamps, doubles)``: many ticks of one fixed layout at once.
 
         ``stamps`` are the ticks' log times [ns] (int64 array), ``doubles`` an
         array with one row of :meth:`tick_writer`'s values per tick. The bag
-        gets the bytes :meth:`tick_writer`'s ``write`` gives it tick by tick
-        (tested): whole ticks go in at once while they fit in the open chunk,
-        and the tick that would overflow it goes in message by message, as
-        the library would write it.
+        gets the bytes :meth:`write` of each message gives it (tested).
         """
-        one = self.tick_writer(layout)
-        if one is None:
-            return None
+        return self._packed_writer(layout)
+
+    def _packed_writer(self, layout):
         cids = [self._cid[topic] for topic, _ in layout]
-        items = [(c, shape) for c, (_, shape) in zip(cids, layout)]
-        pack, sizes = _tick_block_packer(items)
-        width = sum(sizes)
-        append_ticks, room = self._append_ticks, self._room
+        packer = _TickPacker([(c, shape) for c, (_, shape) in zip(cids, layout)])
 
         def write(stamps, doubles):
-            stamps = np.asarray(stamps, dtype=np.int64)
-            i, m = 0, len(stamps)
-            while i < m:
-                if self._w is None:
-                    raise BagError('bag %s: is closed' % self.path)
-                fit = room() // width
-                if fit <= 0:
-                    one(int(stamps[i]), doubles[i].tolist())
-                    i += 1
-                    continue
-                j = min(m, i + fit)
-                try:
-                    append_ticks(stamps[i:j].tolist(), pack(stamps[i:j], doubles[i:j]), cids,
-                                 sizes, width)
-                except OSError as e:
-                    raise self._give_up(e) from None
-                i = j
+            w = self._open()
+            if not len(stamps):
+                return
+            try:
+                w.write_ticks(stamps, packer.pack(stamps, doubles), cids, packer.sizes)
+            except OSError as e:
+                raise self._give_up(e) from None
         return write
 
-    def close(self):
+    def close(self, failed=None):
         """
         Write the MCAP summary and metadata.yaml.
+
+        Parameters
+        ----------
+        failed : str or None
+            Why the run failed: the bag is then closed marked failed
+            (``failed`` in its run description and metadata.yaml's
+            custom_data), with every message written before.
 
         Raises
         ------
         BagWriteError
             When they cannot be written; the bag is then left unclosed.
         """
-        if self._w is not None:
-            try:
-                self._w.close()
-            except OSError as e:
-                raise self._give_up(e) from None
-            self._w = None
+        if self._w is None:
+            return
+        if failed is not None:
+            self.run[FAILED] = str(failed)
+        text = dump_yaml(self.run)
+        info = self._metadata(text)
+        try:
+            self._w.finish([('rosbag2', [('serialized_metadata',
+                                          _yaml(info['rosbag2_bagfile_information']).strip())])])
+            self._w.f.close()
+            if failed is not None:
+                self._rewrite_run_file()
+            meta = os.path.join(self.path, 'metadata.yaml')
+            with open(meta + '.tmp', 'w', encoding='utf-8') as f:
+                f.write(_yaml(info))
+            os.replace(meta + '.tmp', meta)
+        except OSError as e:
+            raise self._give_up(e) from None
+        self._w = None
+        self._lease.release()
+
+    def _metadata(self, text):
+        # metadata.yaml as rosbag2 (version 9) lays it out, in rosbags' words.
+        w = self._w
+        duration = max(0, w.end - w.start)
+        count = sum(w.counts.values())
+        custom = {'rosmotor': text}
+        if FAILED in self.run:
+            custom['rosmotor_' + FAILED] = self.run[FAILED]
+        return {'rosbag2_bagfile_information': {
+            'version': 9, 'storage_identifier': 'mcap',
+            'relative_file_paths': [self.mcap_name],
+            'duration': {'nanoseconds': duration},
+            'starting_time': {'nanoseconds_since_epoch': w.start},
+            'message_count': count,
+            'topics_with_message_count': [
+                {'topic_metadata': {'name': t.name, 'type': t.msgtype,
+                                    'serialization_format': 'cdr',
+                                    'offered_qos_profiles': [_qos(t.latched)],
+                                    'type_description_hash': self._digest[t.name]},
+                 'message_count': w.counts[self._cid[t.name]]} for t in self.topics],
+            'compression_format': '', 'compression_mode': '',
+            'files': [{'path': self.mcap_name,
+                       'starting_time': {'nanoseconds_since_epoch': w.start},
+                       'duration': {'nanoseconds': duration}, 'message_count': count}],
+            'custom_data': custom, 'ros_distro': 'rosbags'}}
 
     def _give_up(self, cause):
         w, self._w = self._w, None
         # Close the file without its summary: what reached the disk stays a readable
         # MCAP stream (rosmotor bag info scans it).
         with suppress(Exception):
-            w.abort()
+            w.f.close()
+        self._lease.release()
         name = WRITE_ERROR_MARKER
         if cause.errno in errno.errorcode:
             name += '.' + errno.errorcode[cause.errno]
@@ -606,8 +574,22 @@ class BagWriter:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, kind, error, tb):
+        # A run that raised closes its bag marked failed, keeping what it wrote.
+        self.close(failed=None if kind is None else describe_failure(error))
+
+
+def describe_failure(error):
+    """
+    One line for what ended a run: its own message, or its type and message.
+    """
+    if isinstance(error, RosmotorError):
+        text = error.describe() if hasattr(error, 'describe') else str(error)
+        return text or type(error).__name__
+    if isinstance(error, KeyboardInterrupt):
+        return 'interrupted'
+    text = str(error)
+    return type(error).__name__ + (': ' + text if text else '')
 
 
 def bag_holds(path, observers):
@@ -754,44 +736,9 @@ class Messages(Sequence):
         return 'Messages(%d)' % len(self)
 
 
-def _storage_conns(r, conns):
-    """
-    ``{storage channel id: topic}`` of the MCAP channels ``r.messages(conns)`` reads.
-
-    The pinned rosbags' DirectoryReader matching of the bag's topics to the
-    file's channels (topic, type, QoS and digest).
-    """
-    storage = r.storage.storages[0]
-    out = {}
-    for x in storage.connections:
-        for y in conns:
-            if y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext and (
-                    not x.digest or not y.digest or y.digest == x.digest):
-                out[x.id] = y.topic
-                break
-    return out
-
-
-def _message_index(st, chunk):
-    """
-    ``(channel ids, log times, offsets)`` of a chunk's message index records, or None.
-    """
-    from rosbags.rosbag2.storage_mcap import read_exact
-    st.bio.seek(chunk.chunk_start_offset + chunk.chunk_length)
-    region = read_exact(st.bio, chunk.message_index_length)
-    cids, entries, pos = [], [], 0
-    while pos < len(region):
-        op, length, cid, n = _INDEX_HEAD.unpack_from(region, pos)
-        if op != 0x07 or length != 6 + n or n % 16 or pos + 9 + length > len(region):
-            return None
-        e = np.frombuffer(region, dtype='<u8', count=n // 8, offset=pos + 15).reshape(-1, 2)
-        cids.append(np.full(len(e), cid, dtype=np.int64))
-        entries.append(e)
-        pos += 9 + length
-    if not entries:
-        return None
-    e = np.concatenate(entries)
-    return np.concatenate(cids), e[:, 0], e[:, 1]
+def _decompressors():
+    from backports import zstd
+    return {'zstd': lambda data, size: zstd.decompress(data)}
 
 
 #: The bytes of a message record read to check it: opcode, length, channel id, log time.
@@ -803,13 +750,13 @@ def _other_records(raw, a, b):
     True when ``raw[a:b]`` is whole records none of which is a message (schemas, channels).
     """
     while a < b:
-        if raw[a] == _MESSAGE_OP or a + 9 > b:
+        if raw[a] == mcapfile.OP_MESSAGE or a + 9 > b:
             return False
         a += 9 + struct.unpack_from('<Q', raw, a + 1)[0]
     return a == b
 
 
-def _chunk_messages(st, chunk, wanted):
+def _chunk_messages(f, chunk, wanted):
     """
     The messages of one MCAP chunk that rosbags' reader yields, found through its index.
 
@@ -821,16 +768,10 @@ def _chunk_messages(st, chunk, wanted):
         None when the index does not describe every message record of the
         chunk (then the library reads the bag).
     """
-    from rosbags.rosbag2.storage_mcap import decompress, deserialize_uint32, read_exact
-    index = _message_index(st, chunk)
+    index = mcapfile.message_index(f, chunk)
     if index is None:
         return None
-    bio = st.bio
-    bio.seek(chunk.chunk_start_offset + 9 + 24)
-    crc = deserialize_uint32(read_exact(bio, 4))[0]
-    bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
-    raw = decompress(read_exact(bio, chunk.compressed_size), chunk.compression,
-                     chunk.uncompressed_size, crc)
+    raw = mcapfile.chunk_records(f, chunk, _decompressors())
     size = len(raw)
     buf = np.frombuffer(raw, dtype=np.uint8)
     cids, times, offs = index
@@ -838,13 +779,14 @@ def _chunk_messages(st, chunk, wanted):
     cids, times, offs = cids[order], times[order], offs[order]
     # Every message record of the chunk must be indexed and the records must follow one
     # another to the chunk's end, as a scan of the chunk (what rosbags does) finds them.
-    if size < _MESSAGE.size or offs[-1] > size - _MESSAGE.size:
+    head_size = mcapfile.MESSAGE_HEAD.size
+    if size < head_size or offs[-1] > size - head_size:
         return None
     o = offs.astype(np.int64)
     head = buf[o[:, None] + _HEAD_BYTES]
     length = np.ascontiguousarray(head[:, 1:9]).view('<u8')[:, 0]
-    if (head[:, 0] != _MESSAGE_OP).any() or (length < _MESSAGE_FIXED).any() or \
-            (length > size).any():
+    if (head[:, 0] != mcapfile.OP_MESSAGE).any() or (length < mcapfile.MESSAGE_FIXED).any() \
+            or (length > size).any():
         return None
     ends = o + 9 + length.astype(np.int64)
     gap_start, gap_end = np.r_[0, ends], np.r_[o, size]
@@ -859,8 +801,7 @@ def _chunk_messages(st, chunk, wanted):
         if cid < len(number):
             number[cid] = k
     topic = number[cids]
-    keep = (topic >= 0) & (times >= chunk.message_start_time) & \
-        (times < chunk.message_end_time + 1)
+    keep = (topic >= 0) & (times >= chunk.start_time) & (times < chunk.end_time + 1)
     by = np.flatnonzero(keep)
     by = by[np.argsort(topic[by], kind='stable')]
     topic = topic[by]
@@ -868,8 +809,8 @@ def _chunk_messages(st, chunk, wanted):
     out = []
     for a, b in zip(cut[:-1], cut[1:]):
         k = by[a:b]
-        sizes = (length[k] - _MESSAGE_FIXED).astype(np.int64)
-        out.append((int(topic[a]), times[k], sizes, _cut(buf, o[k] + _MESSAGE.size, sizes)))
+        sizes = (length[k] - mcapfile.MESSAGE_FIXED).astype(np.int64)
+        out.append((int(topic[a]), times[k], sizes, _cut(buf, o[k] + head_size, sizes)))
     return out
 
 
@@ -885,51 +826,66 @@ def _cut(buf, starts, sizes):
     return msgs.gather(buf, starts, sizes)
 
 
-def _read_indexed(r, conns):
+def _mcap_of(path):
     """
-    What ``r.messages(conns)`` yields, per topic, read a chunk at a time with numpy.
+    The one MCAP file of a rosbag2 bag whose metadata.yaml names it, or None.
+    """
+    with open(os.path.join(path, 'metadata.yaml'), encoding='utf-8') as f:
+        info = yaml.safe_load(f)['rosbag2_bagfile_information']
+    files = info.get('relative_file_paths') or []
+    if info.get('storage_identifier') != 'mcap' or len(files) != 1 or \
+            info.get('compression_mode') or info.get('compression_format'):
+        return None
+    return os.path.join(path, os.path.basename(files[0]))
 
-    The pinned rosbags reads an MCAP bag chunk by chunk, each chunk's messages
-    sorted by log time, the chunks merged by log time (ties: the earlier
-    chunk first), one Python object per message. Here each chunk's message
-    records are located through the chunk's message index, checked to be
-    every message record of the chunk (the others, schemas and channels, it
-    skips as the library does), and each topic's payloads are cut out at once
-    (one strided copy when they are evenly spaced, as a lockstep topic's are);
-    a stable sort by log time of each topic gives the library's order.
-    Tested against the library's reading.
+
+def _read_indexed(path, topics):
+    """
+    What rosbags' reader yields of ``topics``, per topic, read a chunk at a time with numpy.
+
+    rosbags reads an MCAP bag chunk by chunk, each chunk's messages sorted
+    by log time, the chunks merged by log time (ties: the earlier chunk
+    first), one Python object per message. Here the file's summary
+    (:func:`rosmotor.wire.mcapfile.read_summary`) gives its chunks; each
+    chunk's message records are located through the chunk's message index,
+    checked to be every message record of the chunk (the others, schemas and
+    channels, it skips as the library does), and each topic's payloads are
+    cut out at once (one strided copy when they are evenly spaced, as a
+    lockstep topic's are); a stable sort by log time of each topic gives the
+    library's order. Tested against the library's reading.
 
     Returns
     -------
     dict or None
         ``{topic: Messages}``; None when the bag is not a single chunked,
-        indexed MCAP file of the expected reader (then the library reads it).
+        indexed MCAP file with one channel per topic, or anything in it is
+        not as expected (then the library reads it).
     """
-    from rosbags.rosbag2.reader import DirectoryReader
-    from rosbags.rosbag2.storage_mcap import McapReader
-    d = r.storage
-    if type(d) is not DirectoryReader or len(d.storages) != 1 or \
-            d.metadata.compression_mode == 'message':
+    name = _mcap_of(path)
+    if name is None:
         return None
-    st = d.storages[0]
-    if type(st) is not McapReader or st.bio is None or not st.chunks:
-        return None
-    chans = _storage_conns(r, conns)
-    names = sorted(set(chans.values()))
-    wanted = {cid: names.index(topic) for cid, topic in chans.items()}
-    chunks = sorted(st.chunks, key=lambda c: c.chunk_start_offset)
-    starts = [c.chunk_start_offset for c in chunks]
-    if len(set(starts)) != len(starts):
-        return None
-    parts = [[] for _ in names]
-    for chunk in chunks:
-        if not any(chunk.channel_count.get(cid, 0) for cid in wanted):
-            continue
-        got = _chunk_messages(st, chunk, wanted)
-        if got is None:
+    with open(name, 'rb') as f:
+        summary = mcapfile.read_summary(f)
+        if not summary.chunks:
             return None
-        for k, times, sizes, data in got:
-            parts[k].append((times, sizes, data))
+        chans = {cid: t for cid, t in summary.channels.items() if t in topics}
+        if len(set(chans.values())) != len(chans):
+            return None
+        names = sorted(set(chans.values()))
+        wanted = {cid: names.index(topic) for cid, topic in chans.items()}
+        chunks = sorted(summary.chunks, key=lambda c: c.offset)
+        starts = [c.offset for c in chunks]
+        if len(set(starts)) != len(starts):
+            return None
+        parts = [[] for _ in names]
+        for chunk in chunks:
+            if not any(cid in chunk.index_offsets for cid in wanted):
+                continue
+            got = _chunk_messages(f, chunk, wanted)
+            if got is None:
+                return None
+            for k, times, sizes, data in got:
+                parts[k].append((times, sizes, data))
     out = {}
     for k, topic in enumerate(names):
         if not parts[k]:
@@ -976,7 +932,8 @@ def read_messages(path, topics=None):
         with suppress(Exception):
             # Anything amiss (a broken file included) is left to the library, whose
             # reading is the reference, and whose errors are reported.
-            fast = _read_indexed(r, conns)
+            if len({c.topic for c in conns}) == len(conns):
+                fast = _read_indexed(path, set(out))
         if fast is not None:
             return {topic: fast.get(topic) or Messages.of(()) for topic in out}
         lists = {topic: [] for topic in out}

@@ -18,6 +18,8 @@ CLOCK = 'rosgraph_msgs/msg/Clock'
 STRING = 'std_msgs/msg/String'
 
 _CDR_LE = b'\x00\x01\x00\x00'
+#: Where the header stamp (int32 sec, uint32 nsec) of a JointState or Clock starts.
+STAMP_AT = len(_CDR_LE)
 _NS = 1000000000
 
 
@@ -118,6 +120,9 @@ class Shape:
             len(self.consts[1]), self.n[0], len(self.consts[2]), self.n[1],
             len(self.consts[3]), self.n[2]))
         assert self.struct.size == len(data) and cuts[2][1] == len(data)
+        #: Where each double (position, velocity, effort in turn) starts in the message.
+        self.double_offsets = tuple(a + 8 * j for (a, _), k in zip(cuts, self.n)
+                                    for j in range(k))
         a, b, c = self.n
         self._slices = (slice(4, 4 + a), slice(5 + a, 5 + a + b), slice(6 + a + b, 6 + a + b + c))
         self._const_at = (0, 3, 4 + a, 5 + a + b)
@@ -336,13 +341,6 @@ def lockstep_layout(observers, active):
         out += [(est, ESTIMATE), (par, PARAMETERS)]
     return out + [('/controller/torque', torque_shape(active)),
                   ('/controller/reference', REFERENCE)]
-
-
-def clock_format():
-    """
-    The Clock's CDR as a struct format (no byte order) and its constant header.
-    """
-    return '4siI', _CDR_LE
 
 
 def measurement(stamp_ns, y):
