@@ -11,7 +11,12 @@ def cmd_compare(args):
     ``rosmotor compare BAG... --out DIR``.
     """
     from rosmotor.analysis.report import check_window, compare
+    from rosmotor.wire.baginfo import failure_note
     check_window(args.window)
+    for bag in args.bags:
+        note = failure_note(bag)
+        if note is not None:
+            print('compare: %s' % note)
     out = compare(args.bags, args.out, window_start=args.window,
                   jobs=args.jobs or os.cpu_count() or 1)
     print('compare: %d run(s) -> %s (%d figures), %s'

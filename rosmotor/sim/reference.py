@@ -11,13 +11,27 @@ import numpy as np
 from rosmotor.config import ticks
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
+from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.sim import _kernel
 from rosmotor.wire import msgs
-from rosmotor.wire.bag import BagWriter
+from rosmotor.wire.bag import BagWriter, describe_failure
 
 #: Ticks computed (and written to a bag) at a time: memory stays bounded.
 _BLOCK = 32768
+
+
+class ComponentError(RosmotorError):
+    """
+    A component (an observer plugin, most likely) raised while computing a tick.
+    """
+
+    exit_code = 1
+
+    def __init__(self, component, tick, error, dt):
+        super().__init__('%s failed at tick %d (t = %.6g s): %s' % (
+            component, tick, tick * dt, describe_failure(error)))
+        self.component, self.tick, self.error = component, tick, error
 
 
 class Trace(NamedTuple):
@@ -99,26 +113,30 @@ class _PythonRun:
         refs = np.column_stack(refs).tolist()
         active = active.tolist()
         u, y_prev, x2_prev = self.u, self.y_prev, self.x2_prev
-        error = None
+        error, where = None, 'plant'
         try:
             for k in range(k0, k1):
+                where = 'plant'
                 if k:
                     plant.advance(u)
                 y = plant.measure()
                 x1, x2 = plant.x
                 row = [y, x1, x2, 0.0]
                 est = []
-                for name, o in obs:
+                for where, o in obs:
                     if k:
                         o.advance(y_prev, u, x2_prev)
                     est.append(o.estimate(y))
                     row += est[-1]
+                where = 'controller'
                 u = ctl.torque(k, y, est[active[k - k0]], refs[k - k0])
                 row[3] = u
                 rows.append(row)
                 y_prev, x2_prev = y, x2
         except DivergenceError as e:
             error = e
+        except Exception as e:  # noqa: B902 - a plugin's fault ends the run; its ticks stay
+            error = ComponentError(where, k0 + len(rows), e, ctl.dt)
         self.u, self.y_prev, self.x2_prev = u, y_prev, x2_prev
         values = np.full((k1 - k0, 4 + 4 * len(obs)), np.nan)
         if rows:
@@ -282,8 +300,8 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
             error = tr.error
             if progress is not None:
                 progress(done, clock.n)
-    if error is not None:
-        raise error
+        if error is not None:
+            raise error     # the bag closes marked failed, with every tick computed
     return done
 
 

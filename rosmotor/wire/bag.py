@@ -620,6 +620,19 @@ def bag_holds(path, observers):
     return closed, min((counts.get(t, 0) for t in lockstep), default=0)
 
 
+def failed_bag(path, observers):
+    """
+    The complete ticks of a closed bag marked failed, or None for any other bag.
+    """
+    try:
+        if not run_info(path).get(FAILED):
+            return None
+    except (BagError, OSError):
+        return None
+    closed, n = bag_holds(path, observers)
+    return n if closed else None
+
+
 def _reader(path):
     from rosbags.rosbag2 import Reader
     if not os.path.exists(path):

@@ -15,7 +15,8 @@ import sys
 
 from rosmotor.config import dump_yaml
 from rosmotor.wire import msgs
-from rosmotor.wire.bag import BagError, read_raw, run_info, scan_stream, write_error
+from rosmotor.wire.bag import (
+    BagError, FAILED, failed_bag, read_raw, run_info, scan_stream, write_error)
 
 
 def _mcap_file(path):
@@ -52,6 +53,22 @@ def integrity(raw, dt_ns, lockstep):
                                 % (t, k, msgs.stamp_of(data), k * dt_ns))
                 break
     return n, problems, ended
+
+
+def failure_note(path):
+    """
+    One line saying that bag ``path`` is from a failed run, or None (any other bag).
+    """
+    try:
+        run = run_info(path)
+        observers = run['config']['controller']['observers']
+    except (BagError, KeyError, TypeError):
+        return None
+    n = failed_bag(path, [run['observer']] if 'replay_of' in run else observers)
+    if n is None:
+        return None
+    return ('bag %s is from a failed run (%s): it holds %d of %s planned ticks'
+            % (path, run[FAILED], n, run.get('ticks', '?')))
 
 
 def bag_info(path, stream=sys.stdout, err=None):
@@ -93,7 +110,15 @@ def bag_info(path, stream=sys.stdout, err=None):
             damage = getattr(e, 'reason', str(e))
     if raw is not None:
         n, problems, ended = integrity(raw, dt_ns, lockstep)
-        w('state:    complete (metadata.yaml and indexed MCAP)\n')
+        if run.get(FAILED):
+            code = 1
+            why = 'FAILED (the run stopped: %s)' % run[FAILED]
+            w('state:    %s; closed with the %d tick(s) computed before (metadata.yaml and '
+              'indexed MCAP)\n' % (why, n))
+            (err or sys.stderr).write('rosmotor: bag %s: %s; %d complete ticks readable\n'
+                                      % (path, why, n))
+        else:
+            w('state:    complete (metadata.yaml and indexed MCAP)\n')
         w('sim time: %.6g .. %.6g s, %d ticks of dt = %g s (%d planned)\n'
           % (0.0, (n - 1) * dt if n else 0.0, n, dt, run.get('ticks', -1)))
         w('topics:\n')

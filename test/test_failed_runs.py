@@ -1,0 +1,161 @@
+"""
+A run that fails part-way leaves a bag marked failed, holding every tick computed before.
+
+The plugin case uses a throw-away observer package, installed into a temporary
+directory that only the child processes see (PYTHONPATH), as test_plugin.py does:
+its advance() raises on the step to tick 500.
+"""
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+from rosbags.rosbag2 import Reader
+import yaml
+
+from rosmotor import config
+from rosmotor.wire import msgs
+from rosmotor.wire.bag import BagWriter, FAILED, read_raw, RUN_FILE, run_info
+from rosmotor.wire.baginfo import bag_info, failure_note
+
+OBSERVERS = ['ii_observer', 'sm_observer']
+ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+
+PLUGIN = '''
+"""An observer whose step to tick 500 raises."""
+from rosmotor.observers.base import Observer
+
+
+class BoomObserver(Observer):
+    """Holds its initial estimate; fails on the step to tick 500."""
+
+    label = 'BOOM'
+    states = ('xh1', 'xh2')
+    parameters = {}
+
+    def advance(self, y_prev, u_prev, x2_prev=None):
+        if self.k + 1 == 500:
+            raise RuntimeError('boom on the step to tick 500')
+        self.k += 1
+        return self.k
+
+    def estimate(self, y):
+        return y, 0.0, 0.4, 1.0
+'''
+
+SETUP = '''
+from setuptools import setup
+setup(name='rosmotor_boom_observer', version='0.1.0', py_modules=['boom'],
+      entry_points={'rosmotor.observers': ['boom_observer = boom:BoomObserver']})
+'''
+
+
+@pytest.fixture(scope='module')
+def plugin_env(tmp_path_factory):
+    src = tmp_path_factory.mktemp('boom_src')
+    (src / 'boom.py').write_text(textwrap.dedent(PLUGIN))
+    (src / 'setup.py').write_text(textwrap.dedent(SETUP))
+    target = tmp_path_factory.mktemp('boom') / 'site'
+    r = subprocess.run([sys.executable, '-m', 'pip', 'install', '-q', '--no-deps',
+                        '--no-build-isolation', '--disable-pip-version-check', '--target',
+                        str(target), str(src)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return dict(os.environ, PYTHONPATH=str(target))
+
+
+def _lines(text):
+    return [line for line in text.splitlines() if line.strip()]
+
+
+@pytest.mark.timeout(300)
+def test_a_plugin_that_raises_leaves_a_failed_bag_with_its_ticks(plugin_env, tmp_path):
+    bag = str(tmp_path / 'bag')
+    r = subprocess.run([ROSMOTOR, 'reference', '--observer', 'boom_observer', '--duration',
+                        '2', '--bag', bag, '--quiet'], env=plugin_env, capture_output=True,
+                       text=True, timeout=240)
+    assert r.returncode == 1, r.stderr
+    assert 'Traceback' not in r.stderr
+    assert _lines(r.stderr) == [
+        'rosmotor: reference: boom_observer failed at tick 500 (t = 0.5 s): RuntimeError: '
+        'boom on the step to tick 500; bag %s closed marked failed, with the 500 tick(s) '
+        'computed before' % bag]
+    # Every tick computed before the failure, in a bag rosbags reads.
+    raw = read_raw(bag)
+    assert [t for t, _ in raw['/clock']] == [k * 1000000 for k in range(500)]
+    assert len(raw['/boom_observer/estimate']) == 500
+    assert len(raw['/controller/torque']) == 500
+    reader = Reader(bag)
+    reader.open()
+    try:
+        assert reader.message_count == sum(len(v) for v in raw.values())
+    finally:
+        reader.close()
+    with open(os.path.join(bag, 'metadata.yaml'), encoding='utf-8') as f:
+        custom = yaml.safe_load(f)['rosbag2_bagfile_information']['custom_data']
+    why = 'boom_observer failed at tick 500 (t = 0.5 s): RuntimeError: boom on the step ' \
+          'to tick 500'
+    assert custom['rosmotor_failed'] == why
+    assert yaml.safe_load(custom['rosmotor'])[FAILED] == why
+    assert run_info(bag)[FAILED] == why
+    # bag info and compare say so, each in one line.
+    info = subprocess.run([ROSMOTOR, 'bag', 'info', bag], env=plugin_env,
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 1
+    assert _lines(info.stderr) == ['rosmotor: bag %s: FAILED (the run stopped: %s); 500 '
+                                   'complete ticks readable' % (bag, why)]
+    state = [line for line in info.stdout.splitlines() if line.startswith('state:')]
+    assert state == ['state:    FAILED (the run stopped: %s); closed with the 500 tick(s) '
+                     'computed before (metadata.yaml and indexed MCAP)' % why]
+    cmp = subprocess.run([ROSMOTOR, 'compare', bag, '--out', str(tmp_path / 'cmp'),
+                          '--window', '0.1'], env=plugin_env, capture_output=True, text=True,
+                         timeout=240)
+    notes = [line for line in cmp.stdout.splitlines() if 'failed run' in line]
+    assert notes == ['compare: bag %s is from a failed run (%s): it holds 500 of 2000 '
+                     'planned ticks' % (bag, why)], cmp.stdout + cmp.stderr
+
+
+def _tick(w, k):
+    s = k * 1000000
+    w.write('/clock', s, msgs.encode_clock(s))
+    w.write('/plant/measurement', s, msgs.measurement(s, 0.1 * k))
+
+
+@pytest.mark.timeout(60)
+def test_the_writer_closes_a_bag_marked_failed_when_its_run_raises(tmp_path):
+    bag = str(tmp_path / 'bag')
+    cfg = config.load(None, [('sim_clock.duration', 1.0)])
+    with pytest.raises(ZeroDivisionError):
+        with BagWriter(bag, OBSERVERS, {'config': cfg, 'ticks': 1000}) as w:
+            for k in range(7):
+                _tick(w, k)
+            1 / 0
+    raw = read_raw(bag)
+    assert len(raw['/clock']) == len(raw['/plant/measurement']) == 7
+    assert run_info(bag)[FAILED] == 'ZeroDivisionError: division by zero'
+    with open(os.path.join(bag, RUN_FILE), encoding='utf-8') as f:
+        assert yaml.safe_load(f)[FAILED] == 'ZeroDivisionError: division by zero'
+    assert failure_note(bag) == ('bag %s is from a failed run (ZeroDivisionError: division '
+                                 'by zero): it holds 0 of 1000 planned ticks' % bag)
+    # A run that ends well is not marked; close(failed=...) marks it by hand.
+    good, marked = str(tmp_path / 'good'), str(tmp_path / 'marked')
+    with BagWriter(good, OBSERVERS, {'config': cfg}) as w:
+        _tick(w, 0)
+    assert FAILED not in run_info(good) and failure_note(good) is None
+    w = BagWriter(marked, OBSERVERS, {'config': cfg})
+    _tick(w, 0)
+    w.close(failed='stopped by hand')
+    assert run_info(marked)[FAILED] == 'stopped by hand'
+    assert read_raw(marked)['/clock'] == read_raw(good)['/clock']
+
+
+@pytest.mark.timeout(60)
+def test_bag_info_of_a_failed_bag_exits_non_zero(tmp_path, capsys):
+    import io
+    bag = str(tmp_path / 'bag')
+    cfg = config.load(None, [('sim_clock.duration', 1.0)])
+    w = BagWriter(bag, OBSERVERS, {'config': cfg})
+    w.close(failed='a test')
+    out, err = io.StringIO(), io.StringIO()
+    assert bag_info(bag, stream=out, err=err) == 1
+    assert 'FAILED (the run stopped: a test)' in err.getvalue()
