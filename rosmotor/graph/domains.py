@@ -10,7 +10,8 @@ import os
 import random
 import tempfile
 
-from rosmotor.wire.bag import BagInUse, reserve_bag  # noqa: F401 - the launcher's
+from rosmotor.wire import bag as bag_mod
+from rosmotor.wire.bag import BagInUse  # noqa: F401 - what reserve_bag raises
 
 # Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
 DOMAIN_RANGE = range(1, 102)
@@ -142,6 +143,13 @@ class GraphDomain:
         for h in self._held:
             h.release()
         self._held = []
+
+
+def reserve_bag(path):
+    """
+    Hold the output bag of a launch; the nodes it starts may write it (see wire.bag).
+    """
+    return bag_mod.reserve_bag(path, share=True)
 
 
 def child_env(domain_id=None, base=None):

@@ -222,21 +222,23 @@ class BagReservation:
         self.release()
 
 
-def reserve_bag(path, handed_over=False):
+def reserve_bag(path, handed_over=False, share=False):
     """
     Hold the output bag ``path`` for this process, atomically.
 
     Two runs started together into the same bag both see it absent; only one
     gets the reservation, so the other is refused before anything is written.
     The reservation is an flock on ``$TMPDIR/rosmotor-bags/<hash>.lock``, a
-    file removed on :meth:`BagReservation.release`. The processes this one
-    starts learn (through :data:`HOLDER_ENV`) that it holds its bags.
+    file removed on :meth:`BagReservation.release`.
 
     Parameters
     ----------
     handed_over : bool
         Accept a bag held by the process named in :data:`HOLDER_ENV` (the
         launcher of this recorder) instead of refusing it.
+    share : bool
+        Name this process in :data:`HOLDER_ENV`, so that the processes it
+        starts from now on (a launcher's recorder) may write its bags.
 
     Raises
     ------
@@ -263,7 +265,8 @@ def reserve_bag(path, handed_over=False):
             me = str(os.getpid()).encode()
             os.ftruncate(fd, 0)
             os.pwrite(fd, me + b'\n', 0)
-            os.environ[HOLDER_ENV] = me.decode()
+            if share:
+                os.environ[HOLDER_ENV] = me.decode()
             return BagReservation(path, lock, fd)
         # Its holder removed the file between our open and our lock: open it anew.
         os.close(fd)
