@@ -277,3 +277,21 @@ def test_frame_id_of_reads_the_header_alone():
         assert msgs.frame_id_of(data) == msgs.decode_joint_state(data).frame_id == name
     with pytest.raises(msgs.DecodeError):
         msgs.frame_id_of(msgs.torque(0, 0.0, 'abc')[:14])
+
+
+@pytest.mark.timeout(60)
+def test_the_wire_format_does_not_ask_the_observer_registry():
+    """Importing the codec loads no observer; a torque's layout is learnt where it is met."""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, '-c', 'import sys; import rosmotor.wire.msgs; '
+                        'print(sorted(m for m in sys.modules if m.startswith("rosmotor.")))'],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "['rosmotor.wire', 'rosmotor.wire.msgs']"
+    data = msgs.torque(21, 1.25, 'a_plugin_of_any_name')
+    assert msgs.joint_values(data) == (21, (), (), (1.25,))
+    learnt = [s for s in msgs._BY_SIZE[len(data)] if s.decode(data) is not None]
+    assert len(learnt) == 1
+    assert msgs.joint_values(msgs.torque(22, -2.0, 'a_plugin_of_any_name')) == (
+        22, (), (), (-2.0,))

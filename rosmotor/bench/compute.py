@@ -41,6 +41,7 @@ def core_per_tick(ticks=10000):
         the first two ticks of a loop run before (in this process: loading the
         compiled code from its cache).
     """
+    from rosmotor.config import parse_schedule
     from rosmotor.core.loop import Controller, Plant
     from rosmotor.observers import registry
     from rosmotor.sim.reference import simulate, trace
@@ -55,7 +56,7 @@ def core_per_tick(ticks=10000):
     plant = Plant(cfg['plant'])
     names = list(cfg['controller']['observers'])
     observers = [(name, registry.make(name, cfg[name])) for name in names]
-    ctl = Controller(cfg['controller'])
+    ctl = Controller(cfg['controller'], parse_schedule(cfg['controller']['swap_schedule']))
     clock = time.perf_counter
     spent = dict.fromkeys(['plant'] + names + ['controller'], 0.0)
     u = y_prev = x2_prev = None

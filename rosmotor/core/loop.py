@@ -124,14 +124,23 @@ class Controller:
     A swap (scheduled or requested) takes effect at the next tick computed.
     """
 
-    def __init__(self, c):
-        from rosmotor.config import parse_schedule
+    def __init__(self, c, schedule=None):
+        """
+        ``c``: the controller's configuration; ``schedule``: its ``swap_schedule``
+        parsed, ``[(t, observer), ...]`` (rosmotor.config.parse_schedule), which
+        may be left out only when the configuration schedules no swap.
+        """
+        if schedule is None:
+            if c['swap_schedule']:
+                raise ValueError('controller.swap_schedule %r: pass it parsed as the schedule'
+                                 % c['swap_schedule'])
+            schedule = ()
         self.p = ControlParams(c['alpha1'], c['alpha2'], c['vartheta'])
         self.dt = c['dt']
         self.observers = tuple(c['observers'])
         self.active = c['active_observer']
         self.pending = None
-        self.schedule = parse_schedule(c['swap_schedule'])
+        self.schedule = [(float(t), str(name)) for t, name in schedule]
         self.profile = reference_mod.make(c['reference'], c['reference_value'],
                                           c['sines_amplitudes'], c['sines_frequencies'])
 

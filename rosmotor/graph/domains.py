@@ -10,14 +10,12 @@ import os
 import random
 import tempfile
 
+from rosmotor.nodes.env import EXIT_FOREIGN_GRAPH, ensure_localhost, LOCALHOST  # noqa: F401
 from rosmotor.wire import bag as bag_mod
 from rosmotor.wire.bag import BagInUse  # noqa: F401 - what reserve_bag raises
 
 # Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
 DOMAIN_RANGE = range(1, 102)
-LOCALHOST = 'LOCALHOST'
-# Exit code of a node that found another graph in its domain (it then stops the run).
-EXIT_FOREIGN_GRAPH = 5
 
 
 def _lock_dir():
@@ -163,13 +161,6 @@ def child_env(domain_id=None, base=None):
         env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env
-
-
-def ensure_localhost():
-    """
-    Make this process localhost-only unless the user set a range on purpose.
-    """
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', LOCALHOST)
 
 
 def _runs_dir():

@@ -15,46 +15,17 @@ import signal
 import subprocess
 import time
 
-PR_SET_PDEATHSIG = 1
+from rosmotor.nodes.env import DIE_WITH_PARENT_ENV, die_with_parent, prctl
+
 PR_SET_CHILD_SUBREAPER = 36
-# Set in a child's environment: the node asks the kernel for SIGTERM when its
-# parent dies (``ros2 run`` starts the node, so the launcher cannot ask for it).
-DIE_WITH_PARENT_ENV = 'ROSMOTOR_DIE_WITH_PARENT'
 POLL_S = 0.02
-
-
-def _prctl(option, value):
-    try:
-        import ctypes
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(option, value, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def die_with_parent(sig=signal.SIGTERM):
-    """
-    Ask the kernel to send ``sig`` to this process when its parent ends.
-    """
-    return _prctl(PR_SET_PDEATHSIG, int(sig))
-
-
-def die_with_parent_if_asked():
-    """
-    :func:`die_with_parent` when the starter asked for it through the environment.
-
-    Called by every node's ``main()``: through ``ros2 run`` the node is a
-    grandchild of the launcher, and only the node itself can make the request.
-    """
-    if os.environ.get(DIE_WITH_PARENT_ENV) == '1':
-        die_with_parent()
 
 
 def become_subreaper():
     """
     Adopt orphaned descendants (PR_SET_CHILD_SUBREAPER), so that they are reaped here.
     """
-    return _prctl(PR_SET_CHILD_SUBREAPER, 1)
+    return prctl(PR_SET_CHILD_SUBREAPER, 1)
 
 
 def _child_setup():

@@ -18,8 +18,7 @@ from std_msgs.msg import String
 from rosmotor import config as config_mod
 from rosmotor.core.loop import Clock as TickClock
 from rosmotor.core.loop import DivergenceError
-from rosmotor.graph.domains import ensure_localhost
-from rosmotor.graph.processes import die_with_parent_if_asked
+from rosmotor.nodes.env import die_with_parent_if_asked, ensure_localhost
 from rosmotor.wire.bag import BagError
 
 # Lockstep topics: reliable, and transient-local so that a node that joins late

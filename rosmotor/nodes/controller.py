@@ -10,6 +10,7 @@ NAME``): the change takes effect at the next tick and is published on
 """
 import sys
 
+from rosmotor.config import parse_schedule
 from rosmotor.core.loop import Controller, DivergenceError
 from rosmotor.nodes.base import LATCHED_QOS, RosmotorNode, run_node
 from rosmotor.wire import msgs
@@ -22,7 +23,7 @@ class ControllerNode(RosmotorNode):
 
     def __init__(self, **kwargs):
         super().__init__('controller', **kwargs)
-        self.core = Controller(self.cfg)
+        self.core = Controller(self.cfg, parse_schedule(self.cfg['swap_schedule']))
         self.next = 0
         self.y = {}
         self.est = {name: {} for name in self.core.observers}

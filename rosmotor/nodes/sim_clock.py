@@ -10,7 +10,7 @@ ticks, the recorder's progress). Pacing: as fast as possible, or
 import sys
 import time
 
-from rosmotor.graph.domains import EXIT_FOREIGN_GRAPH
+from rosmotor.nodes.env import EXIT_FOREIGN_GRAPH
 from rosmotor.nodes.base import PROGRESS_TOPIC, RosmotorNode, run_node
 from rosmotor.wire import msgs
 

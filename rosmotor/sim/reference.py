@@ -8,7 +8,7 @@ from typing import Any, NamedTuple, Tuple
 
 import numpy as np
 
-from rosmotor.config import ticks
+from rosmotor.config import parse_schedule, ticks
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
 from rosmotor.errors import RosmotorError
@@ -79,7 +79,8 @@ class Trace(NamedTuple):
 def _components(cfg):
     plant = Plant(cfg['plant'])
     obs = [(name, registry.make(name, cfg[name])) for name in cfg['controller']['observers']]
-    return plant, obs, Controller(cfg['controller'])
+    return plant, obs, Controller(cfg['controller'],
+                                  parse_schedule(cfg['controller']['swap_schedule']))
 
 
 def _selections(ctl, k0, k1, observers):

@@ -11,8 +11,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rosmotor.observers import registry
-
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 STRING = 'std_msgs/msg/String'
@@ -386,12 +384,19 @@ def reference(stamp_ns, r, dr):
 
 
 # Layouts the nodes exchange, tried first when decoding (a miss falls back to the
-# general parser, so messages from any publisher are understood).
-_KNOWN = [Shape(1), Shape(1, 1), Shape(2, names=THETA_NAMES)] + [
-    Shape(0, 0, 1, frame_id=f) for f in ('',) + registry.names()]
+# general parser, so messages from any publisher are understood). A torque's layout
+# depends on the observer's name (its frame_id): each one met joins them, up to a bound.
 _BY_SIZE = {}
-for _s in _KNOWN:
-    _BY_SIZE.setdefault(_s.struct.size, []).append(_s)
+_LEARNED_MAX = 64
+_learned = []
+
+
+def _know(shape):
+    _BY_SIZE.setdefault(shape.struct.size, []).append(shape)
+
+
+for _s in (MEASUREMENT, STATE, PARAMETERS, Shape(0, 0, 1)):
+    _know(_s)
 
 
 def joint_values(data):
@@ -403,6 +408,11 @@ def joint_values(data):
         if v is not None:
             return v
     m = decode_joint_state(data)
+    if len(_learned) < _LEARNED_MAX:
+        shape = Shape(len(m.position), len(m.velocity), len(m.effort), m.names, m.frame_id)
+        if shape.decode(data) is not None:
+            _learned.append(shape)
+            _know(shape)
     return m.stamp_ns, m.position, m.velocity, m.effort
 
 
