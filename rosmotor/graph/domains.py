@@ -10,7 +10,7 @@ import os
 import random
 import tempfile
 
-from rosmotor.nodes.env import EXIT_FOREIGN_GRAPH, ensure_localhost, LOCALHOST  # noqa: F401
+from rosmotor.nodes.env import ensure_localhost, EXIT_FOREIGN_GRAPH, LOCALHOST  # noqa: F401
 from rosmotor.wire import bag as bag_mod
 from rosmotor.wire.bag import BagInUse  # noqa: F401 - what reserve_bag raises
 

@@ -15,7 +15,7 @@ import signal
 import subprocess
 import time
 
-from rosmotor.nodes.env import DIE_WITH_PARENT_ENV, die_with_parent, prctl
+from rosmotor.nodes.env import die_with_parent, DIE_WITH_PARENT_ENV, prctl
 
 PR_SET_CHILD_SUBREAPER = 36
 POLL_S = 0.02

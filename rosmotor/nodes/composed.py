@@ -11,8 +11,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.utilities import remove_ros_args
 
 from rosmotor import config as config_mod
-from rosmotor.nodes.env import die_with_parent_if_asked, ensure_localhost
 from rosmotor.nodes.base import RosmotorNode, spin
+from rosmotor.nodes.env import die_with_parent_if_asked, ensure_localhost
 from rosmotor.wire.bag import BagError
 
 

@@ -10,8 +10,8 @@ ticks, the recorder's progress). Pacing: as fast as possible, or
 import sys
 import time
 
-from rosmotor.nodes.env import EXIT_FOREIGN_GRAPH
 from rosmotor.nodes.base import PROGRESS_TOPIC, RosmotorNode, run_node
+from rosmotor.nodes.env import EXIT_FOREIGN_GRAPH
 from rosmotor.wire import msgs
 
 # Wall seconds between two looks at the ROS graph for a foreign graph.
