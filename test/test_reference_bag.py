@@ -444,11 +444,18 @@ def test_bag_writer_writes_the_bytes_rosbags_writes(path, tmp_path, monkeypatch)
                              ('controller.swap_schedule', '1.5:sm_observer')])
     fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
     if path == 'message':
+        from rosmotor.wire import bag as bag_mod
+
         def by_message(self, layout):
+            # Each message of the packed ticks given to write() on its own.
+            packer = bag_mod._TickPacker([(0, shape) for _, shape in layout])
+
             def write(stamps, doubles):
-                for s, d in zip(stamps.tolist(), doubles.tolist()):
-                    for topic, data in _tick_records(layout, s, d):
-                        self.write(topic, s, data)
+                for k, s in enumerate(stamps.tolist()):
+                    view, at = memoryview(packer.pack(stamps[k:k + 1], doubles[k:k + 1])), 0
+                    for (topic, _), size in zip(layout, packer.sizes):
+                        self.write(topic, s, view[at + 31:at + size])
+                        at += size
             return write
         monkeypatch.setattr(BagWriter, 'ticks_writer', by_message)
     if path == 'tick':
@@ -472,21 +479,6 @@ def test_bag_writer_writes_the_bytes_rosbags_writes(path, tmp_path, monkeypatch)
     assert len(a['*.mcap']) > 3 * 2 ** 20 / 4   # several chunks (zstd takes about 4x)
     del a[RUN_FILE]
     assert a == b
-
-
-def _tick_records(layout, stamp, doubles):
-    # One tick's messages of a lockstep layout, each encoded on its own.
-    out, i = [], 0
-    for topic, shape in layout:
-        if shape is None:
-            out.append((topic, msgs.encode_clock(stamp)))
-            continue
-        parts = []
-        for n in shape.n:
-            parts.append(doubles[i:i + n])
-            i += n
-        out.append((topic, shape.encode(stamp, *parts)))
-    return out
 
 
 def test_tick_messages_are_the_nodes_messages():
