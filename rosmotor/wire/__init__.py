@@ -1,4 +1,5 @@
 """
 Bags and the wire format: CDR messages (:mod:`~rosmotor.wire.msgs`), rosbag2/MCAP
-bags (:mod:`~rosmotor.wire.bag`) and what a bag holds (:mod:`~rosmotor.wire.baginfo`).
+bags (:mod:`~rosmotor.wire.bag`, written by the MCAP writer of
+:mod:`~rosmotor.wire.mcapfile`) and what a bag holds (:mod:`~rosmotor.wire.baginfo`).
 """
