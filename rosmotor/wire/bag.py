@@ -21,6 +21,7 @@ import os
 import shutil
 import struct
 import tempfile
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import yaml
@@ -39,6 +40,8 @@ DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 _NS = 1000000000
 #: Exit code of a command or node stopped because its bag's disk is full.
 EXIT_DISK = 4
+#: ``[(topic, shape), ...]`` of a tick (:func:`rosmotor.wire.msgs.lockstep_layout`).
+Layout = List[Tuple[str, Optional[msgs.Shape]]]
 
 
 class BagError(RosmotorError):
@@ -156,7 +159,7 @@ def _yaml(data):
     return out.getvalue()
 
 
-def check_bag_path(bag):
+def check_bag_path(bag: str) -> None:
     """
     Refuse an output bag path that exists or whose parent is not a directory.
     """
@@ -203,7 +206,7 @@ class BagReservation:
         self.path, self._lock, self._fd = path, lock, fd
         self.held = fd is not None
 
-    def release(self):
+    def release(self) -> None:
         """
         Give the bag back and remove its lock file.
         """
@@ -222,7 +225,7 @@ class BagReservation:
         self.release()
 
 
-def reserve_bag(path, handed_over=False, share=False):
+def reserve_bag(path: str, handed_over: bool = False, share: bool = False) -> 'BagReservation':
     """
     Hold the output bag ``path`` for this process, atomically.
 
@@ -369,7 +372,7 @@ class BagWriter:
         (reference, graph or replay), ``observer`` and anything else worth keeping.
     """
 
-    def __init__(self, path, observers, run):
+    def __init__(self, path: str, observers: Sequence[str], run: Dict[str, Any]):
         from backports import zstd
         from rosbags.typesys import get_typestore, Stores
         self.path = path
@@ -429,7 +432,7 @@ class BagWriter:
             raise BagError('bag %s: is closed' % self.path)
         return self._w
 
-    def write(self, topic, log_time_ns, data):
+    def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
         """
         Append one serialised message.
 
@@ -445,7 +448,7 @@ class BagWriter:
         except OSError as e:
             raise self._give_up(e) from None
 
-    def tick_writer(self, layout):
+    def tick_writer(self, layout: Layout) -> Callable[[int, Sequence[float]], None]:
         """
         ``write(log_time_ns, doubles)``: a tick's messages of one fixed layout at once.
 
@@ -467,7 +470,7 @@ class BagWriter:
             many(np.array([log_time_ns], dtype=np.int64), np.asarray([doubles], dtype=float))
         return write
 
-    def ticks_writer(self, layout):
+    def ticks_writer(self, layout: Layout) -> Callable[[Any, Any], None]:
         """
         ``write(stamps, doubles)``: many ticks of one fixed layout at once.
 
@@ -491,7 +494,7 @@ class BagWriter:
                 raise self._give_up(e) from None
         return write
 
-    def close(self, failed=None):
+    def close(self, failed: Optional[str] = None) -> None:
         """
         Write the MCAP summary and metadata.yaml.
 
@@ -582,7 +585,7 @@ class BagWriter:
         self.close(failed=None if kind is None else describe_failure(error))
 
 
-def describe_failure(error):
+def describe_failure(error: BaseException) -> str:
     """
     One line for what ended a run: its own message, or its type and message.
     """
@@ -623,7 +626,7 @@ def bag_holds(path, observers):
     return closed, min((counts.get(t, 0) for t in lockstep), default=0)
 
 
-def failed_bag(path, observers):
+def failed_bag(path: str, observers: Sequence[str]) -> Optional[int]:
     """
     The complete ticks of a closed bag marked failed, or None for any other bag.
     """
