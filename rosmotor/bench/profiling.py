@@ -26,7 +26,7 @@ CATEGORIES = (
     ('CDR encode (rosmotor.wire.msgs)', lambda f, n: 'rosmotor/wire/msgs.py' in f),
     ('core math: RK4, models, checks, noise',
      lambda f, n: f.startswith('<rk4') or 'rosmotor/core/' in f or 'rosmotor/observers/' in f),
-    ('bag writing (rosbags MCAP writer)',
+    ("bag writing (rosmotor's MCAP writer, zstd)",
      lambda f, n: 'rosbags' in f or 'rosmotor/wire/bag.py' in f or 'zstd' in f or 'mcap' in f),
     ('node logic: matching by stamp, spin loop, done checks',
      lambda f, n: 'rosmotor/nodes/' in f or 'rosmotor/bench/' in f),
