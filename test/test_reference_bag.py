@@ -500,3 +500,30 @@ def test_tick_messages_are_the_nodes_messages():
              ('/controller/reference', msgs.reference(s, 1.0, 0.25)),
              ('/controller/active_observer', msgs.encode_string('sm_observer'))]
     assert tick_messages(clock, 7, v, OBSERVERS) == want
+
+
+def test_rosmotor_uses_no_private_part_of_rosbags():
+    """The bags go through rosbags' public interfaces only (typestore, Reader, Writer)."""
+    import ast
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        'rosmotor')
+    found = []
+    for folder, _, names in os.walk(root):
+        for name in names:
+            if not name.endswith('.py'):
+                continue
+            path = os.path.join(folder, name)
+            tree = ast.parse(open(path, encoding='utf-8').read())
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom) and (node.module or '').startswith(
+                        'rosbags'):
+                    mods = [node.module] + ['%s.%s' % (node.module, a.name) for a in node.names]
+                    if any('storage_' in m or '._' in m or m.endswith('Writer') and
+                           'storage' in m for m in mods):
+                        found.append('%s: from %s import ...' % (path, node.module))
+                # The state of rosbags' reader and writer that the bags once went through.
+                if isinstance(node, ast.Attribute) and node.attr in (
+                        'storage', 'storages', 'bio', 'channel_stats', 'compressor',
+                        'min_timestamp', 'max_timestamp'):
+                    found.append('%s:%d: .%s' % (path, node.lineno, node.attr))
+    assert found == []
