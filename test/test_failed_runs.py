@@ -2,14 +2,14 @@
 A run that fails part-way leaves a bag marked failed, holding every tick computed before.
 
 The plugin case uses a throw-away observer package, installed into a temporary
-directory that only the child processes see (PYTHONPATH), as test_plugin.py does:
+directory that only the child processes see (PYTHONPATH), with test/pluginutil.py:
 its advance() raises on the step to tick 500.
 """
 import os
 import subprocess
 import sys
-import textwrap
 
+from pluginutil import install, write_plugin
 import pytest
 from rosbags.rosbag2 import Reader
 import yaml
@@ -44,24 +44,13 @@ class BoomObserver(Observer):
         return y, 0.0, 0.4, 1.0
 '''
 
-SETUP = '''
-from setuptools import setup
-setup(name='rosmotor_boom_observer', version='0.1.0', py_modules=['boom'],
-      entry_points={'rosmotor.observers': ['boom_observer = boom:BoomObserver']})
-'''
-
 
 @pytest.fixture(scope='module')
 def plugin_env(tmp_path_factory):
-    src = tmp_path_factory.mktemp('boom_src')
-    (src / 'boom.py').write_text(textwrap.dedent(PLUGIN))
-    (src / 'setup.py').write_text(textwrap.dedent(SETUP))
-    target = tmp_path_factory.mktemp('boom') / 'site'
-    r = subprocess.run([sys.executable, '-m', 'pip', 'install', '-q', '--no-deps',
-                        '--no-build-isolation', '--disable-pip-version-check', '--target',
-                        str(target), str(src)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return dict(os.environ, PYTHONPATH=str(target))
+    src = write_plugin(str(tmp_path_factory.mktemp('boom_src')), 'rosmotor-boom-observer',
+                       ['boom_observer = obs:BoomObserver'], body=PLUGIN)
+    site = install([src], str(tmp_path_factory.mktemp('boom')))
+    return dict(os.environ, PYTHONPATH=site['rosmotor-boom-observer'])
 
 
 def _lines(text):
