@@ -581,8 +581,10 @@ class BagWriter:
         return self
 
     def __exit__(self, kind, error, tb):
-        # A run that raised closes its bag marked failed, keeping what it wrote.
-        self.close(failed=None if kind is None else describe_failure(error))
+        # A run that raised closes its bag marked failed, keeping what it wrote; one the
+        # user stopped (Ctrl-C, SIGTERM) is closed as it stands.
+        failed = isinstance(error, Exception)
+        self.close(failed=describe_failure(error) if failed else None)
 
 
 def describe_failure(error: BaseException) -> str:
@@ -592,8 +594,6 @@ def describe_failure(error: BaseException) -> str:
     if isinstance(error, RosmotorError):
         text = error.describe() if hasattr(error, 'describe') else str(error)
         return text or type(error).__name__
-    if isinstance(error, KeyboardInterrupt):
-        return 'interrupted'
     text = str(error)
     return type(error).__name__ + (': ' + text if text else '')
 
