@@ -6,20 +6,19 @@ A domain is held by an flock on ``$TMPDIR/rosmotor-domains/<id>.lock`` for the
 life of the holder, so two launches (or two test runs) never share one.
 """
 import fcntl
-import hashlib
 import os
 import random
 import tempfile
 
 from rosmotor.errors import RosmotorError
+from rosmotor.nodes.env import ensure_localhost, EXIT_FOREIGN_GRAPH, LOCALHOST  # noqa: F401
+from rosmotor.wire import bag as bag_mod
+from rosmotor.wire.bag import BagInUse  # noqa: F401 - what reserve_bag raises
 
 # Fast DDS maps domain ids to UDP ports; ids 1..101 stay clear of ephemeral ports.
 DOMAIN_RANGE = range(1, 102)
-LOCALHOST = 'LOCALHOST'
 #: The largest domain id Fast DDS maps to UDP ports on Linux.
 DOMAIN_MAX = 232
-# Exit code of a node that found another graph in its domain (it then stops the run).
-EXIT_FOREIGN_GRAPH = 5
 
 
 def _lock_dir():
@@ -176,34 +175,11 @@ class GraphDomain:
         self._held = []
 
 
-class BagInUse(RuntimeError):
-    """
-    Another rosmotor process on this machine is writing the same bag.
-    """
-
-
 def reserve_bag(path):
     """
-    Hold the output bag ``path`` for this process, atomically.
-
-    Two runs started together into the same ``--bag`` both see it absent; only
-    one gets the reservation, so the other is refused before any node starts.
-    Returns a lease to release when the bag is closed.
-
-    Raises
-    ------
-    BagInUse
-        If another rosmotor process holds it.
+    Hold the output bag of a launch; the nodes it starts may write it (see wire.bag).
     """
-    real = os.path.realpath(path)
-    d = os.path.join(tempfile.gettempdir(), 'rosmotor-bags')
-    os.makedirs(d, exist_ok=True)
-    key = hashlib.sha256(real.encode('utf-8', 'surrogateescape')).hexdigest()[:32]
-    fd = _try_lock(os.path.join(d, key + '.lock'))
-    if fd is None:
-        raise BagInUse('bag %s: another rosmotor run is writing it (choose a new directory)'
-                       % path)
-    return DomainLease(None, fd)
+    return bag_mod.reserve_bag(path, share=True)
 
 
 def child_env(domain_id=None, base=None):
@@ -217,13 +193,6 @@ def child_env(domain_id=None, base=None):
         env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env
-
-
-def ensure_localhost():
-    """
-    Make this process localhost-only unless the user set a range on purpose.
-    """
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', LOCALHOST)
 
 
 def _runs_dir():

@@ -13,6 +13,7 @@ import sys
 
 from rcl_interfaces.msg import SetParametersResult
 
+from rosmotor.config import parse_schedule
 from rosmotor.core.loop import Controller, DivergenceError
 from rosmotor.nodes.base import LATCHED_QOS, RosmotorNode, run_node
 from rosmotor.wire import msgs
@@ -25,7 +26,7 @@ class ControllerNode(RosmotorNode):
 
     def __init__(self, **kwargs):
         super().__init__('controller', **kwargs)
-        self.core = Controller(self.cfg)
+        self.core = Controller(self.cfg, parse_schedule(self.cfg['swap_schedule']))
         self.next = 0
         self.y = {}
         self.est = {name: {} for name in self.core.observers}

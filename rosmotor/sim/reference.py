@@ -8,16 +8,30 @@ from typing import Any, NamedTuple, Tuple
 
 import numpy as np
 
-from rosmotor.config import ticks
+from rosmotor.config import parse_schedule, ticks
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.jit import Compiled, jit_enabled, say
 from rosmotor.core.loop import check_finite, Clock, Controller, DivergenceError, Plant, run_of
+from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.wire import msgs
-from rosmotor.wire.bag import BagWriter
+from rosmotor.wire.bag import BagWriter, describe_failure
 
 #: Ticks computed (and written to a bag) at a time: memory stays bounded.
 _BLOCK = 32768
+
+
+class ComponentError(RosmotorError):
+    """
+    A component (an observer plugin, most likely) raised while computing a tick.
+    """
+
+    exit_code = 1
+
+    def __init__(self, component, tick, error, dt):
+        super().__init__('%s failed at tick %d (t = %.6g s): %s' % (
+            component, tick, tick * dt, describe_failure(error)))
+        self.component, self.tick, self.error = component, tick, error
 
 
 class Trace(NamedTuple):
@@ -65,7 +79,8 @@ class Trace(NamedTuple):
 def _components(cfg):
     plant = Plant(cfg['plant'])
     obs = [(name, registry.make(name, cfg[name])) for name in cfg['controller']['observers']]
-    return plant, obs, Controller(cfg['controller'])
+    return plant, obs, Controller(cfg['controller'],
+                                  parse_schedule(cfg['controller']['swap_schedule']))
 
 
 def _selections(ctl, k0, k1, observers):
@@ -317,8 +332,8 @@ def run_to_bag(cfg, bag, progress=None, source='reference'):
             error = tr.error
             if progress is not None:
                 progress(done, clock.n)
-    if error is not None:
-        raise error
+        if error is not None:
+            raise error     # the bag closes marked failed, with every tick computed
     return done
 
 

@@ -11,13 +11,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rosmotor.observers import registry
-
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 STRING = 'std_msgs/msg/String'
 
 _CDR_LE = b'\x00\x01\x00\x00'
+#: Where the header stamp (int32 sec, uint32 nsec) of a JointState or Clock starts.
+STAMP_AT = len(_CDR_LE)
 _NS = 1000000000
 
 
@@ -118,6 +118,9 @@ class Shape:
             len(self.consts[1]), self.n[0], len(self.consts[2]), self.n[1],
             len(self.consts[3]), self.n[2]))
         assert self.struct.size == len(data) and cuts[2][1] == len(data)
+        #: Where each double (position, velocity, effort in turn) starts in the message.
+        self.double_offsets = tuple(a + 8 * j for (a, _), k in zip(cuts, self.n)
+                                    for j in range(k))
         a, b, c = self.n
         self._slices = (slice(4, 4 + a), slice(5 + a, 5 + a + b), slice(6 + a + b, 6 + a + b + c))
         self._const_at = (0, 3, 4 + a, 5 + a + b)
@@ -338,13 +341,6 @@ def lockstep_layout(observers, active):
                   ('/controller/reference', REFERENCE)]
 
 
-def clock_format():
-    """
-    The Clock's CDR as a struct format (no byte order) and its constant header.
-    """
-    return '4siI', _CDR_LE
-
-
 def measurement(stamp_ns, y):
     """
     /plant/measurement: position [y_k].
@@ -388,12 +384,19 @@ def reference(stamp_ns, r, dr):
 
 
 # Layouts the nodes exchange, tried first when decoding (a miss falls back to the
-# general parser, so messages from any publisher are understood).
-_KNOWN = [Shape(1), Shape(1, 1), Shape(2, names=THETA_NAMES)] + [
-    Shape(0, 0, 1, frame_id=f) for f in ('',) + registry.names()]
+# general parser, so messages from any publisher are understood). A torque's layout
+# depends on the observer's name (its frame_id): each one met joins them, up to a bound.
 _BY_SIZE = {}
-for _s in _KNOWN:
-    _BY_SIZE.setdefault(_s.struct.size, []).append(_s)
+_LEARNED_MAX = 64
+_learned = []
+
+
+def _know(shape):
+    _BY_SIZE.setdefault(shape.struct.size, []).append(shape)
+
+
+for _s in (MEASUREMENT, STATE, PARAMETERS, Shape(0, 0, 1)):
+    _know(_s)
 
 
 def joint_values(data):
@@ -405,6 +408,11 @@ def joint_values(data):
         if v is not None:
             return v
     m = decode_joint_state(data)
+    if len(_learned) < _LEARNED_MAX:
+        shape = Shape(len(m.position), len(m.velocity), len(m.effort), m.names, m.frame_id)
+        if shape.decode(data) is not None:
+            _learned.append(shape)
+            _know(shape)
     return m.stamp_ns, m.position, m.velocity, m.effort
 
 
