@@ -4,7 +4,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'rosmotor'
-NODES = ('sim_clock', 'plant', 'controller', 'recorder')
+NODES = ('sim_clock', 'plant', 'controller', 'recorder', 'live')
 # rosmotor's own observers (group rosmotor.observers); any package can register more.
 OBSERVERS = {
     'ii_observer': 'rosmotor.observers.ii:IIObserver',
@@ -19,12 +19,12 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml') + glob('config/*.json')),
     ],
     # What pip must bring beside a ROS 2 install (rclpy and the messages come from ROS 2);
     # the exact versions are pinned in constraints.txt.
     install_requires=['setuptools', 'numpy', 'PyYAML', 'matplotlib', 'rosbags', 'mcap',
-                      'mcap-ros2-support', 'tqdm'],
+                      'mcap-ros2-support', 'tqdm', 'foxglove-sdk'],
     zip_safe=True,
     maintainer='rosmotor maintainers',
     maintainer_email='rosmotor@example.org',

@@ -8,6 +8,7 @@ import sys
 from rosmotor.cli.common import add_run_flags, default_bag, run_config
 from rosmotor.graph import processes
 from rosmotor.graph.launch import describe_bag, Graph
+from rosmotor.nodes.live import summary_lines
 from rosmotor.wire.bag import bag_holds
 
 
@@ -23,7 +24,8 @@ def cmd_launch(args):
     bag = args.bag or default_bag('graph', cfg)
     # Orphans of the nodes (a node whose ``ros2 run`` ended) come back here to be reaped.
     processes.become_subreaper()
-    g = Graph(cfg, bag, composed=args.composed)
+    live = parse_live(args.live)
+    g = Graph(cfg, bag, composed=args.composed, live=live)
     try:
         code = g.run(show_progress=not args.quiet)
     except Exception:
@@ -47,11 +49,36 @@ def cmd_launch(args):
     else:
         why = ', '.join(g.failed) or ('no progress' if g.stalled else 'see above')
         print('launch: run failed (%s); %s' % (why, held), file=sys.stderr)
+    if live is not None:
+        for line in summary_lines(g.live_summary()):
+            print(line, file=sys.stderr)
     if code in (0, 128 + signal.SIGINT, 128 + signal.SIGTERM):
         g.cleanup()
     elif g.workdir is not None:
         print('launch: node logs kept in %s' % g.workdir, file=sys.stderr)
     return code
+
+
+def parse_live(value):
+    """
+    ``(host, port)`` of ``--live``, or None without it.
+    """
+    if value is None:
+        return None
+    from rosmotor.nodes.live import parse_address
+    return parse_address(value)
+
+
+def add_live_flag(p):
+    """
+    ``--live [[HOST:]PORT]``: serve the run to Foxglove (launch and replay).
+    """
+    from rosmotor.nodes.live import DEFAULT_HOST, DEFAULT_PORT
+    p.add_argument('--live', nargs='?', const='%s:%d' % (DEFAULT_HOST, DEFAULT_PORT),
+                   metavar='[HOST:]PORT',
+                   help='watch the run live in Foxglove: a Foxglove WebSocket server on '
+                   'HOST:PORT (default %s:%d; another host only when given)'
+                   % (DEFAULT_HOST, DEFAULT_PORT))
 
 
 def register(sub):
@@ -65,4 +92,5 @@ def register(sub):
     p.add_argument('--from-bag', metavar='BAG',
                    help='re-run the experiment a bag recorded (flags still override)')
     p.add_argument('--quiet', action='store_true', help='no progress line')
+    add_live_flag(p)
     p.set_defaults(func=cmd_launch)

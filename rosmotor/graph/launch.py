@@ -99,10 +99,12 @@ class Graph:
         Further entries of the run description stored in the bag.
     domain : int, optional
         ROS_DOMAIN_ID of the run (default: the environment's, else a leased one).
+    live : tuple of (str, int), optional
+        Serve the run to Foxglove at this ``(host, port)`` (:mod:`rosmotor.nodes.live`).
     """
 
     def __init__(self, cfg, bag, composed=False, commands=None, stream=None,
-                 run_extra=None, domain=None):
+                 run_extra=None, domain=None, live=None):
         self.cfg, self.bag, self.composed = cfg, os.path.abspath(bag), composed
         self.commands = commands or {}
         self.stream = stream if stream is not None else sys.stderr
@@ -126,6 +128,9 @@ class Graph:
         self.wall = 0.0
         self._ros = None
         self._ros2 = False
+        self.live = live
+        self.live_file = None
+        self.live_shown = False
 
     # -- set-up -------------------------------------------------------------
     def _prepare(self):
@@ -134,8 +139,13 @@ class Graph:
         except domains.BagInUse as e:
             raise BagError(str(e))
         check_bag_path(self.bag)
+        if self.live is not None:
+            from rosmotor.nodes.live import check_address
+            check_address(*self.live)
         self._hold_domain()
         self.workdir = tempfile.mkdtemp(prefix='rosmotor-run-')
+        if self.live is not None:
+            self.live_file = os.path.join(self.workdir, 'live.json')
         stored = copy.deepcopy(self.cfg)
         stored['recorder'].update(bag='', run_file='', progress_file='')
         run = {'source': 'graph', 'observer': self.cfg['controller']['active_observer'],
@@ -167,14 +177,26 @@ class Graph:
     def _nodes(self):
         if self.composed:
             return ['composed']
-        return ['recorder', 'controller'] + list(self.cfg['controller']['observers']) + \
+        live = ['live'] if self.live is not None else []
+        return live + ['recorder', 'controller'] + list(self.cfg['controller']['observers']) + \
             ['plant', 'sim_clock']
 
     def _command(self, node):
+        cmd = self._base_command(node)
+        if self.live is not None and node in ('composed', 'live'):
+            # The view's address is no parameter: the bag must not depend on it.
+            where = '%s:%d' % self.live
+            cmd += (['--live', where, '--live-file', self.live_file] if node == 'composed'
+                    else ['--address', where, '--file', self.live_file])
+        return cmd
+
+    def _base_command(self, node):
         if node in self.commands:
             return list(self.commands[node])
         if node == 'composed':
             return [sys.executable, '-m', 'rosmotor.nodes.composed']
+        if node == 'live':
+            return [sys.executable, '-m', 'rosmotor.nodes.live']
         if self._ros2 is False:
             self._ros2 = _ros2_prefix()
         return executable(node, self._ros2)
@@ -215,6 +237,8 @@ class Graph:
         """
         An observer that ended (not by divergence) while another one runs.
         """
+        if node == 'live':
+            return True   # the view never ends the run
         observers = self.cfg['controller']['observers']
         if node not in observers or self.procs[node].returncode == 3:
             return False
@@ -311,6 +335,7 @@ class Graph:
                 return 0
             now = time.monotonic()
             if now - last_show > 0.25:
+                self._show_live()
                 done = self._progress()
                 domains.register_run(self.domain, self.bag, done)
                 if show is not None:
@@ -324,6 +349,28 @@ class Graph:
                     self.stalled = True
                     return 0
             time.sleep(0.05)
+
+    def _show_live(self):
+        """
+        Say once where the live view listens, as soon as it does.
+        """
+        if self.live_file is None or self.live_shown:
+            return
+        from rosmotor.nodes.live import read_summary
+        info = read_summary(self.live_file)
+        if info:
+            self.live_shown = True
+            self.stream.write('\nlaunch: live view on %s (Foxglove: Open connection, '
+                              'Foxglove WebSocket)\n' % info['url'])
+
+    def live_summary(self):
+        """
+        The live view's last summary (:mod:`rosmotor.nodes.live`), or None.
+        """
+        if self.live_file is None:
+            return None
+        from rosmotor.nodes.live import read_summary
+        return read_summary(self.live_file)
 
     def run(self, show_progress=True):
         """

@@ -11,34 +11,53 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.utilities import remove_ros_args
 
 from rosmotor import config as config_mod
+from rosmotor.errors import RosmotorError
 from rosmotor.graph.domains import ensure_localhost
 from rosmotor.graph.processes import die_with_parent_if_asked
 from rosmotor.nodes.base import RosmotorNode, spin
 from rosmotor.wire.bag import BagError
 
 
-def build(observers, cli_args, with_recorder=True):
+def build(observers, cli_args, with_recorder=True, live=None):
     """
     Create the graph's nodes (recorder first, clock last).
 
     The recorder is fed by the other nodes directly (their publishers hand it
     each message they publish) instead of by its subscriptions; the bag is the
-    same.
+    same. A live view (:class:`rosmotor.nodes.live.LiveView`) is handed each
+    message after the recorder.
     """
     from rosmotor.nodes.controller import ControllerNode
     from rosmotor.nodes.observer import ObserverNode
     from rosmotor.nodes.plant import PlantNode
     from rosmotor.nodes.recorder import RecorderNode
     from rosmotor.nodes.sim_clock import SimClockNode
-    RosmotorNode.local_sinks = {} if with_recorder else None
+    RosmotorNode.local_sinks = {} if with_recorder or live is not None else None
     try:
         nodes = [RecorderNode(cli_args=cli_args)] if with_recorder else []
+        if live is not None:
+            sinks = RosmotorNode.local_sinks
+            for topic in live.topics:
+                sinks[topic] = _then(sinks.get(topic), live.sink(topic))
         nodes.append(ControllerNode(cli_args=cli_args))
         nodes += [ObserverNode(name, cli_args=cli_args) for name in observers]
         nodes += [PlantNode(cli_args=cli_args), SimClockNode(cli_args=cli_args)]
     finally:
         RosmotorNode.local_sinks = None
     return nodes
+
+
+def _then(first, second):
+    """
+    One sink that calls ``first`` (if any), then ``second``.
+    """
+    if first is None:
+        return second
+
+    def both(data):
+        first(data)
+        second(data)
+    return both
 
 
 def share_time_source(nodes):
@@ -60,8 +79,12 @@ def main(args=None):
     """
     argv = sys.argv if args is None else args
     rest = remove_ros_args(argv)[1:]
-    if rest:
-        print('composed: usage: composed --ros-args --params-file FILE', file=sys.stderr)
+    live_at = live_file = None
+    if rest[:1] == ['--live'] and len(rest) in (2, 4) and rest[2:3] in ([], ['--live-file']):
+        live_at, live_file = rest[1], (rest[3] if len(rest) == 4 else None)
+    elif rest:
+        print('composed: usage: composed [--live [HOST:]PORT [--live-file FILE]] '
+              '--ros-args --params-file FILE', file=sys.stderr)
         return 2
     cli_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
     ensure_localhost()
@@ -69,11 +92,17 @@ def main(args=None):
     rclpy.init(args=argv)
     nodes = []
     code = 0
+    view = None
     try:
         files = [a for i, a in enumerate(cli_args) if i and cli_args[i - 1] == '--params-file']
         cfg = config_mod.load(files[-1] if files else None)
         observers = cfg['controller']['observers']
-        nodes = build(list(observers), cli_args)
+        if live_at is not None:
+            from rosmotor.nodes import live
+            view = live.LiveView(list(observers), *live.parse_address(live_at))
+            if live_file:
+                live.write_summary(live_file, view.summary())
+        nodes = build(list(observers), cli_args, live=view)
         share_time_source(nodes)
         recorder = nodes[0]
 
@@ -86,7 +115,7 @@ def main(args=None):
             code = max(n.exit_code for n in nodes)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (config_mod.ConfigError, BagError, OSError) as e:
+    except (config_mod.ConfigError, BagError, OSError, RosmotorError) as e:
         print('composed: %s' % e, file=sys.stderr)
         code = 2
     finally:
@@ -94,6 +123,11 @@ def main(args=None):
             n.close()
             n.destroy_node()
         rclpy.try_shutdown()
+        if view is not None:
+            if live_file:
+                from rosmotor.nodes.live import write_summary
+                write_summary(live_file, view.summary())
+            view.close()
     return code
 
 
