@@ -250,6 +250,63 @@ class LiveView:
             logging.getLogger(name).removeHandler(self.log)
 
 
+_ERRORS_SCRIPT = """// Parameter errors of %(label)s for the paper's F4: estimate minus the plant's value.
+import { Input } from "./types.ts";
+
+// plant.theta1, plant.theta2 of the configuration the layout was made from
+const THETA = [%(theta1)r, %(theta2)r];
+
+type Output = { theta1_error: number; theta2_error: number };
+
+export const inputs = ["/%(name)s/parameters"];
+export const output = "/foxglove_script/%(name)s/parameter_errors";
+
+export default function script(event: Input<"/%(name)s/parameters">): Output {
+  const p = event.message.position;
+  return { theta1_error: p[0] - THETA[0], theta2_error: p[1] - THETA[1] };
+}
+"""
+
+
+def layout(observers, cfg=None):
+    """
+    The Foxglove layout of the paper's F1-F4 as live plots (JSON text).
+
+    F1: r and x1; F2: x2 and every observer's xh2; F3: u; F4: every
+    observer's parameter errors, computed in Foxglove by a user script per
+    observer from the plant's theta1, theta2 of ``cfg`` (default: paper.yaml).
+    """
+    import foxglove.layouts as fl
+    from rosmotor import config as config_mod
+    from rosmotor.observers import registry
+    plant = (cfg or config_mod.load())['plant']
+
+    def plot(title, series):
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=v, label=lab) for v, lab in series]))
+    labels = [(o, registry.label(o)) for o in observers]
+    f1 = plot('F1: reference r and position x1', [
+        ('/controller/reference.position[0]', 'r'), ('/plant/state.position[0]', 'x1')])
+    f2 = plot('F2: velocity x2 and the estimates xh2', [('/plant/state.velocity[0]', 'x2')]
+              + [('/%s/estimate.velocity[0]' % o, 'xh2 %s' % lab) for o, lab in labels])
+    f3 = plot('F3: torque u', [('/controller/torque.effort[0]', 'u')])
+    f4 = plot('F4: parameter errors', [
+        ('/foxglove_script/%s/parameter_errors.theta%d_error' % (o, i), 'theta%d %s' % (i, lab))
+        for o, lab in labels for i in (1, 2)])
+    scripts = {'%s_parameter_errors' % o: fl.UserScript(
+        name='%s parameter errors' % lab, source_code=_ERRORS_SCRIPT % {
+            'label': lab, 'name': o, 'theta1': plant['theta1'], 'theta2': plant['theta2']})
+        for o, lab in labels}
+
+    def row(a, b):
+        return fl.SplitContainer(direction='row', items=[fl.SplitItem(content=a),
+                                                         fl.SplitItem(content=b)])
+    grid = fl.SplitContainer(direction='column', items=[
+        fl.SplitItem(content=row(f1, f2)), fl.SplitItem(content=row(f3, f4))])
+    return json.dumps(json.loads(fl.Layout(content=grid, user_scripts=scripts).to_json()),
+                      indent=2) + '\n'
+
+
 def write_summary(path, info):
     """
     Write ``info`` (JSON) to ``path`` atomically.
