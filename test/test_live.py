@@ -34,7 +34,7 @@ class Client:
     window and nobody reading.
     """
 
-    def __init__(self, port, timeout=120.0, read=True, rcvbuf=None):
+    def __init__(self, port, proc, timeout=120.0, read=True, rcvbuf=None):
         from websockets.sync.client import connect
         t_end = time.monotonic() + timeout
         while True:
@@ -46,6 +46,7 @@ class Client:
                 break
             except ConnectionRefusedError:
                 sock.close()
+                assert proc.poll() is None, 'the run ended early: %s' % (proc.communicate(),)
                 assert time.monotonic() < t_end, 'no live view on port %d' % port
                 time.sleep(0.05)
         self.addr = '%s:%d' % sock.getsockname()
@@ -99,6 +100,7 @@ class Client:
 
 
 def launch_live(tmp_path, env, port, extra=(), name='live'):
+    (tmp_path / name).mkdir()
     bag = str(tmp_path / name / 'bag')
     return bag, running(['launch', '--bag', bag, '--live', '127.0.0.1:%d' % port]
                         + RUN + list(extra), env)
@@ -193,7 +195,7 @@ def test_live_stream_is_the_bag(tmp_path, ros_env, plain_bags, mode):
     port = free_port()
     bag, run = launch_live(tmp_path, ros_env, port, ['--composed'] if mode == 'composed' else [])
     with run as p:
-        client = Client(port)
+        client = Client(port, p)
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
     assert client.closed.wait(30), 'the server did not close the connection at the end'
@@ -216,15 +218,17 @@ def test_live_stream_is_the_bag(tmp_path, ros_env, plain_bags, mode):
 @pytest.mark.timeout(400)
 def test_stalled_and_vanishing_clients_hold_nothing_back(tmp_path, ros_env, plain_bags):
     port = free_port()
+    (tmp_path / 'live').mkdir()
+    (tmp_path / 'plain').mkdir()
     bag = str(tmp_path / 'live' / 'bag')
     # Unpaced and 5 s: far more than a stalled client's socket and queue hold.
     args = ['launch', '--composed', '--bag', bag, '--live', '127.0.0.1:%d' % port,
             '--duration', '5', '--quiet']
     with running(args, ros_env) as p:
-        stalled = Client(port, read=False, rcvbuf=4096)
+        stalled = Client(port, p, read=False, rcvbuf=4096)
         stalled.ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
             {'id': c, 'channelId': c} for c in range(1, 11)]}))
-        gone = Client(port)
+        gone = Client(port, p)
         # Vanish without a close frame as soon as data flows.
         while not gone.messages and not gone.closed.is_set():
             time.sleep(0.01)
