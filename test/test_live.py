@@ -205,9 +205,11 @@ def test_live_stream_is_the_bag(tmp_path, ros_env, plain_bags, mode):
     assert_advertised_like_bag(client, bag)
     seen = assert_stream_matches_bag(client, bag)
     assert seen.get('/controller/active_observer') == 1
-    # Server time follows the sim clock: never backwards, within the run, up to its end.
+    # Server time follows the sim clock: never backwards, up to the last tick the view saw
+    # (multi-process, the view may lag behind the run and be stopped before its end).
+    clocks = [t for topic, t, _ in client.messages if topic == '/clock']
     assert client.times and client.times == sorted(client.times)
-    assert client.times[-1] == 1999000000
+    assert client.times[-1] == max(clocks) <= 1999000000
     assert 'live view on ws://127.0.0.1:%d' % port in err
     assert re.search(r'live: client \d+: 10 topic\(s\), \d+ messages offered', err), err
     # The view never changes the run.

@@ -99,7 +99,7 @@ def main(args=None):
         observers = cfg['controller']['observers']
         if live_at is not None:
             from rosmotor.nodes import live
-            view = live.LiveView(list(observers), *live.parse_address(live_at))
+            view = live.for_run(cfg, *live.parse_address(live_at))
             if live_file:
                 live.write_summary(live_file, view.summary())
         nodes = build(list(observers), cli_args, live=view)

@@ -117,9 +117,11 @@ class LiveView:
         The run's observers (decides the topics).
     host, port : str, int
         Where to listen (port 0: any free port).
+    end_ns : int, optional
+        Sim time of the run's last tick: its server time is always sent.
     """
 
-    def __init__(self, observers, host=DEFAULT_HOST, port=DEFAULT_PORT):
+    def __init__(self, observers, host=DEFAULT_HOST, port=DEFAULT_PORT, end_ns=None):
         import foxglove
         from foxglove.websocket import Capability
         self.topics = [t.name for t in msgs.topics(observers)]
@@ -137,6 +139,7 @@ class LiveView:
         self.channels_of = {}  # client -> channels subscribed at some time
         self.now = 0
         self._next_time = 0.0
+        self.end_ns = end_ns
         self.errors = 0
         self.context = foxglove.Context()
         self.channels = {}
@@ -198,7 +201,7 @@ class LiveView:
             return show
         stamp_of = msgs.stamp_of
         if topic == '/clock':
-            server, monotonic = self.server, time.monotonic
+            server, monotonic, end = self.server, time.monotonic, self.end_ns
 
             def show(data):
                 try:
@@ -208,7 +211,7 @@ class LiveView:
                     if t > self.now:
                         self.now = t
                     w = monotonic()
-                    if w >= self._next_time:
+                    if w >= self._next_time or t == end:
                         self._next_time = w + TIME_S
                         server.broadcast_time(t)
                 except Exception:  # noqa: B902 - the view never stops the run
@@ -349,10 +352,20 @@ def summary_lines(info):
     return out
 
 
-def _observers(ros_args):
+def for_run(cfg, host, port):
+    """
+    The live view of a run of configuration ``cfg``.
+    """
+    from rosmotor.core.loop import Clock
+    clock = Clock(cfg['sim_clock']['dt'], cfg['sim_clock']['duration'])
+    return LiveView(list(cfg['controller']['observers']), host, port,
+                    end_ns=clock.stamp(clock.n - 1))
+
+
+def _config(ros_args):
     from rosmotor import config as config_mod
     files = [a for i, a in enumerate(ros_args) if i and ros_args[i - 1] == '--params-file']
-    return list(config_mod.load(files[-1] if files else None)['controller']['observers'])
+    return config_mod.load(files[-1] if files else None)
 
 
 def main(args=None):
@@ -378,7 +391,8 @@ def main(args=None):
     view = None
     node = None
     try:
-        view = LiveView(_observers(ros_args), *parse_address(opts.address))
+        cfg = _config(ros_args)
+        view = for_run(cfg, *parse_address(opts.address))
     except RosmotorError as e:
         print('live: %s' % e, file=sys.stderr)
         return e.exit_code
@@ -387,7 +401,7 @@ def main(args=None):
     rclpy.init(args=argv)
     try:
         node = Node('live')
-        for t in msgs.topics(_observers(ros_args)):
+        for t in msgs.topics(cfg['controller']['observers']):
             node.create_subscription(MSG_TYPES[t.msgtype], t.name, view.sink(t.name),
                                      LATCHED_QOS if t.latched else LOCKSTEP_QOS, raw=True)
         from rclpy.experimental import EventsExecutor
