@@ -358,3 +358,21 @@ def test_layout_plots_the_papers_figures():
     assert sorted(outputs) == sorted(observers)
     assert paths['F4'] == ['%s.theta%d_error' % (outputs[o], i) for o in observers
                            for i in (1, 2)]
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+def test_replay_live_streams_the_bag(ros_env, plain_bags):
+    port = free_port()
+    bag = plain_bags['composed']
+    args = ['replay', bag, '--rate', '1', '--wait', '0', '--live', '127.0.0.1:%d' % port]
+    with running(args, ros_env) as p:
+        client = Client(port, p)
+        out, err = p.communicate(timeout=200)
+        assert p.returncode == 0, err
+    assert client.closed.wait(30)
+    assert 'replay: live view on ws://127.0.0.1:%d' % port in out
+    assert_advertised_like_bag(client, bag)
+    assert_stream_matches_bag(client, bag)
+    clocks = [t for topic, t, _ in client.messages if topic == '/clock']
+    assert client.times[-1] == max(clocks) == 1999000000

@@ -3,6 +3,7 @@
 """
 from rosmotor import config as config_mod
 from rosmotor.cli.common import UsageError
+from rosmotor.cli.launch import add_live_flag, parse_live
 
 
 def cmd_replay(args):
@@ -15,9 +16,10 @@ def cmd_replay(args):
             raise UsageError('replay --observer needs --bag OUT for what the observer '
                              'estimates')
         return replay.reestimate(args.input, args.observer, args.param, args.out_bag,
-                                 show_progress=not args.quiet)
+                                 show_progress=not args.quiet, live=parse_live(args.live))
     return replay.publish(args.input, topics=args.topic or None, rate=args.rate,
-                          show_progress=not args.quiet, wait=args.wait)
+                          show_progress=not args.quiet, wait=args.wait,
+                          live=parse_live(args.live))
 
 
 def register(sub):
@@ -41,4 +43,5 @@ def register(sub):
     r.add_argument('--bag', dest='out_bag', metavar='OUT',
                    help='bag for what the fresh observer estimates')
     r.add_argument('--quiet', action='store_true', help='no progress line')
+    add_live_flag(r)
     r.set_defaults(func=cmd_replay)

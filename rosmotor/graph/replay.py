@@ -75,11 +75,49 @@ def _spin(context, node, timeout=None):
         ex.remove_node(node)
 
 
-def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
+class _Live:
+    """
+    ``with _Live(address, cfg, observers) as show``: ``show(topic, data)`` puts a
+    message in the live view (:mod:`rosmotor.nodes.live`), or does nothing
+    without an address; the view's summary is printed at the end.
+    """
+
+    def __init__(self, address, cfg, observers):
+        self.view = None
+        if address is not None:
+            from rosmotor.nodes import live
+            run = copy.deepcopy(cfg)
+            run['controller']['observers'] = list(observers)
+            self.view = live.for_run(run, *address)
+            self.sinks = {t: self.view.sink(t) for t in self.view.topics}
+            print('replay: live view on %s' % self.view.url, flush=True)
+
+    def __enter__(self):
+        if self.view is None:
+            return lambda topic, data: None
+        sinks = self.sinks
+
+        def show(topic, data):
+            sink = sinks.get(topic)
+            if sink is not None:
+                sink(data)
+        return show
+
+    def __exit__(self, *exc):
+        if self.view is not None:
+            from rosmotor.nodes.live import summary_lines
+            info = self.view.summary()
+            self.view.close()
+            for line in summary_lines(info):
+                print(line)
+
+
+def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0, live=None):
     """
     Publish a bag's topics on the sim clock (``rate`` RTF, 0 = as fast as possible).
 
     Starts once every replayed topic has a subscriber, or after ``wait`` seconds.
+    ``live`` (``(host, port)``) also shows them in a live view.
     """
     from rclpy.duration import Duration
     from rclpy.node import Node
@@ -100,6 +138,8 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
             by_tick.setdefault(clock.tick(log_time), []).append((t, data))
 
     class Player(Node):
+        show = None
+
         def __init__(self, context):
             super().__init__('rosmotor_replay', context=context)
             self.pubs = {t: self.create_publisher(
@@ -134,11 +174,14 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
                         return due - time.monotonic()
                 for topic, data in by_tick.get(self.k, ()):
                     self.pubs[topic].publish(data)
+                    self.show(topic, data)
                 self.k += 1
             return 0.0
 
-    with _Session() as s:
+    observers = [run['observer']] if 'replay_of' in run else cfg['controller']['observers']
+    with _Session() as s, _Live(live, cfg, observers) as show:
         node = Player(s.context)
+        node.show = show
         try:
             _spin(s.context, node)
         finally:
@@ -148,9 +191,11 @@ def publish(path, topics=None, rate=0.0, show_progress=True, wait=2.0):
     return 0
 
 
-def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
+def reestimate(path, observer, params, out, show_progress=True, timeout=120.0, live=None):
     """
     Drive a fresh ``observer`` node with the recorded inputs; record its outputs.
+
+    ``live`` (``(host, port)``) shows what is recorded, tick by tick, in a live view.
 
     Returns the exit code (0 when every tick was re-estimated).
     """
@@ -180,9 +225,10 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
             'replay_of': os.path.abspath(path), 'params': list(params), 'config': stored}
 
     class Driver(Node):
-        def __init__(self, context, writer):
+        def __init__(self, context, writer, show):
             super().__init__('rosmotor_reestimate', context=context)
             self.w = writer
+            self.show = show
             self.pub = {t: self.create_publisher(MSG_TYPES[msgs.JOINT_STATE], t, LOCKSTEP_QOS)
                         for t in ('/plant/measurement', '/plant/state', '/controller/torque')}
             self.pub_clock = self.create_publisher(MSG_TYPES[msgs.CLOCK], '/clock',
@@ -213,7 +259,11 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
                 k = self.k
                 got = self.got.pop(k)
                 s = clock.stamp(k)
-                w = self.w.write
+                write, show = self.w.write, self.show
+
+                def w(topic, stamp, data):
+                    write(topic, stamp, data)
+                    show(topic, data)
                 w('/clock', s, raw['/clock'][k][1])
                 w('/plant/measurement', s, meas[k][1])
                 w('/plant/state', s, state[k][1])
@@ -237,7 +287,7 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
                                % (observer, self.k, timeout))
             return None
 
-    with _Session() as s:
+    with _Session() as s, _Live(live, new_cfg, [observer]) as show:
         try:
             cmd = executable(observer)
             if '--ros-args' not in cmd:
@@ -250,7 +300,7 @@ def reestimate(path, observer, params, out, show_progress=True, timeout=120.0):
             raise BagError('replay: %s failed to start: %s' % (observer, e))
         t0 = time.monotonic()
         writer = BagWriter(out, [observer], info)
-        node = Driver(s.context, writer)
+        node = Driver(s.context, writer, show)
         try:
             _spin(s.context, node)
         finally:
