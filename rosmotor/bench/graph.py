@@ -16,7 +16,7 @@ import time
 from rosmotor.bench import procs
 
 
-def run(duration, composed, commands=None, overrides=()):
+def run(duration, composed, commands=None, overrides=(), live=None):
     """
     Run the paper scenario through the graph for ``duration`` simulated seconds.
 
@@ -30,6 +30,8 @@ def run(duration, composed, commands=None, overrides=()):
         Passed to :class:`rosmotor.graph.launch.Graph` (e.g. to run under a profiler).
     overrides : sequence of (str, object)
         Further configuration settings.
+    live : tuple of (str, int), optional
+        Serve the run in a live view at this address (``launch --live``).
 
     Returns
     -------
@@ -48,7 +50,7 @@ def run(duration, composed, commands=None, overrides=()):
     try:
         with procs.leased_env() as (_, domain):
             g = Graph(cfg, os.path.join(tmp, 'bag'), composed=composed, commands=commands,
-                      stream=io.StringIO(), domain=domain)
+                      stream=io.StringIO(), domain=domain, live=live)
             samples = []
 
             def progress():
@@ -60,6 +62,7 @@ def run(duration, composed, commands=None, overrides=()):
             with sampler:
                 code = g.run(show_progress=False)
             wall = time.monotonic() - t0
+        live_info = g.live_summary()
         if code != 0:
             raise procs.BenchError('graph (%s) failed with exit code %d: %s\n%s' % (
                 'composed' if composed else 'multi-process', code, ', '.join(g.failed),
@@ -76,7 +79,7 @@ def run(duration, composed, commands=None, overrides=()):
     return {'ticks': n, 'wall': wall, 'steady_ticks_per_s': rate, 'halves': halves,
             'startup_s': max(0.0, wall - n / rate), 'processes': len(g.procs),
             'peak_rss_mb': {k: v / 1024.0 for k, v in sampler.peak_kb.items()},
-            'peak_rss_total_mb': sum(sampler.peak_kb.values()) / 1024.0}
+            'peak_rss_total_mb': sum(sampler.peak_kb.values()) / 1024.0, 'live': live_info}
 
 
 def steady_rate(samples, n, skip=0.1):

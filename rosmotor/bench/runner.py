@@ -5,7 +5,7 @@ import os
 import tempfile
 import time
 
-from rosmotor.bench import compute, graph, pingpong, profiling, skeleton
+from rosmotor.bench import compute, graph, live, pingpong, profiling, skeleton
 
 # Composed-skeleton variants: what each proposed change to the spin loop is worth.
 WHATIF = (
@@ -137,6 +137,13 @@ def run(plan, say=print):
         'peak RSS %.0f MB vs %.0f MB' % (short['duration'], long_['duration'], short['wall'],
                                          long_['wall'], short['peak_rss_total_mb'],
                                          long_['peak_rss_total_mb']))
+
+    lv = r['live'] = {'view': live.in_process(plan.live_ticks),
+                      'composed': live.measure(plan.live_s, True, rep)}
+    say('live', 'live view, one client subscribed to everything: %.1f us CPU per tick in '
+        'process; composed graph %.0f ticks/s without, %.0f with (%.1f %% slower)'
+        % (lv['view']['cpu_us'], lv['composed']['plain'], lv['composed']['live'],
+           100 * lv['composed']['cost']))
 
     rp = r['report'] = compute.report_time(plan.report_s, plan.extras_s)
     say('report', 'paper report at 150 s: comparison %.0f s + batch runs %.0f s = %.0f s'

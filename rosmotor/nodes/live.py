@@ -253,7 +253,7 @@ class LiveView:
             logging.getLogger(name).removeHandler(self.log)
 
 
-_ERRORS_SCRIPT = """// Parameter errors of %(label)s for the paper's F4: estimate minus the plant's value.
+_ERRORS_SCRIPT = """// F4 of the paper: parameter errors of %(label)s, estimate minus plant value.
 import { Input } from "./types.ts";
 
 // plant.theta1, plant.theta2 of the configuration the layout was made from
