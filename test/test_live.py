@@ -3,6 +3,7 @@ import filecmp
 import json
 import os
 import re
+import signal
 import socket
 import struct
 import threading
@@ -52,14 +53,15 @@ class Client:
         self.addr = '%s:%d' % sock.getsockname()
         self.ws = connect('ws://127.0.0.1:%d' % port, sock=sock, subprotocols=OFFERED,
                           proxy=None, compression=None, max_size=None,
-                          max_queue=None if read else 1, open_timeout=30)
+                          max_queue=None if read else 1, open_timeout=30,
+                          ping_interval=None)
         self.channels = {}
         self.info = None
         self.messages = []   # (topic, log_time, payload)
         self.times = []
         self.closed = threading.Event()
+        self._read_until_advertised()
         if read:
-            self._read_until_advertised()
             self.thread = threading.Thread(target=self._read, daemon=True)
             self.thread.start()
 
@@ -227,15 +229,14 @@ def test_stalled_and_vanishing_clients_hold_nothing_back(tmp_path, ros_env, plai
     args = ['launch', '--composed', '--bag', bag, '--live', '127.0.0.1:%d' % port,
             '--duration', '5', '--quiet']
     with running(args, ros_env) as p:
-        stalled = Client(port, p, read=False, rcvbuf=4096)
-        stalled.ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
-            {'id': c, 'channelId': c} for c in range(1, 11)]}))
         gone = Client(port, p)
         # Vanish without a close frame as soon as data flows.
         while not gone.messages and not gone.closed.is_set():
             time.sleep(0.01)
         gone.ws.socket.shutdown(socket.SHUT_RDWR)
         gone.ws.socket.close()
+        # Then one that subscribes to everything and never reads again.
+        stalled = Client(port, p, read=False, rcvbuf=4096)
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
     plain = str(tmp_path / 'plain' / 'bag')
@@ -245,8 +246,10 @@ def test_stalled_and_vanishing_clients_hold_nothing_back(tmp_path, ros_env, plai
     assert 'the client at %s fell behind' % stalled.addr in err
     offered = [line for line in err.splitlines() if line.startswith('live: client ')]
     assert len(offered) == 2, err
-    total = int(offered[0].split(', ')[1].split()[0])
-    assert total >= 9 * 5000   # nine lockstep topics, 5000 ticks, all offered
+    # The stalled client was offered far more than the SDK's queue (1024) and a 4 kB socket
+    # hold (the SDK may also disconnect it once its control queue is full).
+    total = max(int(line.split(', ')[1].split()[0]) for line in offered)
+    assert total > 10 * 1024, err
     stalled.ws.socket.close()
 
 
@@ -376,3 +379,20 @@ def test_replay_live_streams_the_bag(ros_env, plain_bags):
     assert_stream_matches_bag(client, bag)
     clocks = [t for topic, t, _ in client.messages if topic == '/clock']
     assert client.times[-1] == max(clocks) == 1999000000
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+def test_a_dead_view_does_not_end_the_run(tmp_path, ros_env, plain_bags):
+    from graphutil import children, cmdline
+    port = free_port()
+    bag, run = launch_live(tmp_path, ros_env, port)
+    with run as p:
+        Client(port, p).ws.close()   # the view listens: its process is up
+        view = [c for c in children(p.pid) if 'rosmotor.nodes.live' in cmdline(c)]
+        assert len(view) == 1
+        os.kill(view[0], signal.SIGKILL)
+        out, err = p.communicate(timeout=200)
+        assert p.returncode == 0, err
+    assert 'live ended (exit code -9); the run goes on without it' in err
+    assert_same_bag_files(bag, plain_bags['multi'])

@@ -30,8 +30,10 @@ DEFAULT_HOST = '127.0.0.1'
 DEFAULT_PORT = 8765
 #: The subprotocol the SDK's server speaks (the successor of foxglove.websocket.v1).
 SUBPROTOCOL = 'foxglove.sdk.v1'
-#: Wall seconds between two server-time broadcasts (a tick at most every this often).
-TIME_S = 0.05
+#: Wall seconds between two bursts of messages (and server-time broadcasts) to the server.
+FLUSH_S = 0.02
+#: Seconds the server may take to stop before its client connections are shut under it.
+STOP_S = 2.0
 # Loggers of the SDK: its per-client queue ("outbox ... full") and its client register.
 _SDK_LOGGERS = ('foxglove.websocket.connected_client.send_lossy', 'foxglove.websocket.server')
 
@@ -138,7 +140,9 @@ class LiveView:
         self.offered = {}      # client -> messages offered on closed subscriptions
         self.channels_of = {}  # client -> channels subscribed at some time
         self.now = 0
-        self._next_time = 0.0
+        self._next_flush = 0.0
+        self._pending = []
+        self._at_end = 0
         self.end_ns = end_ns
         self.errors = 0
         self.context = foxglove.Context()
@@ -187,44 +191,69 @@ class LiveView:
         ``callback(data)`` that shows one CDR message of ``topic``.
 
         It never raises and never waits: the view cannot stop or slow the run.
+        Messages are handed to the server in bursts (:meth:`flush`, every
+        :data:`FLUSH_S` of wall time, on /clock): the SDK's sending thread then
+        wakes once per burst, not once per message.
         """
         i = self.topics.index(topic)
         log = self.channels[topic].base.log
-        counts = self.counts
+        append = self._pending.append
         if topic == '/controller/active_observer':
             def show(data):
-                try:
-                    log(msgs.unpadded_string(data), self.now, None)
-                    counts[i] += 1
-                except Exception:  # noqa: B902 - the view never stops the run
-                    self.errors += 1
+                append((log, msgs.unpadded_string(data), self.now, i))
             return show
         stamp_of = msgs.stamp_of
         if topic == '/clock':
-            server, monotonic, end = self.server, time.monotonic, self.end_ns
+            monotonic, end = time.monotonic, self.end_ns
 
             def show(data):
                 try:
                     t = stamp_of(data)
-                    log(bytes(data), t, None)
-                    counts[i] += 1
-                    if t > self.now:
-                        self.now = t
-                    w = monotonic()
-                    if w >= self._next_time or t == end:
-                        self._next_time = w + TIME_S
-                        server.broadcast_time(t)
                 except Exception:  # noqa: B902 - the view never stops the run
                     self.errors += 1
+                    return
+                append((log, bytes(data), t, i))
+                if t > self.now:
+                    self.now = t
+                if monotonic() >= self._next_flush or t == end:
+                    self.flush()
             return show
+
+        end = self.end_ns
+        lockstep = len(self.topics) - 2   # not /clock, not the latched string
 
         def show(data):
             try:
-                log(bytes(data), stamp_of(data), None)
+                t = stamp_of(data)
+            except Exception:  # noqa: B902 - the view never stops the run
+                self.errors += 1
+                return
+            append((log, bytes(data), t, i))
+            if t == end:
+                # The last tick's messages go out as soon as the last of them is here.
+                self._at_end += 1
+                if self._at_end == lockstep:
+                    self.flush()
+        return show
+
+    def flush(self):
+        """
+        Hand the messages shown since the last flush to the server; send the sim time.
+        """
+        self._next_flush = time.monotonic() + FLUSH_S
+        batch = self._pending[:]
+        del self._pending[:]
+        counts = self.counts
+        for log, data, t, i in batch:
+            try:
+                log(data, t, None)
                 counts[i] += 1
             except Exception:  # noqa: B902 - the view never stops the run
                 self.errors += 1
-        return show
+        try:
+            self.server.broadcast_time(self.now)
+        except Exception:  # noqa: B902 - the view never stops the run
+            self.errors += 1
 
     def summary(self):
         """
@@ -243,12 +272,21 @@ class LiveView:
 
     def close(self):
         """
-        Broadcast the last sim time and stop the server.
+        Hand over what is pending and stop the server, within about :data:`STOP_S`.
+
+        The SDK's stop waits for every client to take its close frame; a
+        stalled client never does. After :data:`STOP_S` its connections are
+        shut down under it (the sockets of this process on the server's port).
         """
         try:
-            self.server.broadcast_time(self.now)
+            self.flush()
         finally:
-            self.server.stop()
+            stopper = threading.Thread(target=self.server.stop, daemon=True)
+            stopper.start()
+            stopper.join(STOP_S)
+            if stopper.is_alive():
+                _shut_connections(self.port)
+                stopper.join(STOP_S)
         for name in _SDK_LOGGERS:
             logging.getLogger(name).removeHandler(self.log)
 
@@ -308,6 +346,37 @@ def layout(observers, cfg=None):
         fl.SplitItem(content=row(f1, f2)), fl.SplitItem(content=row(f3, f4))])
     return json.dumps(json.loads(fl.Layout(content=grid, user_scripts=scripts).to_json()),
                       indent=2) + '\n'
+
+
+def _shut_connections(port):
+    """
+    Shut down this process's established TCP connections on local ``port``.
+    """
+    inodes = set()
+    for table in ('/proc/net/tcp', '/proc/net/tcp6'):
+        try:
+            with open(table) as f:
+                rows = f.read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            cols = row.split()
+            # local address, state 01 = ESTABLISHED, inode
+            if int(cols[1].rsplit(':', 1)[1], 16) == port and cols[3] == '01':
+                inodes.add(cols[9])
+    for fd in os.listdir('/proc/self/fd'):
+        try:
+            link = os.readlink('/proc/self/fd/' + fd)
+        except OSError:
+            continue
+        if link.startswith('socket:[') and link[8:-1] in inodes:
+            s = socket.socket(fileno=int(fd))
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            finally:
+                s.detach()
 
 
 def write_summary(path, info):
@@ -408,7 +477,9 @@ def main(args=None):
         ex = EventsExecutor()
         ex.add_node(node)
         while rclpy.ok():
-            ex.spin_once(timeout_sec=0.5)
+            ex.spin_once(timeout_sec=FLUSH_S)
+            if time.monotonic() >= view._next_flush:
+                view.flush()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
