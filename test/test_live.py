@@ -54,7 +54,7 @@ class Client:
         self.ws = connect('ws://127.0.0.1:%d' % port, sock=sock, subprotocols=OFFERED,
                           proxy=None, compression=None, max_size=None,
                           max_queue=None if read else 1, open_timeout=30,
-                          ping_interval=None)
+                          ping_interval=None).__enter__()
         self.channels = {}
         self.info = None
         self.messages = []   # (topic, log_time, payload)

@@ -100,13 +100,11 @@ class _SdkLog(logging.Handler):
 
     def emit(self, record):
         text = record.getMessage()
-        for key, into in (('outbox for client ', None), ('Registered client ', 'reg')):
-            if text.startswith(key):
-                addr = text[len(key):].split()[0]
-                if into is None:
-                    self.full[addr] = self.full.get(addr, 0) + 1
-                else:
-                    self.registered.append(addr)
+        if text.startswith('outbox for client '):
+            addr = text.split()[3]
+            self.full[addr] = self.full.get(addr, 0) + 1
+        elif text.startswith('Registered client '):
+            self.registered.append(text.split()[2])
 
 
 class LiveView:
