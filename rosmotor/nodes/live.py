@@ -405,8 +405,9 @@ def summary_lines(info):
     if not info:
         return ['live: the view wrote no summary']
     clients = info.get('clients', [])
-    out = ['live: %s served %d messages to %d subscribed client(s) (%d connection(s))'
-           % (info['url'], info['messages'], len(clients), len(info.get('connections', [])))]
+    out = ['live: %s: %d messages handed to the server; %d client(s) subscribed, '
+           '%d connection(s)' % (info['url'], info['messages'], len(clients),
+                                 len(info.get('connections', [])))]
     for c in clients:
         out.append('live: client %d: %d topic(s), %d messages offered' % (
             c['id'], len(c['channels']), c['offered']))
