@@ -123,13 +123,13 @@ def ratios(r):
         # The goal is on the tick rate; the view's own CPU against the plain tick says
         # the same where the machine's load makes the two rates noisy.
         share = lv['view']['cpu_us'] * rate['composed'] / 1e6
-        out += [
-            ('live_rate', 'live view: tick rate with / without, composed, one client',
-             lv['composed']['live'] / lv['composed']['plain'], '>= 0.9',
-             lv['composed']['live'] >= 0.9 * lv['composed']['plain']),
-            ('live_cpu_share', "live view: its CPU per tick / the composed product's tick",
-             share, '<= 0.1', share <= 0.1),
-        ]
+        c = lv.get('composed')
+        if c:
+            out.append(('live_rate', 'live view: tick rate with / without, composed, one '
+                        'client', c['live'] / c['plain'], '>= 0.9',
+                        c['live'] >= 0.9 * c['plain']))
+        out.append(('live_cpu_share', "live view: its CPU per tick / the composed product's "
+                    'tick', share, '<= 0.1', share <= 0.1))
     return out
 
 
@@ -232,16 +232,17 @@ def rows(r):
                     '%.0f us' % (1e6 / m['steady_ticks_per_s'])))
     lv = r.get('live')
     if lv:
-        v, c = lv['view'], lv['composed']
+        v, c = lv['view'], lv.get('composed')
         out.append(('live view alone: %d messages per tick to one subscribed client'
                     % v['messages_per_tick'], 'in process',
                     '%.1f us CPU per tick (SDK threads included), %.1f us wall'
                     % (v['cpu_us'], v['wall_us']), '%.1f us' % v['cpu_us']))
-        out.append(('composed graph with `--live`, one client subscribed to everything, %g s'
-                    % c['duration'], '1 process', '%.0f ticks/s (without: %.0f ticks/s); '
-                    'client got %d of %d messages offered' % (
-                        c['live'], c['plain'], c['received'], c['offered']),
-                    '%.0f us' % (1e6 / c['live'])))
+        if c:
+            out.append(('composed graph with `--live`, one client subscribed to everything, '
+                        '%g s' % c['duration'], '1 process', '%.0f ticks/s (without: %.0f '
+                        'ticks/s); client got %d of %d messages offered' % (
+                            c['live'], c['plain'], c['received'], c['offered']),
+                        '%.0f us' % (1e6 / c['live'])))
     from rosmotor.analysis.report import PAPER_EXTRAS_DURATION
     rp = r['report']
     out.append(('paper report: comparison of the %d bags (read, metrics, figures)'

@@ -138,12 +138,13 @@ def run(plan, say=print):
                                          long_['wall'], short['peak_rss_total_mb'],
                                          long_['peak_rss_total_mb']))
 
-    lv = r['live'] = {'view': live.in_process(plan.live_ticks),
-                      'composed': live.measure(plan.live_s, True, rep)}
+    lv = r['live'] = {'view': live.in_process(plan.live_ticks)}
     say('live', 'live view, one client subscribed to everything: %.1f us CPU per tick in '
-        'process; composed graph %.0f ticks/s without, %.0f with (%.1f %% slower)'
-        % (lv['view']['cpu_us'], lv['composed']['plain'], lv['composed']['live'],
-           100 * lv['composed']['cost']))
+        'process' % lv['view']['cpu_us'])
+    if plan.live_s > 0:
+        c = lv['composed'] = live.measure(plan.live_s, True, rep)
+        say('live', 'composed graph with the live view: %.0f ticks/s without, %.0f with'
+            % (c['plain'], c['live']))
 
     rp = r['report'] = compute.report_time(plan.report_s, plan.extras_s)
     say('report', 'paper report at 150 s: comparison %.0f s + batch runs %.0f s = %.0f s'
