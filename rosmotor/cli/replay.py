@@ -3,6 +3,7 @@
 """
 from rosmotor import config as config_mod, signals
 from rosmotor.cli.common import UsageError
+from rosmotor.cli.launch import add_live_flag, parse_live
 
 
 def cmd_replay(args):
@@ -18,12 +19,14 @@ def cmd_replay(args):
         try:
             with signals.stop_on_sigterm():
                 return replay.reestimate(args.input, args.observer, args.param, args.out_bag,
-                                         show_progress=not args.quiet)
+                                         show_progress=not args.quiet,
+                                         live=parse_live(args.live))
         except KeyboardInterrupt as e:
             from rosmotor.cli.reference import stopped
             return stopped('replay', e, args.out_bag, [args.observer])
     return replay.publish(args.input, topics=args.topic or None, rate=args.rate,
-                          show_progress=not args.quiet, wait=args.wait)
+                          show_progress=not args.quiet, wait=args.wait,
+                          live=parse_live(args.live))
 
 
 def register(sub):
@@ -48,4 +51,5 @@ def register(sub):
     r.add_argument('--bag', dest='out_bag', metavar='OUT',
                    help='bag for what the fresh observer estimates')
     r.add_argument('--quiet', action='store_true', help='no progress line')
+    add_live_flag(r)
     r.set_defaults(func=cmd_replay)
