@@ -444,9 +444,8 @@ def main(args=None):
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
-    from rosmotor.graph.domains import ensure_localhost
-    from rosmotor.graph.processes import die_with_parent_if_asked
     from rosmotor.nodes.base import LATCHED_QOS, LOCKSTEP_QOS, MSG_TYPES
+    from rosmotor.nodes.env import die_with_parent_if_asked, ensure_localhost
     argv = sys.argv if args is None else args
     p = argparse.ArgumentParser(prog='live', description=__doc__.strip().splitlines()[0])
     p.add_argument('--address', default='%s:%d' % (DEFAULT_HOST, DEFAULT_PORT),
