@@ -65,10 +65,6 @@ def _lines(text):
     return [line for line in text.splitlines() if line.strip()]
 
 
-@pytest.mark.xfail(strict=True, reason='the one-tick loop merged from main (sim/reference.py '
-                   '_Run) lets a plugin step\'s exception out of its block: the block\'s '
-                   'ticks are lost and reference prints a traceback; the bag is still '
-                   'closed marked failed')
 @pytest.mark.timeout(300)
 def test_a_plugin_that_raises_leaves_a_failed_bag_with_its_ticks(plugin_env, tmp_path):
     bag = str(tmp_path / 'bag')

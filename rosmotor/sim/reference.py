@@ -11,7 +11,8 @@ import numpy as np
 from rosmotor.config import parse_schedule, ticks
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.jit import Compiled, jit_enabled, say
-from rosmotor.core.loop import check_finite, Clock, Controller, DivergenceError, Plant, run_of
+from rosmotor.core.loop import (check_finite, Clock, Controller, DivergenceError, Plant, run_of,
+                                tick_of)
 from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.wire import msgs
@@ -145,7 +146,7 @@ class _Run:
 
     def __init__(self, plant, obs, ctl, compiled=True):
         self.plant, self.obs, self.ctl = plant, obs, ctl
-        steps = [o.step_function() for _, o in obs]
+        self.steps = steps = [o.step_function() for _, o in obs]
         self.fn = _compiled_run(steps, obs, plant, ctl) if compiled else run_of(steps)
         self.xs = tuple(o.state for _, o in obs)
         self.ps = _pairs([o.p for _, o in obs])
@@ -159,16 +160,61 @@ class _Run:
         plant, m = self.plant, k1 - k0
         draws = plant.noise.draws(m)
         out = np.full((m, 4 + 4 * len(self.obs)), np.nan)
-        with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
-            k, code = self.fn(k0, k1, plant.state, plant.p, draws, plant.noise.amplitude,
-                              plant.noise.kind, self.xs, self.ps, self.ests, self.held,
-                              np.ascontiguousarray(active, dtype=np.int64), refs[0], refs[1],
-                              refs[2], self.ctl.p, plant.dt, plant.substeps, out)
+        active = np.ascontiguousarray(active, dtype=np.int64)
+        args = (plant.state, plant.p, draws, plant.noise.amplitude, plant.noise.kind, self.xs,
+                self.ps, self.ests, self.held, active, refs[0], refs[1], refs[2], self.ctl.p,
+                plant.dt, plant.substeps)
+        start = self._states()
+        try:
+            with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
+                k, code = self.fn(k0, k1, *args, out)
+        except Exception as e:  # noqa: B902 - a plugin's fault ends the run; its ticks stay
+            # A tick's last column (the last observer's th2) is written last: the rows
+            # that have it are the ticks done.
+            done = int(np.argmax(np.isnan(out[:, -1]))) if np.isnan(out[:, -1]).any() else m
+            out[done:] = np.nan
+            who = self._culprit(e) or self._replay(start, k0, done, args) or 'the loop'
+            return out, done, ComponentError(who, k0 + done, e, plant.dt)
         if code < 0:
             return out, m, None
         error = self._error(k, code, out[k - k0])
         out[k - k0:] = np.nan
         return out, k - k0, error
+
+    def _culprit(self, error):
+        # The observer whose own function raised (from the traceback), else the loop.
+        codes = {}
+        for name, o in self.obs:
+            for fn in (type(o).advance_state, type(o).output):
+                code = getattr(fn, '__code__', None)
+                if code is not None:
+                    codes[code] = name
+        tb, found = error.__traceback__, None
+        while tb is not None:
+            found = codes.get(tb.tb_frame.f_code, found)
+            tb = tb.tb_next
+        return found
+
+    def _states(self):
+        # Copies of every state the run changes in place (to replay a failed block).
+        return [a.copy() for a in (self.plant.state, self.held) + self.xs + self.ests]
+
+    def _replay(self, start, k0, done, args):
+        # Compiled code raised, with no Python frame to name: replay the block from its
+        # start to the failing tick, then that tick in Python, whose traceback names it.
+        for a, b in zip((self.plant.state, self.held) + self.xs + self.ests, start):
+            a[:] = b
+        scratch = np.full((done + 1, 4 + 4 * len(self.obs)), np.nan)
+        try:
+            with np.errstate(all='ignore'):
+                self.fn(k0, k0 + done, *args, scratch)
+                j = done
+                tick_of(self.steps)(k0 + j, *args[:2], args[2][j], *args[3:9], args[9][j],
+                                    args[10][j], args[11][j], args[12][j], *args[13:],
+                                    scratch[j])
+        except Exception as e:  # noqa: B902 - the same fault, now with its frames
+            return self._culprit(e)
+        return None
 
     def _error(self, k, code, row):
         # The DivergenceError of the run's code at tick k (the values are where it left them).
