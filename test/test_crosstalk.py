@@ -70,10 +70,27 @@ def _assert_prefix_of(ref, bag, n):
     """
     The first ``n`` ticks of every lockstep topic of ``bag`` are those of ``ref``.
     """
-    ra, rb = read_raw(ref), read_raw(bag)
-    for topic in ('/clock', '/plant/state', '/plant/measurement', '/controller/torque'):
+    topics = ('/clock', '/plant/state', '/plant/measurement', '/controller/torque')
+    ra, rb = read_raw(ref, topics), read_raw(bag, topics)
+    for topic in topics:
         assert len(rb[topic]) == n, topic
         assert rb[topic] == ra[topic][:n], '%s holds a message of another graph' % topic
+
+
+def _first_to_end(procs, timeout):
+    """The first of ``procs`` (Popens) to end."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for q in procs:
+            if q.poll() is not None:
+                return q
+        time.sleep(0.05)
+    raise AssertionError('neither the run nor the foreign graph ended within %.0f s' % timeout)
+
+
+# Sim seconds: long enough that a foreign graph still starting up on a loaded machine
+# looks for other graphs while this one runs. Neither outcome runs it to the end.
+LONG = 120
 
 
 @pytest.mark.timeout(300)
@@ -86,18 +103,21 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
     A lone node started by hand (multi-process case) is seen by the clock and
     the run stops. A whole foreign graph (composed case) has its own clock,
     which also looks for another graph before its first tick: whichever clock
-    sees the other first stops. Either way the bag holds only this graph's ticks.
+    sees the other first stops. When the foreign one refuses, this run is then
+    stopped by SIGTERM, as a user would stop it. Either way the bag holds only
+    this graph's ticks.
     """
     ref, bag = str(tmp_path / 'ref'), str(tmp_path / 'g')
-    rosmotor(['reference', '--bag', ref, '--duration', '30', '--quiet'], ros_env)
-    p = start(['launch', '--bag', bag, '--duration', '30', '--quiet'] + mode, ros_env)
+    rosmotor(['reference', '--bag', ref, '--duration', str(LONG), '--quiet'], ros_env)
+    p = start(['launch', '--bag', bag, '--duration', str(LONG), '--quiet'] + mode, ros_env)
     intruder = None
     try:
         wait_for_ticks(p, 1000)
         intruder = _foreign(ros_env, tmp_path, foreign)
+        refused = _first_to_end([p, intruder], 200) is intruder
+        if refused:
+            p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=120)
-        if p.returncode == 0 and foreign == 'composed':
-            intruder.wait(timeout=60)
     finally:
         for q in (p, intruder):
             if q is not None and q.poll() is None:
@@ -107,17 +127,20 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
     run = Run(bag)   # closed, and what it holds is said
     n = len(run.raw['/clock'])
     _assert_prefix_of(ref, bag, n)
+    assert 1000 <= n < LONG * 1000
+    assert 'holds %d complete ticks' % n in err, err
     found = 'another graph runs in ROS_DOMAIN_ID=%s' % ros_env['ROS_DOMAIN_ID']
-    if p.returncode == 0 and foreign == 'composed':
+    if refused:
         # The foreign clock saw this graph before its first tick and refused to start.
-        assert intruder.returncode == EXIT_FOREIGN_GRAPH
-        assert found in (tmp_path / 'foreign.log').read_text()
-        assert n == 30000
+        log = (tmp_path / 'foreign.log').read_text()
+        assert foreign == 'composed', log
+        assert intruder.returncode == EXIT_FOREIGN_GRAPH, log
+        assert found in log
+        assert p.returncode == 128 + signal.SIGTERM, err
+        assert 'launch: stopped at tick' in err, err
         return
     assert p.returncode == 1, err
     assert found in err, err
-    assert 1000 <= n < 30000
-    assert 'holds %d complete ticks' % n in err, err
 
 
 @pytest.mark.timeout(60)

@@ -67,13 +67,16 @@ class Cluster:
         log.close()
         return p
 
-    def add_worker(self, wrap=()):
-        """Start one more worker (under the command ``wrap``); its Popen once it has joined."""
+    def add_worker(self, wrap=(), preload=None):
+        """
+        Start one more worker (under the command ``wrap``, with the ``--preload`` file
+        ``preload``); its Popen once it has joined.
+        """
         n = len(self.workers) + 1
         p = self._start('worker%d' % n, [
             'worker', self.address, '--host', '127.0.0.1', '--no-dashboard', '--no-nanny',
-            '--nworkers', '1', '--nthreads', '1', '--name', 'w%d-%d' % (n, os.getpid())],
-            wrap)
+            '--nworkers', '1', '--nthreads', '1', '--name', 'w%d-%d' % (n, os.getpid())]
+            + (['--preload', str(preload)] if preload else []), wrap)
         self.procs.append(p)
         self.workers.append(p)
         _wait(lambda: self.n_workers() >= len([w for w in self.workers if w.poll() is None]),
@@ -360,14 +363,53 @@ def test_bad_scheduler_address_is_one_line(tmp_path, command, address):
     assert not (tmp_path / 'out').exists()
 
 
+# A worker preload that lets two batch chunks through, then holds every later one
+# until the file ``open`` appears in the gate folder: the sweep cannot finish before the
+# test has killed the scheduler, however fast the runs are.
+GATE = """\
+import os
+import time
+
+import rosmotor.sim.batch as batch
+
+GATE = %r
+# The worker imports a preload more than once (and from a copy): wrap only once.
+_run_chunk = getattr(batch, '_ungated_run_chunk', batch.run_chunk)
+batch._ungated_run_chunk = _run_chunk
+_calls = [0]
+
+
+def run_chunk(*args, **kw):
+    _calls[0] += 1
+    if _calls[0] > 2:
+        open(os.path.join(GATE, 'held'), 'w').close()
+        deadline = time.monotonic() + 240
+        while not os.path.exists(os.path.join(GATE, 'open')) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    return _run_chunk(*args, **kw)
+
+
+batch.run_chunk = run_chunk
+"""
+
+
 @pytest.fixture
 def own_cluster(tmp_path):
-    """A scheduler and one worker of this test's own (the test kills the scheduler)."""
+    """
+    A scheduler and one worker of this test's own (the test kills the scheduler).
+
+    The worker holds every batch chunk after its second until ``own_cluster.gate``
+    holds a file ``open``.
+    """
     c = Cluster(str(tmp_path / 'dask'))
+    c.gate = tmp_path / 'gate'
+    c.gate.mkdir()
+    (c.gate / 'gate.py').write_text(GATE % str(c.gate))
     try:
-        c.add_worker()
+        c.add_worker(preload=c.gate / 'gate.py')
         yield c
     finally:
+        (c.gate / 'open').touch()
         c.close()
 
 
@@ -395,9 +437,11 @@ def test_scheduler_killed_mid_sweep_keeps_the_finished_runs(own_cluster, tmp_pat
     p = _rosmotor_bg(args + ['--out', str(tmp_path / 'cl'), '--jobs', '12', '--scheduler',
                              own_cluster.address])
     try:
-        _wait(lambda: own_cluster.tasks_done() >= 2, 200, 'two chunks done')
+        _wait(lambda: (own_cluster.gate / 'held').exists() and own_cluster.tasks_done() >= 2,
+              200, 'two chunks done and the third held')
         own_cluster.kill_scheduler()
     finally:
+        (own_cluster.gate / 'open').touch()
         out, err = _finish(p, 120)
     assert p.returncode == 2, err
     lines = err.strip().splitlines()
