@@ -118,6 +118,29 @@ def test_compiled_path_can_be_switched_off(monkeypatch):
     assert not c.is_compiled and c.fn is models.control
 
 
+@pytest.mark.timeout(120)
+def test_fixed_type_calls_skip_typing_and_keep_the_floats():
+    """
+    A node's step, called each tick with the types of its first call, goes to the
+    compiled code of that signature; parameters holding ints are compiled apart.
+    """
+    from rosmotor.core.loop import compiled
+    p = models.ControlParams(0.49, 1.4, 100.0)
+    c = compiled(models.control, 'the controller', p, fixed_types=True)
+    rng = random.Random(3)
+    cases = [tuple(rng.uniform(-2.0, 2.0) for _ in range(7)) for _ in range(50)]
+    assert c(*cases[0], p) == models.control(*cases[0], p)
+    assert not hasattr(c.fn, 'signatures')     # the compiled code itself, not the dispatcher
+    for args in cases:
+        assert c(*args, p) == models.control(*args, p)
+    q = models.ControlParams(1, 2, 100)         # ints: numba types them otherwise
+    d = compiled(models.control, 'the controller', q, fixed_types=True)
+    assert d is not c
+    for args in cases:
+        assert d(*args, q) == models.control(*args, q)
+    assert compiled(models.control, 'the controller', p) is not c   # a caller of any types
+
+
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize('f, n, m, p', CASES[:3], ids=lambda c: getattr(c, '__name__', ''))
 def test_components_step_as_rk4(f, n, m, p):

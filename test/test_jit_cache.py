@@ -153,3 +153,36 @@ def test_a_cache_that_cannot_be_written_or_read_never_stops_a_run(tree, tmp_path
     lines = [ln for ln in err.splitlines() if 'compiled cache' in ln]
     assert lines and all('cannot be read' in ln for ln in lines), err
     assert 'Traceback' not in err
+
+
+_NAMES = r"""
+from rosmotor import config
+from rosmotor.core import models
+from rosmotor.core.integrate import rk4_of
+from rosmotor.observers import registry
+from rosmotor.sim import reference
+cfg = config.load(None, [('controller.observers', ['ii_observer', 'sm_observer',
+                                                    'ekf_observer'])])
+plant, obs, ctl = reference._components(cfg)
+steps = [o.step_function() for _, o in obs]
+print(rk4_of(models.sm_f_true).__qualname__, rk4_of(models.sm_f_own).__qualname__,
+      reference.run_of(steps).__qualname__, reference.run_of(steps[::-1]).__qualname__,
+      *(s.__qualname__ for s in steps))
+"""
+
+
+@pytest.mark.timeout(120)
+def test_closures_of_one_factory_are_named_by_what_they_close_over():
+    """
+    Two bodies never share a compiled name (numba's symbol = name, counter, types).
+
+    The RK4 of each model, the step of each observer and the run of each set of
+    steps have names of their own, and the same names in every process: a
+    process that loads code cached by two others then links each body to itself.
+    """
+    names = [subprocess.run([sys.executable, '-c', _NAMES], capture_output=True, text=True,
+                            check=True, timeout=100).stdout.split() for _ in range(2)]
+    assert names[0] == names[1]
+    assert len(set(names[0])) == len(names[0]) == 7
+    assert all(n.startswith(('rk4_of.<locals>.rk4_', 'run_of.<locals>.run_',
+                             'observer_step_of.<locals>.step_')) for n in names[0])

@@ -6,6 +6,8 @@ import pytest
 
 from rosmotor import config
 from rosmotor.core import reference as reference_mod
+from rosmotor.core.loop import compiled, plant_step
+from rosmotor.core.models import control
 from rosmotor.core.noise import Noise
 from rosmotor.observers import registry
 from rosmotor.sim import reference
@@ -94,7 +96,12 @@ def test_divergence_is_named_as_the_python_loop_names_it(overrides, monkeypatch)
 
 @pytest.mark.timeout(300)
 def test_an_observer_numba_cannot_compile_takes_the_python_loop(monkeypatch, capfd):
-    """An observer numba refuses (a plain-Python plugin): the same numbers, one line naming it."""
+    """
+    An observer numba refuses (a plain-Python plugin): the same numbers, one line naming it.
+
+    Only that observer runs in Python: the tick calls the others', the plant's and
+    the control law's compiled steps.
+    """
     cfg = _cfg(0.5, ('plant.noise', 3e-4), ('controller.active_observer', 'sm_observer'))
     fast = reference.trace(cfg)
     real = registry.get('sm_observer').output
@@ -109,7 +116,13 @@ def test_an_observer_numba_cannot_compile_takes_the_python_loop(monkeypatch, cap
     lines = [ln for ln in err.splitlines() if 'runs in Python' in ln]
     assert len(lines) == 1 and 'observer sm_observer' in lines[0], err
     assert 'numba cannot compile it (' in lines[0]
-    assert not _run_of(cfg).is_compiled
+    run = _run_of(cfg)
+    assert not run.is_compiled and run.fn is not run.py_func
+    plant, obs, ctl = reference._components(cfg)
+    steps = dict((name, o.compiled_step()) for name, o in obs)
+    assert steps['ii_observer'].is_compiled and not steps['sm_observer'].is_compiled
+    assert compiled(plant_step, 'the plant', plant.p, fixed_types=True).is_compiled
+    assert compiled(control, 'the controller', ctl.p, fixed_types=True).is_compiled
     _same(reference.trace(cfg), fast)
     assert 'runs in Python' not in capfd.readouterr().err     # once per run (and process)
 

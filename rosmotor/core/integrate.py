@@ -11,9 +11,30 @@ from typing import Any, Callable, Dict, Sequence, Tuple
 
 import numpy as np
 
-from rosmotor.core.jit import jitable
+from rosmotor.core.jit import compiled_as, distinct, jitable
 
 _RK4: Dict[Callable, Callable] = {}
+
+
+def _same_array(x: Any) -> Any:
+    return x
+
+
+def _new_array(x: Any) -> Any:
+    return np.empty(len(x))
+
+
+@compiled_as(_same_array)
+def _working(x: Any) -> Any:
+    # The state RK4 works on: compiled, the array itself; in Python, its values as
+    # floats (arithmetic on numpy's scalars is several times slower).
+    return x.tolist() if hasattr(x, 'tolist') else list(x)
+
+
+@compiled_as(_new_array)
+def _scratch(x: Any) -> Any:
+    # The stage state: compiled, a new array; in Python, a list of floats.
+    return x.tolist() if hasattr(x, 'tolist') else list(x)
 
 
 def rk4_of(f: Callable) -> Callable:
@@ -44,23 +65,26 @@ def rk4_of(f: Callable) -> Callable:
         h = dt / substeps
         h2 = 0.5 * h
         h6 = h / 6.0
-        s = np.empty(len(x))
+        w = _working(x)
+        s = _scratch(x)
         for i in range(substeps):
             t = t0 + i * h
-            a = f(t, x, u, p)
+            a = f(t, w, u, p)
             for j in range(len(a)):
-                s[j] = x[j] + h2 * a[j]
+                s[j] = w[j] + h2 * a[j]
             b = f(t + h2, s, u, p)
             for j in range(len(a)):
-                s[j] = x[j] + h2 * b[j]
+                s[j] = w[j] + h2 * b[j]
             c = f(t + h2, s, u, p)
             for j in range(len(a)):
-                s[j] = x[j] + h * c[j]
+                s[j] = w[j] + h * c[j]
             d = f(t + h, s, u, p)
             for j in range(len(a)):
-                x[j] = x[j] + h6 * (a[j] + 2.0 * b[j] + 2.0 * c[j] + d[j])
+                w[j] = w[j] + h6 * (a[j] + 2.0 * b[j] + 2.0 * c[j] + d[j])
+        for j in range(len(x)):
+            x[j] = w[j]
 
-    _RK4[f] = rk4
+    _RK4[f] = distinct(rk4, f)
     return rk4
 
 

@@ -40,16 +40,66 @@ def jitable(fn: Callable) -> Callable:
     """
     if fn not in _JITABLE:
         _JITABLE[fn] = True
-        if _NUMBA:
-            _NUMBA[0].extending.register_jitable(fn)
-        else:
-            _PENDING.append(fn)
+        _register(lambda numba: numba.extending.register_jitable(fn))
     return fn
 
 
+def distinct(fn: Callable, *made_from: Any) -> Callable:
+    """
+    Name the closure ``fn`` after what it was made from; returns ``fn``.
+
+    numba names a compiled function by its qualified name, a counter of the
+    process that compiled it and its argument types. The closures of one
+    factory (an RK4 per model, a step per observer) share a qualified name, so
+    two of them compiled by different processes can get one name for two
+    bodies; a process that loads both from the cache then links one in place of
+    the other (numba issue 10486). Their qualified names here end in a hash of
+    what they close over (the functions' qualified names, which are distinct
+    in turn, and plain values): one name, one body.
+    """
+    text = ','.join(_made_from(m) for m in made_from)
+    fn.__qualname__ = '%s_%s' % (fn.__qualname__,
+                                 hashlib.sha256(text.encode()).hexdigest()[:12])
+    return fn
+
+
+def _made_from(obj: Any) -> str:
+    obj = getattr(obj, 'py_func', obj)      # a dispatcher or Compiled: its function
+    if isinstance(obj, tuple):
+        return '(%s)' % ','.join(_made_from(o) for o in obj)
+    if callable(obj):
+        return '%s.%s' % (getattr(obj, '__module__', '?'),
+                          getattr(obj, '__qualname__', type(obj).__qualname__))
+    return repr(obj)
+
+
+def compiled_as(impl: Callable[[Any], Any]) -> Callable[[Callable], Callable]:
+    """
+    Decorator: compiled code calls ``impl`` where Python calls the decorated function.
+
+    For the few one-argument helpers whose fastest form in Python is not one
+    numba compiles (a state as a list of floats: Python's arithmetic on floats
+    is several times faster than on numpy's scalars). Both give the same floats.
+    """
+    def mark(fn: Callable) -> Callable:
+        def typer(x: Any) -> Callable:
+            return impl
+        _register(lambda numba: numba.extending.overload(fn)(typer))
+        return fn
+    return mark
+
+
 _JITABLE: Dict[Callable, bool] = {}
-_PENDING: List[Callable] = []
+_PENDING: List[Callable[[Any], Any]] = []
 _NUMBA: List[Any] = []
+
+
+def _register(mark: Callable[[Any], Any]) -> None:
+    # ``mark(numba)`` now if numba is imported, else once it is.
+    if _NUMBA:
+        mark(_NUMBA[0])
+    else:
+        _PENDING.append(mark)
 
 
 def _numba() -> Any:
@@ -58,8 +108,8 @@ def _numba() -> Any:
         import numba
         import numba.extending
         _NUMBA.append(numba)
-        for fn in _PENDING:
-            numba.extending.register_jitable(fn)
+        for mark in _PENDING:
+            mark(numba)
         del _PENDING[:]
     return _NUMBA[0]
 
@@ -71,6 +121,21 @@ def jit_enabled() -> bool:
     if os.environ.get('ROSMOTOR_JIT', '1').strip().lower() in ('0', 'no', 'off', 'false'):
         return False
     return not getattr(_numba().config, 'DISABLE_JIT')
+
+
+def type_of(value: Any) -> Any:
+    """
+    numba's type of ``value`` where compiled paths are used (else, or untypable, its class).
+
+    Two parameter NamedTuples of one class may hold an int in one and a float in the
+    other: numba compiles them apart, and so must a cache of compiled forms.
+    """
+    if jit_enabled():
+        try:
+            return _numba().typeof(value)
+        except ValueError:
+            pass
+    return type(value)
 
 
 def jit_errors() -> Tuple[Type[Exception], ...]:
@@ -247,14 +312,21 @@ class Compiled:
     extra : tuple
         Objects whose classes' source the compiled code depends on (parameters).
     on_refuse : callable, optional
-        Called with numba's reason instead of the line (to name a culprit instead).
+        Called with numba's reason instead of the line (to name a culprit instead);
+        it may return what runs in place of ``fn`` from then on (None: ``fn``).
+    fixed_types : bool
+        Every call passes arguments of the types of the first (a node's step, each
+        tick with its own arrays and parameters): after the first call, calls go to
+        the compiled code of that signature without numba's typing of the arguments.
     """
 
     def __init__(self, fn: Callable, what: str, extra: Tuple[Any, ...] = (),
-                 on_refuse: Optional[Callable[[str], None]] = None):
+                 on_refuse: Optional[Callable[[str], Optional[Callable]]] = None,
+                 fixed_types: bool = False):
         self.py_func = fn
         self.what = what
         self.on_refuse = on_refuse
+        self.fixed_types = fixed_types
         self.key = source_key(fn, *extra)
         self.reason: Optional[str] = None
         self.fn: Callable = fn
@@ -270,11 +342,20 @@ class Compiled:
         """
         Whether calls run compiled code (False before the first call finds out, or in Python).
         """
-        return self.fn is not self.py_func and not self._first
+        return self.fn is not self.py_func and not self._first and self.reason is None
 
     def __call__(self, *args: Any) -> Any:
         if not self._first:
             return self.fn(*args)
+        out = self._first_call(args)
+        dispatcher: Any = self.fn
+        if self.fixed_types and self.is_compiled and len(dispatcher.signatures) == 1:
+            # numba types every argument of every call (a NamedTuple takes it
+            # microseconds); these calls keep their types: call the compiled code itself.
+            self.fn = dispatcher.get_overload(dispatcher.signatures[0])
+        return out
+
+    def _first_call(self, args: Tuple[Any, ...]) -> Any:
         self._first = False
         errors = jit_errors()
         try:
@@ -306,7 +387,7 @@ class Compiled:
         self.fn = self.py_func
         self._first = False
         if self.on_refuse is not None:
-            self.on_refuse(self.reason)
+            self.fn = self.on_refuse(self.reason) or self.py_func
         else:
             say('%s runs in Python: numba cannot compile it (%s)' % (self.what, self.reason))
 

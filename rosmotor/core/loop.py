@@ -18,7 +18,7 @@ import numpy as np
 
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.integrate import rk4_of
-from rosmotor.core.jit import Compiled, jitable
+from rosmotor.core.jit import Compiled, distinct, jitable, type_of
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.noise import measure, Noise
 from rosmotor.errors import RosmotorError
@@ -167,7 +167,7 @@ def observer_step_of(advance: Callable, output: Callable) -> Callable:
                 return 2
         return -1
 
-    _OBSERVER_STEPS[key] = step
+    _OBSERVER_STEPS[key] = distinct(step, advance, output)
     return step
 
 
@@ -192,12 +192,17 @@ def _observers_of(steps: Sequence[Callable], i: int = 0) -> Callable:
         if code >= 0:
             return 3 * i + code
         return rest(k, xs, ps[1], ests, y_prev, u_prev, x2_prev, y, dt, substeps)
-    return observers
+    return distinct(observers, step, rest, i)
 
 
-def tick_of(steps: Sequence[Callable]) -> Callable:
+def tick_of(steps: Sequence[Callable], plant: Callable = plant_step,
+            law: Callable = control) -> Callable:
     """
     The tick of SPEC section 3 for the plant, observers with these steps, and the controller.
+
+    ``plant`` and ``law`` are the plant's step and the control law (their
+    compiled forms where the tick itself runs in Python but the components
+    compile).
 
     ``tick(k, xp, pp, draw, a, kind, xs, ps, ests, held, act, r, dr, ddr, cp,
     dt, substeps, row)``: the plant (state ``xp``, parameters ``pp``), each
@@ -214,7 +219,7 @@ def tick_of(steps: Sequence[Callable]) -> Callable:
     @jitable
     def tick(k, xp, pp, draw, a, kind, xs, ps, ests, held, act, r, dr, ddr, cp, dt, substeps,
              row):
-        code, y = plant_step(k, xp, pp, held[0], draw, a, kind, dt, substeps)
+        code, y = plant(k, xp, pp, held[0], draw, a, kind, dt, substeps)
         row[0] = y
         if code >= 0:
             return code
@@ -224,7 +229,7 @@ def tick_of(steps: Sequence[Callable]) -> Callable:
         if code >= 0:
             return 2 + code
         e = ests[act]
-        u = control(y, e[1], e[2], e[3], r, dr, ddr, cp)
+        u = law(y, e[1], e[2], e[3], r, dr, ddr, cp)
         row[3] = u
         if not math.isfinite(u):
             return 2 + 3 * n
@@ -235,18 +240,19 @@ def tick_of(steps: Sequence[Callable]) -> Callable:
         held[1] = y
         held[2] = xp[1]
         return -1
-    return tick
+    return distinct(tick, observers, plant, law, n)
 
 
-def run_of(steps: Sequence[Callable]) -> Callable:
+def run_of(steps: Sequence[Callable], plant: Callable = plant_step,
+           law: Callable = control) -> Callable:
     """
-    ``run(k0, k1, ...)``: the ticks k0 .. k1 - 1 of :func:`tick_of` ``(steps)``.
+    ``run(k0, k1, ...)``: the ticks k0 .. k1 - 1 of :func:`tick_of` ``(steps, plant, law)``.
 
     Its arguments are the tick's, with ``draws``, ``active``, ``r``, ``dr``,
     ``ddr`` arrays over the block and ``out`` its rows. Returns ``(k, code)``:
     the tick it stopped at (k1 at the end) and the code of the non-finite value.
     """
-    tick = tick_of(steps)
+    tick = tick_of(steps, plant, law)
 
     def run(k0, k1, xp, pp, draws, a, kind, xs, ps, ests, held, active, r, dr, ddr, cp, dt,
             substeps, out):
@@ -257,7 +263,7 @@ def run_of(steps: Sequence[Callable]) -> Callable:
             if code >= 0:
                 return k, code
         return k1, -1
-    return run
+    return distinct(run, tick)
 
 
 # -- the components as objects (the nodes' shells and the reference loop) ----
@@ -265,13 +271,16 @@ def run_of(steps: Sequence[Callable]) -> Callable:
 _COMPILED: Dict[Any, Compiled] = {}
 
 
-def compiled(fn: Callable, what: str, *extra: Any) -> Compiled:
+def compiled(fn: Callable, what: str, *extra: Any, fixed_types: bool = False) -> Compiled:
     """
     The :class:`~rosmotor.core.jit.Compiled` form of ``fn``, one per function and parameter type.
+
+    ``fixed_types``: every call passes the argument types of the first (a node's
+    step), which spares numba's typing of them on each call.
     """
-    key = (fn,) + tuple(type(e) for e in extra)
+    key = (fn, fixed_types) + tuple(type_of(e) for e in extra)
     if key not in _COMPILED:
-        _COMPILED[key] = Compiled(fn, what, extra)
+        _COMPILED[key] = Compiled(fn, what, extra, fixed_types=fixed_types)
     return _COMPILED[key]
 
 
@@ -288,7 +297,7 @@ class Plant:
         self.state = np.array([c['x1_0'], c['x2_0']], dtype=float)
         self.noise = Noise(c['noise_model'], c['noise'], c['seed'])
         self.k = 0
-        self._step = compiled(plant_step, 'the plant', self.p)
+        self._step = compiled(plant_step, 'the plant', self.p, fixed_types=True)
 
     @property
     def x(self):
@@ -359,7 +368,7 @@ class Controller:
         self.schedule = [(float(t), str(name)) for t, name in schedule]
         self.profile = reference_mod.make(c['reference'], c['reference_value'],
                                           c['sines_amplitudes'], c['sines_frequencies'])
-        self._law = compiled(control, 'the controller', self.p)
+        self._law = compiled(control, 'the controller', self.p, fixed_types=True)
 
     def request(self, observer):
         """

@@ -156,6 +156,7 @@ class Observer:
         self.est = np.zeros(4)
         self._estimated: Optional[Tuple[int, float]] = None    # (tick, y) of the estimate
         self._prior = self.state.copy()
+        self._step: Any = None
 
     def params(self, c: Dict[str, Any]) -> Any:
         """
@@ -190,8 +191,14 @@ class Observer:
     def compiled_step(self) -> Any:
         """
         The step as called from Python: compiled once per observer class.
+
+        Its calls pass arrays and parameters of this observer's own types (the
+        state, the estimate, :meth:`params`), so numba need not type them each tick.
         """
-        return compiled(self.step_function(), 'observer %s' % self.name, self.p)
+        if self._step is None:
+            self._step = compiled(self.step_function(), 'observer %s' % self.name, self.p,
+                                  fixed_types=True)
+        return self._step
 
     @property
     def x(self) -> Tuple[float, ...]:
@@ -202,11 +209,15 @@ class Observer:
 
     def _call(self, k: int, y_prev: float, u_prev: float, x2_prev: Optional[float], y: float,
               do_advance: bool, do_output: bool) -> None:
-        with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
-            code = self.compiled_step()(
-                k, self.state, self.p, float(y_prev), float(u_prev),
+        step = self._step or self.compiled_step()
+        args = (k, self.state, self.p, float(y_prev), float(u_prev),
                 0.0 if x2_prev is None else float(x2_prev), float(y), self.dt, self.substeps,
                 self.est, do_advance, do_output)
+        if step.is_compiled:
+            code = step(*args)
+        else:
+            with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
+                code = step(*args)
         if code >= 0:
             raise self.divergence(k, code)
 

@@ -11,8 +11,9 @@ import numpy as np
 from rosmotor.config import parse_schedule, ticks
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.jit import Compiled, jit_enabled, say
-from rosmotor.core.loop import (check_finite, Clock, Controller, DivergenceError, Plant, run_of,
-                                tick_of)
+from rosmotor.core.loop import (check_finite, Clock, compiled, Controller, DivergenceError,
+                                Plant, plant_step, run_of, tick_of)
+from rosmotor.core.models import control
 from rosmotor.errors import RosmotorError
 from rosmotor.observers import registry
 from rosmotor.wire import msgs
@@ -123,6 +124,11 @@ def _compiled_run(steps, obs, plant, ctl):
             if not culprits:
                 say('the run of plant, %s and controller runs in Python: numba cannot '
                     'compile it (%s)' % (names, reason))
+                return None
+            # The others stay compiled: the tick runs in Python, over their compiled steps.
+            return run_of([o.compiled_step() for _, o in obs],
+                          compiled(plant_step, 'the plant', plant.p, fixed_types=True),
+                          compiled(control, 'the controller', ctl.p, fixed_types=True))
         _RUNS[key] = Compiled(run_of(steps), 'the run of plant, %s and controller' % names,
                               (plant.p, ctl.p) + tuple(o.p for _, o in obs), refused)
     return _RUNS[key]
