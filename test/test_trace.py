@@ -7,7 +7,6 @@ import pytest
 from rosmotor import config
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.loop import compiled, plant_step
-from rosmotor.core.models import control
 from rosmotor.core.noise import Noise
 from rosmotor.observers import registry
 from rosmotor.sim import reference
@@ -99,8 +98,8 @@ def test_an_observer_numba_cannot_compile_takes_the_python_loop(monkeypatch, cap
     """
     An observer numba refuses (a plain-Python plugin): the same numbers, one line naming it.
 
-    Only that observer runs in Python: the tick calls the others', the plant's and
-    the control law's compiled steps.
+    Only that observer runs in Python: the tick calls the others' and the plant's
+    compiled steps.
     """
     cfg = _cfg(0.5, ('plant.noise', 3e-4), ('controller.active_observer', 'sm_observer'))
     fast = reference.trace(cfg)
@@ -122,7 +121,6 @@ def test_an_observer_numba_cannot_compile_takes_the_python_loop(monkeypatch, cap
     steps = dict((name, o.compiled_step()) for name, o in obs)
     assert steps['ii_observer'].is_compiled and not steps['sm_observer'].is_compiled
     assert compiled(plant_step, 'the plant', plant.p, fixed_types=True).is_compiled
-    assert compiled(control, 'the controller', ctl.p, fixed_types=True).is_compiled
     _same(reference.trace(cfg), fast)
     assert 'runs in Python' not in capfd.readouterr().err     # once per run (and process)
 

@@ -368,7 +368,9 @@ class Controller:
         self.schedule = [(float(t), str(name)) for t, name in schedule]
         self.profile = reference_mod.make(c['reference'], c['reference_value'],
                                           c['sines_amplitudes'], c['sines_frequencies'])
-        self._law = compiled(control, 'the controller', self.p, fixed_types=True)
+        # In Python: a call of the compiled law costs as much (about 1.3 us), and the
+        # controller's process then never loads numba (about 120 MB of memory).
+        self._law = control
 
     def request(self, observer):
         """

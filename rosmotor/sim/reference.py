@@ -128,7 +128,7 @@ def _compiled_run(steps, obs, plant, ctl):
             # The others stay compiled: the tick runs in Python, over their compiled steps.
             return run_of([o.compiled_step() for _, o in obs],
                           compiled(plant_step, 'the plant', plant.p, fixed_types=True),
-                          compiled(control, 'the controller', ctl.p, fixed_types=True))
+                          control)
         _RUNS[key] = Compiled(run_of(steps), 'the run of plant, %s and controller' % names,
                               (plant.p, ctl.p) + tuple(o.p for _, o in obs), refused)
     return _RUNS[key]
