@@ -120,3 +120,24 @@ def scalar_rows(cfg):
 
     simulate(cfg, on_tick)
     return np.array(rows)
+
+
+def mounted_tmpfs(path, size):
+    """
+    A real tmpfs of ``size`` (mount's ``size=``, as ``1m``) at ``path``, for a fixture.
+
+    Yields ``path`` once mounted and unmounts it afterwards; skips the test unless
+    it runs as root and a tmpfs can be mounted here.
+    """
+    import pytest
+    if os.geteuid() != 0:
+        pytest.skip('mounting a tmpfs needs root')
+    os.makedirs(path)
+    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=%s' % size, 'tmpfs', str(path)],
+                       capture_output=True, text=True, timeout=20)
+    if r.returncode != 0:
+        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
+    try:
+        yield path
+    finally:
+        subprocess.run(['umount', str(path)], capture_output=True, timeout=20)

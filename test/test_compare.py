@@ -8,6 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
+from graphutil import mounted_tmpfs
 from rosmotor import config
 from rosmotor.sim.reference import run_to_bag
 from rosmotor.wire.bag import BagError, BagWriter, Run
@@ -513,16 +514,7 @@ def small_disk(tmp_path):
     """
     A real 1 MB tmpfs (root only; skipped otherwise), unmounted afterwards.
     """
-    if os.geteuid() != 0:
-        pytest.skip('mounting a tmpfs needs root')
-    path = tmp_path / 'small'
-    os.makedirs(path)
-    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(path)],
-                       capture_output=True, text=True, timeout=20)
-    if r.returncode != 0:
-        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
-    yield path
-    subprocess.run(['umount', str(path)], capture_output=True, timeout=20)
+    yield from mounted_tmpfs(tmp_path / 'small', '1m')
 
 
 @pytest.mark.timeout(300)

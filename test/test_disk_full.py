@@ -12,6 +12,7 @@ import subprocess
 
 import pytest
 
+from graphutil import mounted_tmpfs
 from rosmotor import config
 from rosmotor.cli import main as cli
 from rosmotor.sim.reference import run_to_bag
@@ -242,25 +243,12 @@ def test_recorder_on_a_full_disk_stops_with_one_line_and_exit_4(tmp_path, capsys
         assert f.read().split()[0] == str(n)
 
 
-def _tmpfs(path):
-    if os.geteuid() != 0:
-        pytest.skip('mounting a tmpfs needs root')
-    os.makedirs(path)
-    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=2m', 'tmpfs', path],
-                       capture_output=True, text=True, timeout=20)
-    if r.returncode != 0:
-        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
-
-
 @pytest.fixture
 def small_disk(tmp_path):
     """
     A real 2 MB tmpfs (root only; skipped otherwise), unmounted afterwards.
     """
-    path = str(tmp_path / 'small')
-    _tmpfs(path)
-    yield path
-    subprocess.run(['umount', path], capture_output=True, timeout=20)
+    yield from mounted_tmpfs(str(tmp_path / 'small'), '2m')
 
 
 @pytest.mark.timeout(120)

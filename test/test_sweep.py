@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from graphutil import scalar_rows as _scalar
+from graphutil import mounted_tmpfs, scalar_rows as _scalar
 from rosmotor import config
 from rosmotor.analysis import metrics, sweep
 from rosmotor.core.loop import DivergenceError
@@ -415,16 +415,7 @@ def test_sweep_on_a_disk_full_from_the_start(tmp_path, capsys, monkeypatch):
 @pytest.fixture
 def tiny_disk(tmp_path):
     """A real 16 kB tmpfs (root only; skipped otherwise), unmounted afterwards."""
-    if os.geteuid() != 0:
-        pytest.skip('mounting a tmpfs needs root')
-    path = tmp_path / 'tiny'
-    path.mkdir()
-    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=16k', 'tmpfs', str(path)],
-                       capture_output=True, text=True, timeout=20)
-    if r.returncode != 0:
-        pytest.skip('cannot mount a tmpfs here: %s' % r.stderr.strip())
-    yield path
-    subprocess.run(['umount', str(path)], capture_output=True, timeout=20)
+    yield from mounted_tmpfs(tmp_path / 'tiny', '16k')
 
 
 @pytest.mark.timeout(180)
