@@ -108,6 +108,35 @@ def test_compiled_equals_python(f, n, m, p):
     assert [repr(v) for v in a] == [repr(v) for v in b]
 
 
+@pytest.mark.timeout(300)
+def test_compiled_rk4_allocates_nothing_per_call():
+    # The stage states are on the stack (jit.stage_array): a call allocates no array.
+    step = rk4_of(models.ii_f)
+    jit.jit_enabled()
+    run = numba.njit(lambda x, p: step(0.0, x, (0.5, 0.1), p, 1e-3, 10))
+    p = models.IIParams(1.0, 100.0)
+    x = np.array([0.1, 0.2, 0.3])
+    run(x, p)
+    llvm = run.inspect_llvm(run.signatures[0])
+    assert 'NRT_MemInfo_alloc' not in llvm
+    assert x.tolist() == list(rk4(models.ii_f, 0.0, (0.1, 0.2, 0.3), (0.5, 0.1), p, 1e-3, 10))
+
+
+def _array_plant(t, x, u, p):
+    # A model that returns an array, not a tuple: its stages are arrays as long as x.
+    return np.array([x[1], -p.theta1 * x[1] + u[0]])
+
+
+@pytest.mark.timeout(300)
+def test_a_model_returning_an_array_is_integrated_compiled():
+    p = models.PlantParams(0.4, 1.0, 100.0)
+    compiled = _compiled_rk4(jit.jitable(_array_plant))
+    for t0, x, u in _random_cases(2, 1, 5, 20):
+        assert compiled(t0, x, u, p, 1e-3, 10) == _textbook(
+            lambda t, x, u, p: tuple(_array_plant(t, x, u, p).tolist()), t0, x, u, p, 1e-3,
+            10)
+
+
 def test_compiled_path_can_be_switched_off(monkeypatch):
     monkeypatch.setenv('ROSMOTOR_JIT', '0')
     assert not jit.jit_enabled()

@@ -11,17 +11,13 @@ from typing import Any, Callable, Dict, Sequence, Tuple
 
 import numpy as np
 
-from rosmotor.core.jit import compiled_as, distinct, jitable
+from rosmotor.core.jit import compiled_as, distinct, jitable, stage_array
 
 _RK4: Dict[Callable, Callable] = {}
 
 
 def _same_array(x: Any) -> Any:
     return x
-
-
-def _new_array(x: Any) -> Any:
-    return np.empty(len(x))
 
 
 @compiled_as(_same_array)
@@ -31,10 +27,11 @@ def _working(x: Any) -> Any:
     return x.tolist() if hasattr(x, 'tolist') else list(x)
 
 
-@compiled_as(_new_array)
-def _scratch(x: Any) -> Any:
-    # The stage state: compiled, a new array; in Python, a list of floats.
-    return x.tolist() if hasattr(x, 'tolist') else list(x)
+@stage_array
+def _stage(w: Any, a: Tuple[float, ...]) -> Any:
+    # A stage state, of which the model reads the part it moves (len(a)): compiled, an
+    # array on the stack (no allocation per call); in Python, a list of floats.
+    return list(w)
 
 
 def rk4_of(f: Callable) -> Callable:
@@ -66,10 +63,10 @@ def rk4_of(f: Callable) -> Callable:
         h2 = 0.5 * h
         h6 = h / 6.0
         w = _working(x)
-        s = _scratch(x)
         for i in range(substeps):
             t = t0 + i * h
             a = f(t, w, u, p)
+            s = _stage(w, a)
             for j in range(len(a)):
                 s[j] = w[j] + h2 * a[j]
             b = f(t + h2, s, u, p)

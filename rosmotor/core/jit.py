@@ -31,6 +31,20 @@ _SAID: Set[str] = set()
 _FILES: Dict[str, str] = {}
 
 
+def jitable_inline(fn: Callable) -> Callable:
+    """
+    :func:`jitable`, and compiled into the body of each compiled caller (numba's inlining).
+
+    For the few steps whose call, with its arrays passed field by field, costs
+    more than their body: the chain of a tick's observers. Each caller compiles
+    longer.
+    """
+    if fn not in _JITABLE:
+        _JITABLE[fn] = True
+        _register(lambda numba: numba.extending.register_jitable(inline='always')(fn))
+    return fn
+
+
 def jitable(fn: Callable) -> Callable:
     """
     Mark a plain function as callable from compiled code; returns ``fn`` itself.
@@ -87,6 +101,47 @@ def compiled_as(impl: Callable[[Any], Any]) -> Callable[[Callable], Callable]:
         _register(lambda numba: numba.extending.overload(fn)(typer))
         return fn
     return mark
+
+
+def stage_array(fn: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+    """
+    Decorator for ``fn(x, a)``: compiled code gets an array of ``len(a)`` floats on the stack.
+
+    For a tuple ``a``, whose length is known when the caller is compiled, the
+    array lives in the calling function's frame: it costs no allocation, and
+    as it overlaps no other array the compiler may keep it in registers.
+    Otherwise (``a`` an array) it is a new array as long as ``x``. Python calls
+    ``fn`` itself. The values are left for the caller to write.
+    """
+    def mark(numba: Any) -> None:
+        import numpy as np
+        from numba.core import cgutils, types
+
+        @numba.extending.intrinsic
+        def stack_doubles(typingctx: Any, like: Any) -> Any:
+            n = len(like.types)
+
+            def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+                # In the entry block of the function compiled: one slot per call site.
+                return cgutils.alloca_once(builder, context.get_value_type(types.float64),
+                                           size=n)
+            return types.CPointer(types.float64)(like), codegen
+
+        def typer(x: Any, a: Any) -> Callable:
+            # (numba wants the implementation's signature to be the typer's, annotations too.)
+            if not isinstance(a, types.BaseTuple):
+                def new_array(x: Any, a: Any) -> Any:
+                    return np.empty(len(x))
+                return new_array
+            n = len(a.types)
+
+            def on_stack(x: Any, a: Any) -> Any:
+                return numba.carray(stack_doubles(a), n)
+            return on_stack
+        # Inlined where it is called, so that the array is in the caller's frame.
+        numba.extending.overload(fn, inline='always')(typer)
+    _register(mark)
+    return fn
 
 
 _JITABLE: Dict[Callable, bool] = {}
@@ -228,6 +283,8 @@ def source_key(*roots: Any) -> str:
             _visit(r, set(), seen, parts)
         else:
             _visit(type(r), set(), seen, parts)
+    # The helpers numba compiles from this file (stage_array, compiled_as) are in every entry.
+    parts.add('file %s %s' % (__file__, _file_digest(__file__)))
     parts.add('numba %s, python %s' % (_numba().__version__, sys.version))
     return hashlib.sha256('\n'.join(sorted(parts)).encode()).hexdigest()[:20]
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from rosmotor.core import reference as reference_mod
 from rosmotor.core.integrate import rk4_of
-from rosmotor.core.jit import Compiled, distinct, jitable, type_of
+from rosmotor.core.jit import Compiled, distinct, jitable, jitable_inline, type_of
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
 from rosmotor.core.noise import measure, Noise
 from rosmotor.errors import RosmotorError
@@ -176,16 +176,17 @@ def observer_step_of(advance: Callable, output: Callable) -> Callable:
 
 def _observers_of(steps: Sequence[Callable], i: int = 0) -> Callable:
     # Observers i, i+1, ... at tick k, each by its own step: a chain of closures, one
-    # per observer, so that compiled code calls each step directly. ``ps`` is the
+    # per observer, so that compiled code calls each step directly (inlined into the
+    # tick: each link's call passed every array field by field). ``ps`` is the
     # parameters as a nested pair (p_i, (p_i+1, ...)): they differ in type.
     if i == len(steps):
-        @jitable
+        @jitable_inline
         def none(k, xs, ps, ests, y_prev, u_prev, x2_prev, y, dt, substeps):
             return -1
         return none
     step, rest = steps[i], _observers_of(steps, i + 1)
 
-    @jitable
+    @jitable_inline
     def observers(k, xs, ps, ests, y_prev, u_prev, x2_prev, y, dt, substeps):
         code = step(k, xs[i], ps[0], y_prev, u_prev, x2_prev, y, dt, substeps, ests[i],
                     True, True)
