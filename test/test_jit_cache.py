@@ -186,3 +186,29 @@ def test_closures_of_one_factory_are_named_by_what_they_close_over():
     assert len(set(names[0])) == len(names[0]) == 7
     assert all(n.startswith(('rk4_of.<locals>.rk4_', 'run_of.<locals>.run_',
                              'observer_step_of.<locals>.step_')) for n in names[0])
+
+
+_FACTORY = r"""
+from rosmotor.core.jit import jitable
+
+
+def gain(k):
+    @jitable
+    def times(x):
+        return k * x
+    return times
+
+
+print(gain(2.0).__qualname__, gain(3.0).__qualname__, gain(2.0).__qualname__)
+"""
+
+
+@pytest.mark.timeout(120)
+def test_closures_a_plugin_marks_are_named_by_what_they_close_over():
+    # A plugin's own factory: jitable names each closure, with no call of the author's.
+    names = [subprocess.run([sys.executable, '-c', _FACTORY], capture_output=True, text=True,
+                            check=True, timeout=100).stdout.split() for _ in range(2)]
+    assert names[0] == names[1]
+    a, b, c = names[0]
+    assert a != b and a == c
+    assert a.startswith('gain.<locals>.times_')

@@ -11,7 +11,7 @@ from typing import Any, Callable, Dict, Sequence, Tuple
 
 import numpy as np
 
-from rosmotor.core.jit import compiled_as, distinct, jitable, stage_array
+from rosmotor.core.jit import compiled_as, jitable, stage_array
 
 _RK4: Dict[Callable, Callable] = {}
 
@@ -81,7 +81,7 @@ def rk4_of(f: Callable) -> Callable:
         for j in range(len(x)):
             x[j] = w[j]
 
-    _RK4[f] = distinct(rk4, f)
+    _RK4[f] = rk4      # named by jitable after f (jit.distinct)
     return rk4
 
 

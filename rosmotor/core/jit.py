@@ -41,6 +41,7 @@ def jitable_inline(fn: Callable) -> Callable:
     """
     if fn not in _JITABLE:
         _JITABLE[fn] = True
+        _name_closure(fn)
         _register(lambda numba: numba.extending.register_jitable(inline='always')(fn))
     return fn
 
@@ -50,12 +51,28 @@ def jitable(fn: Callable) -> Callable:
     Mark a plain function as callable from compiled code; returns ``fn`` itself.
 
     Marking a function twice is harmless (rosmotor marks the functions it is given).
-    numba is imported only when something is compiled: until then the marks wait.
+    numba is imported only when something is compiled: until then the marks wait. A
+    closure is named after what it closes over (:func:`distinct`).
     """
     if fn not in _JITABLE:
         _JITABLE[fn] = True
+        _name_closure(fn)
         _register(lambda numba: numba.extending.register_jitable(fn))
     return fn
+
+
+def _name_closure(fn: Callable) -> None:
+    # A closure of a factory (rosmotor's or a plugin's): its own name (see distinct).
+    cells = getattr(fn, '__closure__', None)
+    if not cells:
+        return
+    made_from = []
+    for cell in cells:
+        try:
+            made_from.append(cell.cell_contents)
+        except ValueError:      # an empty cell
+            made_from.append(None)
+    distinct(fn, *made_from)
 
 
 def distinct(fn: Callable, *made_from: Any) -> Callable:
@@ -69,7 +86,8 @@ def distinct(fn: Callable, *made_from: Any) -> Callable:
     bodies; a process that loads both from the cache then links one in place of
     the other (numba issue 10486). Their qualified names here end in a hash of
     what they close over (the functions' qualified names, which are distinct
-    in turn, and plain values): one name, one body.
+    in turn, and plain values): one name, one body. :func:`jitable` names the
+    closures it marks so; call this for a closure compiled by itself.
     """
     text = ','.join(_made_from(m) for m in made_from)
     fn.__qualname__ = '%s_%s' % (fn.__qualname__,
@@ -119,7 +137,7 @@ def stage_array(fn: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
 
         @numba.extending.intrinsic
         def stack_doubles(typingctx: Any, like: Any) -> Any:
-            n = len(like.types)
+            n = len(like)
 
             def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
                 # In the entry block of the function compiled: one slot per call site.
@@ -133,7 +151,7 @@ def stage_array(fn: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
                 def new_array(x: Any, a: Any) -> Any:
                     return np.empty(len(x))
                 return new_array
-            n = len(a.types)
+            n = len(a)
 
             def on_stack(x: Any, a: Any) -> Any:
                 return numba.carray(stack_doubles(a), n)

@@ -167,7 +167,7 @@ def observer_step_of(advance: Callable, output: Callable) -> Callable:
                 return 2
         return -1
 
-    _OBSERVER_STEPS[key] = distinct(step, advance, output)
+    _OBSERVER_STEPS[key] = step
     return step
 
 
@@ -193,7 +193,7 @@ def _observers_of(steps: Sequence[Callable], i: int = 0) -> Callable:
         if code >= 0:
             return 3 * i + code
         return rest(k, xs, ps[1], ests, y_prev, u_prev, x2_prev, y, dt, substeps)
-    return distinct(observers, step, rest, i)
+    return observers
 
 
 def tick_of(steps: Sequence[Callable], plant: Callable = plant_step,
@@ -241,7 +241,7 @@ def tick_of(steps: Sequence[Callable], plant: Callable = plant_step,
         held[1] = y
         held[2] = xp[1]
         return -1
-    return distinct(tick, observers, plant, law, n)
+    return tick
 
 
 def run_of(steps: Sequence[Callable], plant: Callable = plant_step,
