@@ -140,19 +140,41 @@ def _allowed(d):
 
 def _graph_nodes(s, names):
     """
-    Which of ``names`` run in the graph, in that order (discovery may take a moment).
+    Which of ``names`` run in the graph, in that order.
+
+    Discovery takes a while on a loaded machine, node by node: once the controller
+    shows, wait for the plant, the clock and every observer it runs, then for the
+    set to stop growing for a moment (the recorder and the live view are optional).
     """
     deadline = time.monotonic() + s.timeout
-    seen = set()
-    while time.monotonic() < deadline:
-        seen = {n for n, ns in s.node.get_node_names_and_namespaces() if ns == '/'}
-        if 'controller' in seen:
-            # The rest of the graph shows within moments of its controller.
-            s.ex.spin_once(timeout_sec=1.0)
-            seen = {n for n, ns in s.node.get_node_names_and_namespaces() if ns == '/'}
-            break
+
+    def seen():
         s.ex.spin_once(timeout_sec=0.1)
-    return [n for n in names if n in seen]
+        return {n for n, ns in s.node.get_node_names_and_namespaces() if ns == '/'}
+    now = seen()
+    while 'controller' not in now and time.monotonic() < deadline:
+        now = seen()
+    if 'controller' in now:
+        need = ({'plant', 'sim_clock'} | set(_observers_run(s))) & set(names)
+        while not need <= now and time.monotonic() < deadline:
+            now = seen()
+        quiet = time.monotonic() + 1.0
+        while time.monotonic() < min(quiet, deadline):
+            more = seen()
+            if more != now:
+                now, quiet = more, time.monotonic() + 1.0
+    return [n for n in names if n in now]
+
+
+def _observers_run(s):
+    # The controller's observers parameter: the observer nodes of the graph ([] if unread).
+    client = s.client('/controller')
+    if client is None:
+        return []
+    got = s.answer(client.get_parameters(['observers']))
+    if got is None or not got.values:
+        return []
+    return [str(v) for v in got.values[0].string_array_value]
 
 
 def live_parameters(nodes, timeout=10.0, known=()):
