@@ -16,7 +16,7 @@ import pytest
 
 from graphutil import assert_same_bag, rosmotor, running, start, wait_for_ticks
 from rosmotor.graph.domains import EXIT_FOREIGN_GRAPH
-from rosmotor.wire.bag import read_raw, Run
+from rosmotor.wire.bag import bag_holds, read_raw, Run
 
 pytestmark = pytest.mark.graph
 RUN = ['--noise', '3e-4', '--duration', '3', '--quiet']
@@ -66,15 +66,19 @@ def _foreign(env, tmp_path, what):
                                 start_new_session=True)
 
 
-def _assert_prefix_of(ref, bag, n):
+def _assert_prefix_of(ref, bag, n, partial=False):
     """
     The first ``n`` ticks of every lockstep topic of ``bag`` are those of ``ref``.
+
+    ``partial``: a stop may have come between the messages of tick n, some of which
+    the bag then holds too.
     """
     topics = ('/clock', '/plant/state', '/plant/measurement', '/controller/torque')
     ra, rb = read_raw(ref, topics), read_raw(bag, topics)
     for topic in topics:
-        assert len(rb[topic]) == n, topic
-        assert rb[topic] == ra[topic][:n], '%s holds a message of another graph' % topic
+        assert len(rb[topic]) in ((n, n + 1) if partial else (n,)), topic
+        assert rb[topic] == ra[topic][:len(rb[topic])], \
+            '%s holds a message of another graph' % topic
 
 
 def _first_to_end(procs, timeout):
@@ -125,8 +129,10 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
                 q.wait()
     assert 'Traceback' not in err
     run = Run(bag)   # closed, and what it holds is said
-    n = len(run.raw['/clock'])
-    _assert_prefix_of(ref, bag, n)
+    closed, n = bag_holds(bag, run.config['controller']['observers'])
+    assert closed
+    # A stop may come between the messages of a tick, which the bag then keeps.
+    _assert_prefix_of(ref, bag, n, partial=True)
     assert 1000 <= n < LONG * 1000
     assert 'holds %d complete ticks' % n in err, err
     found = 'another graph runs in ROS_DOMAIN_ID=%s' % ros_env['ROS_DOMAIN_ID']
