@@ -39,11 +39,7 @@ def jitable_inline(fn: Callable) -> Callable:
     more than their body: the chain of a tick's observers. Each caller compiles
     longer.
     """
-    if fn not in _JITABLE:
-        _JITABLE[fn] = True
-        _name_closure(fn)
-        _register(lambda numba: numba.extending.register_jitable(inline='always')(fn))
-    return fn
+    return _mark(fn, 'always')
 
 
 def jitable(fn: Callable) -> Callable:
@@ -54,10 +50,15 @@ def jitable(fn: Callable) -> Callable:
     numba is imported only when something is compiled: until then the marks wait. A
     closure is named after what it closes over (:func:`distinct`).
     """
+    return _mark(fn, 'never')
+
+
+def _mark(fn: Callable, inline: str) -> Callable:
+    # numba's register_jitable, once numba is imported; a closure named first.
     if fn not in _JITABLE:
         _JITABLE[fn] = True
         _name_closure(fn)
-        _register(lambda numba: numba.extending.register_jitable(fn))
+        _register(lambda numba: numba.extending.register_jitable(inline=inline)(fn))
     return fn
 
 
