@@ -149,45 +149,116 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
     assert found in err, err
 
 
-@pytest.mark.timeout(60)
-def test_a_plant_does_not_step_on_another_graphs_clock(domain):
-    """
-    A /clock already past tick 0 is another graph's: a plant joining it stays put.
+def _stamped(msg, k):
+    """``msg`` with its stamp at tick ``k`` (1 ms ticks)."""
+    stamp = msg.clock if hasattr(msg, 'clock') else msg.header.stamp
+    stamp.sec, stamp.nanosec = divmod(k * 1000000, 10 ** 9)
+    return msg
 
-    A foreign graph that joins a running one hears that graph's clock (its
-    history too). Stepping on it, its nodes would run ahead of their own clock
-    and publish torques and states for the running graph's ticks.
-    """
+
+def _ns(stamp):
+    return stamp.sec * 10 ** 9 + stamp.nanosec
+
+
+@pytest.fixture
+def ros_context(domain):
+    """A private rclpy Context in this test's domain."""
     import rclpy
     from rclpy.context import Context
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(domain))
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def _spin_until(ex, cond, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.1)
+    return cond()
+
+
+@pytest.mark.timeout(60)
+def test_a_plant_does_not_step_on_another_graphs_clock(ros_context):
+    """
+    A /clock tick beyond the next one is another graph's: a plant never steps on it.
+
+    A foreign graph that joins a running one hears that graph's clock (its
+    history too), before its own tick 0 or after it. Stepping on it, its plant
+    would run ahead of its own clock and publish states and measurements for
+    the running graph's ticks.
+    """
+    import rclpy
     from rclpy.experimental import EventsExecutor
     from rosgraph_msgs.msg import Clock
     from rosmotor.nodes.base import LOCKSTEP_QOS
     from rosmotor.nodes.plant import PlantNode
     from sensor_msgs.msg import JointState
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=int(domain))
+    ctx = ros_context
+    plant = PlantNode(context=ctx)
+    probe = rclpy.create_node('clock_probe', context=ctx)
+    got = []
+    probe.create_subscription(JointState, '/plant/measurement',
+                              lambda m: got.append(_ns(m.header.stamp)), LOCKSTEP_QOS)
+    clock = probe.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
+    torque = probe.create_publisher(JointState, '/controller/torque', LOCKSTEP_QOS)
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(plant)
+    ex.add_node(probe)
     try:
-        plant = PlantNode(context=ctx)
-        probe = rclpy.create_node('clock_probe', context=ctx)
-        got = []
-        probe.create_subscription(JointState, '/plant/measurement', lambda m: got.append(
-            m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec), LOCKSTEP_QOS)
-        pub = probe.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
         for k in (5000, 5001, 0):     # another graph's history, then this graph's tick 0
-            m = Clock()
-            m.clock.sec, m.clock.nanosec = divmod(k * 1000000, 10 ** 9)
-            pub.publish(m)
-        ex = EventsExecutor(context=ctx)
-        ex.add_node(plant)
-        ex.add_node(probe)
-        deadline = time.monotonic() + 30.0
-        while not got and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.1)
+            clock.publish(_stamped(Clock(), k))
+        assert _spin_until(ex, lambda: got)
         assert got == [0]
         assert plant.clock_seen == 0 and plant.next == 1 and plant.foreign_clock
+        # The other graph's clock goes on past this one's tick 0; this graph's tick 1 follows.
+        u = _stamped(JointState(), 0)
+        u.effort = [0.5]
+        torque.publish(u)
+        for k in (5002, 5003, 1):
+            clock.publish(_stamped(Clock(), k))
+        assert _spin_until(ex, lambda: len(got) == 2)
+        assert got == [0, 1000000]
+        assert plant.clock_seen == 1 and plant.next == 2
+    finally:
         ex.shutdown()
         plant.destroy_node()
         probe.destroy_node()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('topic', ['/controller/torque', '/ii_observer/estimate',
+                                   '/recorder/progress'])
+def test_a_clock_that_hears_outputs_ahead_of_it_stops(ros_context, topic):
+    """
+    An output stamped after the clock's own tick is another graph's: the clock stops.
+
+    This graph's nodes answer only the tick the clock has published. A clock
+    starting in a domain where a graph runs hears that graph's outputs (their
+    transient-local history) before discovery shows the second graph.
+    """
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rosgraph_msgs.msg import Clock
+    from rosmotor.nodes.base import LOCKSTEP_QOS, RosmotorNode, spin
+    from rosmotor.nodes.sim_clock import SimClockNode
+    from sensor_msgs.msg import JointState
+    ctx = ros_context
+    node = SimClockNode(context=ctx)
+    probe = rclpy.create_node('output_probe', context=ctx)
+    msg = Clock() if topic == '/recorder/progress' else JointState()
+    probe.create_publisher(type(msg), topic, LOCKSTEP_QOS).publish(_stamped(msg, 7000))
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(probe)
+    deadline = time.monotonic() + 30.0
+    try:
+        spin([node], until=lambda: node.done or time.monotonic() > deadline, executor=ex)
+        assert node.done and node.exit_code == EXIT_FOREIGN_GRAPH
+        assert node.k <= 0 and not node.got
     finally:
-        rclpy.try_shutdown(context=ctx)
+        RosmotorNode.failed = False
+        ex.shutdown()
+        node.destroy_node()
+        probe.destroy_node()

@@ -339,7 +339,7 @@ def spin(nodes, until=None, executor=None):
     # Only nodes with timed work are polled; the rest act in their callbacks.
     pollers = [n for n in nodes if type(n).poll is not RosmotorNode.poll]
     try:
-        while not until() and rclpy.ok():
+        while not until() and rclpy.ok(context=nodes[0].context):
             # Polling computes its own timeout: a wake from poll() itself is not needed.
             pending[0] = None
             timeout = POLL_S

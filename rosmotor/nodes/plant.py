@@ -30,15 +30,17 @@ class PlantNode(RosmotorNode):
 
     def _on_clock(self, data):
         k = self.clock_ticks.tick(msgs.decode_clock(data))
-        if self.clock_seen < 0 and k != 0:
-            # This graph's clock starts at tick 0 once every node is up: a first tick
-            # beyond it is another graph's clock (its history, transient-local), and
-            # stepping on it would feed that graph torques and states of this one.
+        if k > self.clock_seen + 1:
+            # This graph's clock starts at tick 0 and moves one tick at a time, each
+            # after this plant's output of the one before: a tick beyond the next is
+            # another graph's clock (its history is transient-local). Stepping on it
+            # would run this plant ahead of its own clock and feed that graph states
+            # and measurements of this one.
             if not self.foreign_clock:
                 self.foreign_clock = True
                 self.get_logger().warning(
-                    '/clock is at tick %d before this graph started: another graph\'s '
-                    'clock; not stepping on it' % k)
+                    '/clock jumped from tick %d to %d: another graph\'s clock; not '
+                    'stepping on it' % (self.clock_seen, k))
             return
         if k > self.clock_seen:
             self.clock_seen = k

@@ -38,7 +38,7 @@ class SimClockNode(RosmotorNode):
         self.bits = {}
         for bit, topic in enumerate(waits):
             self.bits[topic] = 1 << bit
-            self.raw_sub(topic, msgs.JOINT_STATE, self._marker(1 << bit))
+            self.raw_sub(topic, msgs.JOINT_STATE, self._marker(topic, 1 << bit))
         self.on_node_exit(self._on_node_exit)
         self.raw_sub(PROGRESS_TOPIC, msgs.CLOCK, self._on_progress)
         self.t0 = None
@@ -47,14 +47,20 @@ class SimClockNode(RosmotorNode):
         self.single = ['/clock'] + [t.name for t in msgs.topics(self.cfg['observers'])
                                     if t.lockstep and t.name != '/clock']
 
-    def _marker(self, bit):
+    def _marker(self, topic, bit):
         tick = self.clock_ticks.tick
 
         def callback(data):
             k = tick(msgs.stamp_of(data))
+            if k != self.k:
+                # This graph's nodes answer only the tick just published, and the clock
+                # waits for all of it: any other tick is another graph's (or late, from
+                # an observer already given up).
+                if k > self.k:
+                    self._stop_foreign('%s for tick %d, ahead of this clock' % (topic, k))
+                return
             self.got[k] = self.got.get(k, 0) | bit
-            if k == self.k:
-                self._advance()
+            self._advance()
         return callback
 
     def _on_node_exit(self, name):
@@ -67,7 +73,12 @@ class SimClockNode(RosmotorNode):
         self._advance()
 
     def _on_progress(self, data):
-        self.recorded = max(self.recorded, self.clock_ticks.tick(msgs.decode_clock(data)))
+        k = self.clock_ticks.tick(msgs.decode_clock(data))
+        if k > self.k:
+            # This graph's recorder reports a tick once it holds that tick's /clock.
+            self._stop_foreign('%s at tick %d, ahead of this clock' % (PROGRESS_TOPIC, k))
+            return
+        self.recorded = max(self.recorded, k)
         self._advance()
 
     def _publish(self, k):
@@ -121,13 +132,18 @@ class SimClockNode(RosmotorNode):
         self.next_check = now + GRAPH_CHECK_S
         found = self.foreign_graph()
         if found:
-            self.get_logger().error(
-                'another graph runs in ROS_DOMAIN_ID=%d (%s); stopping at tick %d. Stop the '
-                'other graph, or run this one in another domain (unset ROS_DOMAIN_ID for a '
-                'free one)' % (self.context.get_domain_id(), found, self.k))
-            self.exit_code = EXIT_FOREIGN_GRAPH
-            self.done = True
-            RosmotorNode.failed = True
+            self._stop_foreign(found)
+
+    def _stop_foreign(self, found):
+        if self.done:
+            return
+        self.get_logger().error(
+            'another graph runs in ROS_DOMAIN_ID=%d (%s); stopping at tick %d. Stop the '
+            'other graph, or run this one in another domain (unset ROS_DOMAIN_ID for a '
+            'free one)' % (self.context.get_domain_id(), found, self.k))
+        self.exit_code = EXIT_FOREIGN_GRAPH
+        self.done = True
+        RosmotorNode.failed = True
 
     def poll(self):
         self._check_graph()
