@@ -413,10 +413,12 @@ def report_time(durations, extras_duration, jobs=None):
     """
     Wall time of the paper report (``paper_report``), extrapolated to 150 s runs.
 
-    The comparison (bags read, metrics, figures) is timed on the four paper
-    bags of each of the two ``durations`` (recorded first by the reference
-    loop, not timed) and a line ``a + b * duration`` through the two points
-    gives its cost at 150 s. The batch runs beyond the paper (the report's
+    The comparison (bags read, metrics, figures) is timed on the paper's bags
+    of each of the two ``durations`` (recorded first by the reference loop,
+    not timed) and a line ``a + b * duration`` through the two points gives
+    its cost at 150 s: the time measured at 150 s when the last duration is
+    150 (the full plan), since the figures' cost does not grow in proportion
+    to the run. The batch runs beyond the paper (the report's
     Monte-Carlo and persistent-excitation section, the same configurations
     and jobs) are timed at ``extras_duration`` and scaled by ticks, as the
     batch costs the same per tick throughout a run.

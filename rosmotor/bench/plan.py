@@ -38,7 +38,8 @@ FULL = Plan('full', repeat=2, pingpong_rounds=5000, pingpong_warmup=500,
             skeleton_multi_ticks=10000, skeleton_composed_ticks=30000, whatif_ticks=20000,
             product_multi_s=15.0, product_composed_s=20.0, linear_long_s=60.0,
             core_ticks=10000, reference_s=20.0, peer_s=150.0, scalar_s=10.0,
-            batch_runs=(20, 36, 256, 1024, 4096), batch_s=1.0, report_s=(5.0, 15.0), extras_s=3.0,
+            batch_runs=(20, 36, 256, 1024, 4096), batch_s=1.0, report_s=(15.0, 150.0),
+            extras_s=3.0,
             linear_repeat=2,
             profile_graph_s=5.0, profile_core_ticks=3000)
 
