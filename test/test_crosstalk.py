@@ -256,7 +256,7 @@ def test_a_clock_that_hears_outputs_ahead_of_it_stops(ros_context, topic):
     try:
         spin([node], until=lambda: node.done or time.monotonic() > deadline, executor=ex)
         assert node.done and node.exit_code == EXIT_FOREIGN_GRAPH
-        assert node.k <= 0 and not node.got
+        assert node.k <= 0 and node.got == 0
     finally:
         RosmotorNode.failed = False
         ex.shutdown()

@@ -28,7 +28,7 @@ class SimClockNode(RosmotorNode):
         super().__init__('sim_clock', **kwargs)
         self.n = self.clock_ticks.n
         self.k = -1
-        self.got = {}
+        self.got = 0             # bits of the outputs of tick k heard so far
         self.recorded = -1
         self.pub = self.raw_pub('/clock', msgs.CLOCK)
         waits = ['/controller/torque']
@@ -59,7 +59,7 @@ class SimClockNode(RosmotorNode):
                 if k > self.k:
                     self._stop_foreign('%s for tick %d, ahead of this clock' % (topic, k))
                 return
-            self.got[k] = self.got.get(k, 0) | bit
+            self.got |= bit
             self._advance()
         return callback
 
@@ -83,6 +83,7 @@ class SimClockNode(RosmotorNode):
 
     def _publish(self, k):
         self.k = k
+        self.got = 0
         self.pub.publish(msgs.encode_clock(self.clock_ticks.stamp(k)))
 
     def _wait(self):
@@ -96,7 +97,7 @@ class SimClockNode(RosmotorNode):
         return max(0.0, due - time.monotonic())
 
     def _advance(self):
-        while self.k >= 0 and not self.done and self.got.get(self.k, 0) & self.full == self.full:
+        while self.k >= 0 and not self.done and self.got & self.full == self.full:
             window = self.cfg['recorder_window']
             if self.k == self.n - 1:
                 # Stay until the recorder holds the last tick: our /clock history
@@ -108,7 +109,6 @@ class SimClockNode(RosmotorNode):
             if self._wait() > 0.0:
                 self.wake()   # paced: poll() says when the tick is due
                 return
-            del self.got[self.k]
             self._publish(self.k + 1)
 
     def foreign_graph(self):
