@@ -428,7 +428,8 @@ def test_compiled_and_python_models_agree():
     # the compiled RK4 of the SM model = its RK4 in Python
     from rosmotor.core.integrate import rk4_of
     step = rk4_of(sm_f)
-    cstep = _compiled(step)
+    # (compiled into its caller, which numba does not do through *args)
+    cstep = numba.njit(lambda t0, x, u, p, dt, substeps: step(t0, x, u, p, dt, substeps))
     ss = SMParams(0.5, 25.0, 0.2, 0.5, 100.0, True)
     for i in range(n):
         a = np.array([c[i] for c in xs_sm])

@@ -212,3 +212,29 @@ def test_closures_a_plugin_marks_are_named_by_what_they_close_over():
     a, b, c = names[0]
     assert a != b and a == c
     assert a.startswith('gain.<locals>.times_')
+
+
+@pytest.mark.timeout(60)
+def test_parameters_of_one_class_with_other_item_types_get_their_own_compiled_form():
+    """
+    The compiled forms are kept by numba's type of the parameters, worked out once per
+    class of parameters and classes of their items: an int where a float was is another
+    type, and a compiled step of fixed types never gets it.
+    """
+    numba = pytest.importorskip('numba')
+    from rosmotor.core.jit import type_of
+    from rosmotor.core.loop import compiled, plant_step
+    from rosmotor.core.models import PlantParams, SMParams
+    a = SMParams(1.0, 2.0, 3.0, 4.0, 5.0, True)
+    assert type_of(a) == numba.typeof(a)
+    assert type_of(SMParams(9.0, 8.0, 7.0, 6.0, 5.0, False)) == numba.typeof(a)
+    for other in (SMParams(1, 2.0, 3.0, 4.0, 5.0, True),
+                  SMParams(1.0, 2.0, 3.0, 4.0, 5.0, 1)):
+        assert type_of(other) == numba.typeof(other) != numba.typeof(a)
+    numpy_float = SMParams(np.float64(1.0), 2.0, 3.0, 4.0, 5.0, True)
+    assert type_of(numpy_float) == numba.typeof(numpy_float)
+    p, q = PlantParams(1.0, 2.0, 3.0), PlantParams(1, 2.0, 3.0)
+    assert compiled(plant_step, 'the plant', p, fixed_types=True) is compiled(
+        plant_step, 'the plant', PlantParams(4.0, 5.0, 6.0), fixed_types=True)
+    assert compiled(plant_step, 'the plant', p, fixed_types=True) is not compiled(
+        plant_step, 'the plant', q, fixed_types=True)

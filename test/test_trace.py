@@ -163,6 +163,10 @@ def test_noise_draws_are_the_samples_draws(model):
     d = np.concatenate([b.draws(3), b.draws(4093), b.draws(904)])
     assert first == [b._measure(2.0, x, 1e-3) for x in d.tolist()]
     assert a.sample(0.5) == b.sample(0.5)
+    # One at a time and by arrays, mixed: within a block, across its edge, past it.
+    mixed = [b.draw()] + b.draws(2).tolist() + [b.draw() for _ in range(4200)] \
+        + b.draws(5000).tolist() + [b.draw()] + b.draws(0).tolist() + b.draws(7).tolist()
+    assert [a.draw() for _ in range(len(mixed))] == mixed
 
 
 @pytest.mark.timeout(120)

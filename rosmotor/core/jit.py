@@ -35,9 +35,10 @@ def jitable_inline(fn: Callable) -> Callable:
     """
     :func:`jitable`, and compiled into the body of each compiled caller (numba's inlining).
 
-    For the few steps whose call, with its arrays passed field by field, costs
-    more than their body: the chain of a tick's observers. Each caller compiles
-    longer.
+    For the few functions whose call, with its arrays passed field by field and
+    their references counted, costs more than their body: RK4, an observer's step
+    and the chain of a tick's observers (together 8 % of a tick's instructions).
+    Each caller compiles longer (the paper's run, cold, about 1.6 times as long).
     """
     return _mark(fn, 'always')
 
@@ -166,6 +167,8 @@ def stage_array(fn: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
 _JITABLE: Dict[Callable, bool] = {}
 _PENDING: List[Callable[[Any], Any]] = []
 _NUMBA: List[Any] = []
+#: numba's types of tuples of floats and bools, by their classes (:func:`type_of`).
+_TYPES: Dict[Tuple[type, ...], Any] = {}
 
 
 def _register(mark: Callable[[Any], Any]) -> None:
@@ -205,10 +208,23 @@ def type_of(value: Any) -> Any:
     other: numba compiles them apart, and so must a cache of compiled forms.
     """
     if jit_enabled():
+        # numba types a float as float64 and a bool as boolean whatever their values,
+        # so a tuple of them has the type of its class and its items' classes (numba's
+        # typeof takes tens of microseconds on a NamedTuple, and every run asks).
+        key = None
+        if isinstance(value, tuple):
+            key = (type(value),) + tuple(type(v) for v in value)
+            if not all(c is float or c is bool for c in key[1:]):
+                key = None
+            elif key in _TYPES:
+                return _TYPES[key]
         try:
-            return _numba().typeof(value)
+            found = _numba().typeof(value)
         except ValueError:
-            pass
+            return type(value)
+        if key is not None:
+            _TYPES[key] = found
+        return found
     return type(value)
 
 

@@ -152,7 +152,7 @@ def observer_step_of(advance: Callable, output: Callable) -> Callable:
     jitable(advance)
     jitable(output)
 
-    @jitable
+    @jitable_inline
     def step(k: int, x: Any, p: Any, y_prev: float, u_prev: float, x2_prev: float, y: float,
              dt: float, substeps: int, est: Any, do_advance: bool, do_output: bool) -> int:
         if do_advance and k:

@@ -68,11 +68,15 @@ class Noise:
         self._i = 0
         self._measure = MEASUREMENT[model]
 
-    def _refill(self):
+    def _take(self, n):
+        # The generator's next n draws, as an array: how they are split into calls
+        # changes no draw (each value consumes its own outputs of the bit generator).
         if self.model == 'paper':
-            self._block = self._rng.uniform(-1.0, 1.0, size=_BLOCK).tolist()
-        else:
-            self._block = self._rng.standard_normal(size=_BLOCK).tolist()
+            return self._rng.uniform(-1.0, 1.0, size=n)
+        return self._rng.standard_normal(size=n)
+
+    def _refill(self):
+        self._block = self._take(_BLOCK).tolist()
         self._i = 0
 
     def draw(self):
@@ -97,13 +101,11 @@ class Noise:
         """
         The next ``n`` draws as an array (the ones ``n`` calls of :meth:`sample` consume).
         """
-        out = np.empty(n)
-        i = 0
-        while i < n:
-            if self._i == len(self._block):
-                self._refill()
-            take = min(n - i, len(self._block) - self._i)
-            out[i:i + take] = self._block[self._i:self._i + take]
-            self._i += take
-            i += take
-        return out
+        # What is left of the block, then straight from the generator (a run's
+        # draws at once, not as a list of blocks).
+        take = min(n, len(self._block) - self._i)
+        head = self._block[self._i:self._i + take]
+        self._i += take
+        if take == n:
+            return np.array(head, dtype=float)
+        return np.concatenate([np.array(head, dtype=float), self._take(n - take)])
