@@ -550,3 +550,19 @@ def test_compare_on_a_real_full_tmpfs(short_bags, small_disk, rosmotor_bin):
         assert PENDING not in files and MANIFEST in files
         assert (d / MANIFEST).read_text().split() == [f for f in files if f != MANIFEST]
         assert len([f for f in files if f.endswith('.png')]) == 2 * 4 + 4
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize('start', [0.0, 0.0105, 0.05, 0.2])
+def test_the_error_window_selects_the_ticks_a_mask_selects(start):
+    """A slice where the window is the run's last ticks, else the mask itself."""
+    from rosmotor.analysis.metrics import _window
+    t = np.arange(100) * 1e-3
+    mask = t >= start - 1e-9
+    for times in (t, t[::-1].copy(), np.r_[t[50:], t[:50]]):
+        v = np.arange(len(times), dtype=float) * 0.5
+        w, count = _window(times, start)
+        want = times >= start - 1e-9
+        assert count == int(want.sum()) == int(mask.sum())
+        assert np.array_equal(v[w], v[want])
+        assert isinstance(w, slice) == (times is t or count in (0, len(t)))

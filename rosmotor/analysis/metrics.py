@@ -18,7 +18,7 @@ import os
 import numpy as np
 
 from rosmotor.core import reference as reference_mod
-from rosmotor.core.loop import control_over
+from rosmotor.core.loop import control_over, ESTIMATE
 from rosmotor.core.models import ControlParams
 from rosmotor.observers import registry
 from rosmotor.wire import msgs
@@ -156,7 +156,7 @@ class RunData:
         Returns
         -------
         RunData
-            The same series a bag of those ticks would give (views of the trace).
+            The same series a bag of those ticks would give.
         """
         n = tr.ticks if ticks is None else int(ticks)
         observers = list(tr.observers)
@@ -168,17 +168,18 @@ class RunData:
         self.config = cfg
         dt = float(cfg['sim_clock']['dt'])
         self.t = np.arange(n) * dt
-        v = tr.values[:n]
-        self.y, self.x1, self.x2, self.u = (v[:, j] for j in range(4))
-        self.r, self.dr = tr.refs[:n, 0], tr.refs[:n, 1]
+        # A series at a time is what the metrics read: each one contiguous.
+        v = np.ascontiguousarray(tr.values[:n].T)
+        refs = np.ascontiguousarray(tr.refs[:n].T)
+        self.y, self.x1, self.x2, self.u = v[:4]
+        self.r, self.dr = refs[0], refs[1]
         self.observers = observers
         self.est = {}
-        for o in observers:
-            e = tr.estimate(o)[:n]
-            self.est[o] = {f: e[:, j] for j, f in enumerate(('xh1', 'xh2', 'th1', 'th2'))}
-        self.active = np.array(observers, dtype=object)[tr.active[:n]]
+        for i, o in enumerate(observers):
+            self.est[o] = {f: v[4 + 4 * i + j] for j, f in enumerate(ESTIMATE)}
         self._codes_cache = (np.asarray(tr.active[:n], dtype=np.int64), observers)
-        self._derive(tr.refs[:n, 2])
+        self._names = None      # the names of the codes, when first asked for (active)
+        self._derive(refs[2])
         return self
 
     def _load(self, run):
@@ -224,7 +225,7 @@ class RunData:
                            'xh2': aligned('/%s/estimate' % o, 'velocity', 0),
                            'th1': aligned('/%s/parameters' % o, 'position', 0),
                            'th2': aligned('/%s/parameters' % o, 'position', 1)}
-        self.active = self._active(cache['/controller/torque'], run, stamps, rising)
+        self._names = self._active(cache['/controller/torque'], run, stamps, rising)
         self._derive()
 
     def _derive(self, ddr=None):
@@ -270,6 +271,16 @@ class RunData:
             raise BagError('bag %s: the torque names observer(s) %s that the bag does not '
                            'record' % (self.path, ', '.join(sorted(unknown))))
         return names
+
+    @property
+    def active(self):
+        """
+        The observer the controller used at each tick (an array of str).
+        """
+        if self._names is None:
+            codes, names = self._codes_cache
+            self._names = np.array(names, dtype=object)[codes]
+        return self._names
 
     def _codes(self):
         # The active observer of every tick as an index into `names` (once per run).
@@ -414,7 +425,7 @@ def run_metrics(run, window_start=WINDOW_START):
     """
     cfg = run.config
     out = error_metrics(run, window_start)
-    w = run.t >= out['window_start'] - 1e-9
+    w, _ = _window(run.t, out['window_start'])
     p = cfg['plant']
     head = {
         'bag': run.path,
@@ -463,31 +474,43 @@ def error_metrics(run, window_start=WINDOW_START):
     """
     if run.t[-1] < window_start:
         window_start = 0.0
-    w = run.t >= window_start - 1e-9
+    w, count = _window(run.t, window_start)
     xh2 = run.active_estimate('xh2')
-    ev = run.x2 - xh2
+    ev = run.x2[w] - xh2[w]
     u = run.u[w]
-    du = np.abs(np.diff(u))
+    du = np.abs(u[1:] - u[:-1])
     du = du[np.isfinite(du)]
-    span = (np.count_nonzero(w) - 1) * run.dt
+    span = (count - 1) * run.dt
     th = (run.active_estimate('th1')[-1] - run.theta[0],
           run.active_estimate('th2')[-1] - run.theta[1])
     per_obs = {}
     for o in run.observers:
         e = run.est[o]
-        per_obs[o] = {'rms_velocity_error': _rms((run.x2 - e['xh2'])[w]),
+        per_obs[o] = {'rms_velocity_error': _rms(run.x2[w] - e['xh2'][w]),
                       'theta_error_final': [_num(e['th1'][-1] - run.theta[0]),
                                             _num(e['th2'][-1] - run.theta[1])]}
     return {
         'window_start': window_start,
-        'rms_tracking_error': _rms((run.r - run.x1)[w]),
-        'rms_velocity_error': _rms(ev[w]),
-        'rms_torque_error': _rms((run.u - run.u_star)[w]),
+        'rms_tracking_error': _rms(run.r[w] - run.x1[w]),
+        'rms_velocity_error': _rms(ev),
+        'rms_torque_error': _rms(u - run.u_star[w]),
         'chattering': float(du.sum() / span) if span > 0 else None,
-        'max_velocity_error': _num(np.nanmax(np.abs(ev[w]))) if w.any() else None,
+        'max_velocity_error': _num(np.nanmax(np.abs(ev))) if count else None,
         'theta_error_final': [_num(th[0]), _num(th[1])],
         'per_observer': per_obs,
     }
+
+
+def _window(t, start):
+    # The ticks at or after `start` and their number: a slice where they are the last
+    # ones (times in order, as in every run), else a mask. Both select the same values.
+    w = t >= start - 1e-9
+    i = int(np.argmax(w)) if len(w) else 0
+    if not len(w) or not w[i]:
+        return slice(len(w), None), 0
+    if w[i:].all():
+        return slice(i, None), len(w) - i
+    return w, int(np.count_nonzero(w))
 
 
 def _num(v):
@@ -523,8 +546,13 @@ def check_signals(record):
 def _beyond(tr, limit):
     # The first tick where x1, x2, u or the active observer's xh2 exceeds the limit.
     v = tr.values
-    act = v[np.arange(tr.ticks), 5 + 4 * tr.active]
-    if not tr.ticks or (np.abs(v[:, 1:4]).max() <= limit and np.abs(act).max() <= limit):
+    if not tr.ticks:
+        return None
+    if (tr.active == tr.active[0]).all():
+        act = v[:, 5 + 4 * int(tr.active[0])]     # one observer throughout: its column
+    else:
+        act = v[np.arange(tr.ticks), 5 + 4 * tr.active]
+    if np.abs(v[:, 1:4]).max() <= limit and np.abs(act).max() <= limit:
         return None
     cols = (('x1', v[:, 1]), ('x2', v[:, 2]), ('u', v[:, 3]), ('xh2', act))
     bad = np.zeros(tr.ticks, dtype=bool)

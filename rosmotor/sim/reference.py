@@ -172,8 +172,11 @@ class _Run:
                 plant.dt, plant.substeps)
         start = self._states()
         try:
-            with np.errstate(all='ignore'):     # in Python, a divergence is named, not warned of
+            if getattr(self.fn, 'is_compiled', False):
                 k, code = self.fn(k0, k1, *args, out)
+            else:
+                with np.errstate(all='ignore'):     # a divergence is named, not warned of
+                    k, code = self.fn(k0, k1, *args, out)
         except Exception as e:  # noqa: B902 - a plugin's fault ends the run; its ticks stay
             # A tick's last column (the last observer's th2) is written last: the rows
             # that have it are the ticks done.
