@@ -38,7 +38,8 @@ def jitable_inline(fn: Callable) -> Callable:
     For the few functions whose call, with its arrays passed field by field and
     their references counted, costs more than their body: RK4, an observer's step
     and the chain of a tick's observers (together 8 % of a tick's instructions).
-    Each caller compiles longer (the paper's run, cold, about 1.6 times as long).
+    Each caller compiles longer: into an empty cache, the nodes' steps and the paper's
+    run take two to three times as long (BENCHMARKS.md).
     """
     return _mark(fn, 'always')
 
