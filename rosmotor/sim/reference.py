@@ -4,6 +4,7 @@ The in-process reference loop (no ROS): SPEC section 3 exactly, recorded to a ba
 It writes the bag a graph run records, message for message; the graph's
 integration tests compare against it.
 """
+import contextlib
 from typing import Any, NamedTuple, Tuple
 
 import numpy as np
@@ -172,11 +173,11 @@ class _Run:
                 plant.dt, plant.substeps)
         start = self._states()
         try:
-            if getattr(self.fn, 'is_compiled', False):
+            # In Python, a divergence is named, not warned of (compiled code never warns).
+            quiet = (contextlib.nullcontext() if getattr(self.fn, 'is_compiled', False)
+                     else np.errstate(all='ignore'))
+            with quiet:
                 k, code = self.fn(k0, k1, *args, out)
-            else:
-                with np.errstate(all='ignore'):     # a divergence is named, not warned of
-                    k, code = self.fn(k0, k1, *args, out)
         except Exception as e:  # noqa: B902 - a plugin's fault ends the run; its ticks stay
             # A tick's last column (the last observer's th2) is written last: the rows
             # that have it are the ticks done.
