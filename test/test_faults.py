@@ -1,4 +1,5 @@
 """Faults and bad input: nothing hangs, nothing is lost, every error is named."""
+import io
 import os
 import signal
 import sys
@@ -103,6 +104,26 @@ def test_node_that_cannot_start_is_named(tmp_path, ros_env, domain, monkeypatch)
     assert g.run(show_progress=False) == 1
     assert g.failed == ['plant'] and g.procs['plant'].returncode == 5
     assert time.monotonic() - t0 < 60
+    assert not [k for k in g.procs.values() if k.poll() is None]
+
+
+@pytest.mark.timeout(180)
+def test_a_stuck_run_names_what_the_clock_waits_for(tmp_path, ros_env, domain, monkeypatch):
+    from rosmotor import config
+    from rosmotor.graph.launch import Graph
+    from rosmotor.nodes.sim_clock import STALL_LOG_S
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    cfg = config.load(overrides=[('sim_clock.duration', 2.0)])
+    # An SM observer that lives but never answers: the clock waits on tick 0 for ever.
+    silent = [sys.executable, '-c', 'import time; time.sleep(300)']
+    out = io.StringIO()
+    g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': silent}, stream=out)
+    g.stall_timeout = STALL_LOG_S + 30.0
+    assert g.run(show_progress=False) == 1
+    said = out.getvalue()
+    assert 'no progress for' in said, said
+    assert ('launch: sim_clock: tick 0: waiting for /sm_observer/estimate, '
+            '/sm_observer/parameters\n') in said, said
     assert not [k for k in g.procs.values() if k.poll() is None]
 
 

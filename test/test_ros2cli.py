@@ -293,6 +293,12 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
         while sorted(names) != sorted('/' + n for n in NODES) and time.monotonic() < deadline:
             names = ros2('node', 'list', '--no-daemon', '--spin-time', '3').stdout.split()
         assert sorted(names) == sorted('/' + n for n in NODES), names
+        # The launcher's participant, which announces node exits, is there before any
+        # exit, and hidden from the plain list above.
+        launcher, names = '/_rosmotor_launch_%d' % p.pid, []
+        while launcher not in names and time.monotonic() < deadline + 30.0:
+            names = ros2('node', 'list', '-a', '--no-daemon', '--spin-time', '3').stdout.split()
+        assert launcher in names, names
         # Typed and with the latched QoS: without the daemon, discovery may not have found
         # the publisher yet, and the message is transient-local.
         echo = ros2('topic', 'echo', '--once', '--no-daemon', '--spin-time', '5',

@@ -9,6 +9,7 @@ Exits non-zero naming any node that died or failed to start.
 """
 import copy
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -225,6 +226,13 @@ class Graph:
         """
         return self.procs[node].tail(lines) if node in self.procs else ''
 
+    def clock_waits(self):
+        """
+        The clock's last word on what its tick waits for (it says so on a stuck tick), or ''.
+        """
+        said = re.findall(r'tick \d+: waiting for [^\n]*', self.tail('sim_clock', 20))
+        return said[-1] if said else ''
+
     def _stall_limit(self):
         """
         Seconds without a recorded tick after which the run counts as stuck.
@@ -253,23 +261,45 @@ class Graph:
         """
         Tell the graph at once that ``node`` ended (DDS would notice only later).
         """
-        import rclpy
-        from rclpy.context import Context
-        from rosmotor.nodes.base import NODE_EXIT_QOS, NODE_EXIT_TOPIC
         from rosmotor.wire.msgs import encode_string
-        from std_msgs.msg import String
         self.ended.add(node)
         rc = self.procs[node].returncode
         self.stream.write('\nlaunch: WARNING: %s ended (exit code %s); the run goes on without '
                           'it\n%s\n' % (node, rc, self.tail(node)))
         self.warnings.append('%s ended (exit code %s)' % (node, rc))
-        if self._ros is None:
-            domains.ensure_localhost()
-            context = Context()
-            rclpy.init(context=context, domain_id=self.domain)
-            n = rclpy.create_node('rosmotor_launch_%d' % os.getpid(), context=context)
-            self._ros = (context, n, n.create_publisher(String, NODE_EXIT_TOPIC, NODE_EXIT_QOS))
+        self._open_ros()
         self._ros[2].publish(encode_string(node))
+
+    def _exits_survivable(self):
+        """
+        True when a node of this run can end while the run goes on (see :meth:`_survivable`).
+        """
+        return not self.composed and (len(self.cfg['controller']['observers']) > 1
+                                      or self.live is not None)
+
+    def _open_ros(self):
+        """
+        The launcher's own participant, which announces node exits, opened once.
+
+        It is opened while every node is healthy, not after one has died: a participant
+        created just after a crash can take the dead one's participant id and ports, and its
+        discovery then depends on what the dead process left behind in the DDS transports.
+        """
+        if self._ros is not None:
+            return
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.signals import SignalHandlerOptions
+        from rosmotor.nodes.base import NODE_EXIT_QOS, NODE_EXIT_TOPIC
+        from std_msgs.msg import String
+        domains.ensure_localhost()
+        context = Context()
+        # The launcher handles SIGINT and SIGTERM itself (stop the clock first).
+        rclpy.init(context=context, domain_id=self.domain,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        # Hidden (a leading underscore): `ros2 node list` shows the graph's nodes only.
+        n = rclpy.create_node('_rosmotor_launch_%d' % os.getpid(), context=context)
+        self._ros = (context, n, n.create_publisher(String, NODE_EXIT_TOPIC, NODE_EXIT_QOS))
 
     def _close_ros(self):
         if self._ros is not None:
@@ -351,6 +381,9 @@ class Graph:
                 elif now - last_change > self._stall_limit():
                     self.stream.write('\nlaunch: no progress for %.0f s (stuck at tick %d); '
                                       'stopping the run\n' % (now - last_change, done))
+                    waits = self.clock_waits()
+                    if waits:
+                        self.stream.write('launch: sim_clock: %s\n' % waits)
                     self.stalled = True
                     return 0
             time.sleep(0.05)
@@ -391,6 +424,8 @@ class Graph:
                 show = TickProgress(self.stream, self.cfg['sim_clock']['dt'], 'launch')
             for node in self._nodes():
                 self._start(node)
+            if self._exits_survivable():
+                self._open_ros()
             code = self._watch(show)
         finally:
             self.stop_all()

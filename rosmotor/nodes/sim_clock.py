@@ -16,6 +16,8 @@ from rosmotor.wire import msgs
 
 # Wall seconds between two looks at the ROS graph for a foreign graph.
 GRAPH_CHECK_S = 0.5
+# Wall seconds on one tick after which the clock says what it still waits for.
+STALL_LOG_S = 10.0
 GRAPH_NODES = ('sim_clock', 'plant', 'controller', 'recorder')
 
 
@@ -43,6 +45,7 @@ class SimClockNode(RosmotorNode):
         self.raw_sub(PROGRESS_TOPIC, msgs.CLOCK, self._on_progress)
         self.t0 = None
         self.next_check = 0.0
+        self.seen_k, self.seen_t = -1, 0.0   # the tick poll() last saw, and since when
         # Each of these has exactly one publisher in a graph: a second one is another graph's.
         self.single = ['/clock'] + [t.name for t in msgs.topics(self.cfg['observers'])
                                     if t.lockstep and t.name != '/clock']
@@ -145,10 +148,31 @@ class SimClockNode(RosmotorNode):
         self.done = True
         RosmotorNode.failed = True
 
+    def missing(self):
+        """
+        What tick k still waits for: the topics not heard yet, and the recorder if it lags.
+        """
+        what = [t for t, bit in self.bits.items() if self.full & bit and not self.got & bit]
+        window = self.cfg['recorder_window']
+        if window and self.recorded < self.k + 1 - window:
+            what.append('%s (at tick %d)' % (PROGRESS_TOPIC, self.recorded))
+        return what
+
+    def _check_stall(self):
+        now = time.monotonic()
+        if self.k != self.seen_k:
+            self.seen_k, self.seen_t = self.k, now
+        elif self.seen_t and now - self.seen_t > STALL_LOG_S and self.missing():
+            # Once per stuck tick: the launcher quotes this line when it stops a stuck run.
+            self.seen_t = 0.0
+            self.get_logger().warning('tick %d: waiting for %s'
+                                      % (self.k, ', '.join(self.missing())))
+
     def poll(self):
         self._check_graph()
         if self.done:
             return None
+        self._check_stall()
         if self.k < 0:
             self.t0 = time.monotonic()
             self._publish(0)
