@@ -230,7 +230,8 @@ class Graph:
         """
         The clock's last word on what its tick waits for (it says so on a stuck tick), or ''.
         """
-        said = re.findall(r'tick \d+: waiting for [^\n]*', self.tail('sim_clock', 20))
+        log = self.tail('composed', 40) if self.composed else self.tail('sim_clock', 20)
+        said = re.findall(r'tick \d+: waiting for [^\n]*', log)
         return said[-1] if said else ''
 
     def _stall_limit(self):
