@@ -162,11 +162,12 @@ class SimClockNode(RosmotorNode):
         now = time.monotonic()
         if self.k != self.seen_k:
             self.seen_k, self.seen_t = self.k, now
-        elif self.seen_t and now - self.seen_t > STALL_LOG_S and self.missing():
-            # Once per stuck tick: the launcher quotes this line when it stops a stuck run.
-            self.seen_t = 0.0
-            self.get_logger().warning('tick %d: waiting for %s'
-                                      % (self.k, ', '.join(self.missing())))
+        elif self.seen_t and now - self.seen_t > STALL_LOG_S:
+            what = self.missing()
+            if what:
+                # Once per stuck tick: the launcher quotes this line when it stops a stuck run.
+                self.seen_t = 0.0
+                self.get_logger().warning('tick %d: waiting for %s' % (self.k, ', '.join(what)))
 
     def poll(self):
         self._check_graph()
