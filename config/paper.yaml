@@ -14,6 +14,7 @@ sim_clock:
   ros__parameters:
     real_time_factor: 0.0     # 0: as fast as possible
     recorder_window: 64       # ticks the recorder may lag behind; 0: do not wait for it
+    stall_log: 10.0           # wall seconds on one tick before the clock says what it waits for
 
 plant:
   ros__parameters:

@@ -228,7 +228,9 @@ SCHEMA = {
         real_time_factor=Param('float', 'pace: simulated/wall seconds; 0 = as fast as possible',
                                _nonneg, 0.0, _INF, runtime=True),
         recorder_window=Param('int', 'ticks the recorder may lag; 0 = do not wait for it',
-                              _int_min(0), 0, 1000000)),
+                              _int_min(0), 0, 1000000),
+        stall_log=Param('float', 'wall seconds a tick may wait before the clock logs what it '
+                        'waits for', _positive, 0.0, _INF, runtime=True)),
     'plant': _node(
         ('dt', 'substeps', 'vartheta'),
         theta1=Param('float', 'viscous friction coefficient', _nonneg, 0.0, _INF),

@@ -1,6 +1,18 @@
-"""Shared fixtures: DDS stays on loopback, every graph test gets its own domain."""
+"""
+Shared fixtures: DDS stays on loopback, every graph test gets its own domain.
+
+The run as a whole: each pytest-xdist worker holds a ROS domain of its own for its
+in-process rclpy, every test run compiles into one cache of its own, warmed once
+before the first test (:mod:`warmup`), and the fast tier (``-m fast``) is the set of
+modules listed in :data:`FAST_MODULES` minus any test that starts a node or a graph, or
+needs many runs first.
+"""
 import os
+import shutil
+import subprocess
 import sys
+import tempfile
+import time
 
 import pytest
 
@@ -9,6 +21,93 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+
+#: The modules of the fast tier (``./scripts/test --fast``): the math, the wire format, the
+#: config, the CLI's refusals and the analysis. Their tests that use a ROS domain or a
+#: fixture of many runs, or are marked ``graph`` or ``slow``, stay out of it.
+FAST_MODULES = frozenset((
+    'test_config', 'test_convergence', 'test_core', 'test_ekf', 'test_fastread', 'test_msgs',
+    'test_observers', 'test_oracle', 'test_progress', 'test_refusals', 'test_style',
+    'test_sweep', 'test_trace', 'test_compare', 'test_fastpath', 'test_reference_bag',
+))
+#: Fixtures that mean a test runs on DDS, or needs many runs or a full disk first.
+_HEAVY_FIXTURES = frozenset(('domain', 'ros_env', 'ros_context', 'bags', 'compared',
+                             'small_disk', 'recorded', 'independent'))
+#: Set by the master process: the run's own compiled cache, removed at its end.
+_OWN_CACHE = 'ROSMOTOR_TEST_OWN_CACHE'
+
+
+def _is_worker(config):
+    return hasattr(config, 'workerinput')
+
+
+def _warm():
+    # The fast tier (ROSMOTOR_TEST_WARMUP=0) keeps the user's cache: it starts no node, and
+    # its in-process compiles are warm from one run to the next.
+    return os.environ.get('ROSMOTOR_TEST_WARMUP', '1') != '0'
+
+
+def pytest_configure(config):
+    if _is_worker(config):
+        # Each worker's own domain, for the rclpy of its own process and as the one that
+        # the `domain` fixture never hands out; tests that start graphs lease further ones.
+        from rosmotor.graph.domains import lease
+        held = lease(exclude=(int(os.environ.get('ROS_DOMAIN_ID', '0') or 0),))
+        config._rosmotor_domain = held
+        os.environ['ROS_DOMAIN_ID'] = str(held.domain_id)
+        return
+    if not os.environ.get('ROSMOTOR_CACHE_DIR') and _warm():
+        # One compiled cache for the whole run, shared by every worker and every node
+        # process the tests start (the tests of the cache itself set their own).
+        os.environ['ROSMOTOR_CACHE_DIR'] = tempfile.mkdtemp(prefix='rosmotor-test-cache-')
+        os.environ[_OWN_CACHE] = os.environ['ROSMOTOR_CACHE_DIR']
+
+
+def pytest_unconfigure(config):
+    if _is_worker(config):
+        config._rosmotor_domain.release()
+    elif os.environ.get(_OWN_CACHE):
+        shutil.rmtree(os.environ.pop(_OWN_CACHE), ignore_errors=True)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session):
+    """
+    Warm the run's compiled cache before any test (or worker) starts.
+    """
+    config = session.config
+    if _is_worker(config) or not _warm():
+        return
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, os.path.join(ROOT, 'test', 'warmup.py')],
+                       capture_output=True, text=True, timeout=900)
+    if r.returncode != 0:
+        raise pytest.UsageError('test/warmup.py failed (exit %d):\n%s%s'
+                                % (r.returncode, r.stdout, r.stderr))
+    config._rosmotor_warmup = time.monotonic() - t0
+
+
+def pytest_report_header(config):
+    if _is_worker(config):
+        return None
+    return 'rosmotor: compiled cache %s' % os.environ.get('ROSMOTOR_CACHE_DIR', '(default)')
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit('.', 1)[-1] if item.module else ''
+        heavy = item.get_closest_marker('graph') or item.get_closest_marker('slow')
+        if module in FAST_MODULES and not heavy \
+                and not _HEAVY_FIXTURES & set(getattr(item, 'fixturenames', ())):
+            item.add_marker(pytest.mark.fast)
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    warm = getattr(config, '_rosmotor_warmup', None)
+    if warm is not None:
+        terminalreporter.write_line('rosmotor: compiled cache warmed in %.1f s before the '
+                                    'first test' % warm)
 
 
 @pytest.fixture

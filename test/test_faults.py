@@ -111,14 +111,15 @@ def test_node_that_cannot_start_is_named(tmp_path, ros_env, domain, monkeypatch)
 def test_a_stuck_run_names_what_the_clock_waits_for(tmp_path, ros_env, domain, monkeypatch):
     from rosmotor import config
     from rosmotor.graph.launch import Graph
-    from rosmotor.nodes.sim_clock import STALL_LOG_S
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    cfg = config.load(overrides=[('sim_clock.duration', 2.0)])
+    # Both waits short (the defaults are 10 s and 60 s); the clock checks its tick at least
+    # every 0.5 s, so it has said what it waits for long before the launcher gives up.
+    cfg = config.load(overrides=[('sim_clock.duration', 2.0), ('sim_clock.stall_log', 1.0)])
     # An SM observer that lives but never answers: the clock waits on tick 0 for ever.
     silent = [sys.executable, '-c', 'import time; time.sleep(300)']
     out = io.StringIO()
-    g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': silent}, stream=out)
-    g.stall_timeout = STALL_LOG_S + 30.0
+    g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': silent}, stream=out,
+              stall_timeout=11.0)
     assert g.run(show_progress=False) == 1
     said = out.getvalue()
     assert 'no progress for' in said, said

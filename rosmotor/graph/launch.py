@@ -102,10 +102,12 @@ class Graph:
         ROS_DOMAIN_ID of the run (default: the environment's, else a leased one).
     live : tuple of (str, int), optional
         Serve the run to Foxglove at this ``(host, port)`` (:mod:`rosmotor.nodes.live`).
+    stall_timeout : float
+        Wall seconds without a recorded tick after which the run is stopped as stuck.
     """
 
     def __init__(self, cfg, bag, composed=False, commands=None, stream=None,
-                 run_extra=None, domain=None, live=None):
+                 run_extra=None, domain=None, live=None, stall_timeout=60.0):
         self.cfg, self.bag, self.composed = cfg, os.path.abspath(bag), composed
         self.commands = commands or {}
         self.stream = stream if stream is not None else sys.stderr
@@ -124,7 +126,7 @@ class Graph:
         self.ended = set()
         self.never_started = set()
         self.stalled = False
-        self.stall_timeout = 60.0
+        self.stall_timeout = stall_timeout
         self.warnings = []
         self.ticks_recorded = 0
         self.wall = 0.0

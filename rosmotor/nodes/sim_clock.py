@@ -16,8 +16,6 @@ from rosmotor.wire import msgs
 
 # Wall seconds between two looks at the ROS graph for a foreign graph.
 GRAPH_CHECK_S = 0.5
-# Wall seconds on one tick after which the clock says what it still waits for.
-STALL_LOG_S = 10.0
 GRAPH_NODES = ('sim_clock', 'plant', 'controller', 'recorder')
 
 
@@ -162,7 +160,7 @@ class SimClockNode(RosmotorNode):
         now = time.monotonic()
         if self.k != self.seen_k:
             self.seen_k, self.seen_t = self.k, now
-        elif self.seen_t and now - self.seen_t > STALL_LOG_S:
+        elif self.seen_t and now - self.seen_t > self.cfg['stall_log']:
             what = self.missing()
             if what:
                 # Once per stuck tick: the launcher quotes this line when it stops a stuck run.
