@@ -33,6 +33,16 @@ FAST_MODULES = frozenset((
 #: Fixtures that mean a test runs on DDS, or needs many runs or a full disk first.
 _HEAVY_FIXTURES = frozenset(('domain', 'ros_env', 'ros_context', 'bags', 'compared',
                              'small_disk', 'recorded', 'independent'))
+#: The modules that take longest (seconds, from a run with ``--durations=0``), started
+#: first: with a whole module to a worker, a long one started last would run on alone.
+#: A hint only; modules not listed start after these, in their usual order.
+LONGEST_FIRST = {
+    'test_bench': 160, 'test_ros2cli': 150, 'test_faults': 140, 'test_compare': 140,
+    'test_plugin': 90, 'test_dask': 105, 'test_jit_cache': 105, 'test_oracle': 100,
+    'test_long': 80, 'test_plugin_faults': 78, 'test_live': 76, 'test_edges': 71,
+    'test_bags': 71, 'test_html_report': 62, 'test_graph': 60, 'test_crosstalk': 56,
+    'test_disk_full': 55, 'test_sweep': 53, 'test_observers': 51, 'test_colcon': 42,
+}
 #: Set by the master process: the run's own compiled cache, removed at its end.
 _OWN_CACHE = 'ROSMOTOR_TEST_OWN_CACHE'
 
@@ -93,10 +103,15 @@ def pytest_report_header(config):
     return 'rosmotor: compiled cache %s' % os.environ.get('ROSMOTOR_CACHE_DIR', '(default)')
 
 
+def _module(item):
+    return item.module.__name__.rsplit('.', 1)[-1] if getattr(item, 'module', None) else ''
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: -LONGEST_FIRST.get(_module(item), 0))    # a stable sort
     for item in items:
-        module = item.module.__name__.rsplit('.', 1)[-1] if item.module else ''
+        module = _module(item)
         heavy = item.get_closest_marker('graph') or item.get_closest_marker('slow')
         if module in FAST_MODULES and not heavy \
                 and not _HEAVY_FIXTURES & set(getattr(item, 'fixturenames', ())):

@@ -92,9 +92,10 @@ def _first_to_end(procs, timeout):
     raise AssertionError('neither the run nor the foreign graph ended within %.0f s' % timeout)
 
 
-# Sim seconds: long enough that a foreign graph still starting up on a loaded machine
-# looks for other graphs while this one runs. Neither outcome runs it to the end.
-LONG = 120
+# Sim seconds: more than the graph runs within the test's timeout on any machine, so a
+# foreign graph however slow to start looks for other graphs while this one runs. Neither
+# outcome runs it to the end.
+LONG = 3600
 
 
 @pytest.mark.timeout(300)
@@ -112,7 +113,6 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
     this graph's ticks.
     """
     ref, bag = str(tmp_path / 'ref'), str(tmp_path / 'g')
-    rosmotor(['reference', '--bag', ref, '--duration', str(LONG), '--quiet'], ros_env)
     p = start(['launch', '--bag', bag, '--duration', str(LONG), '--quiet'] + mode, ros_env)
     intruder = None
     try:
@@ -131,6 +131,9 @@ def test_foreign_graph_joining_the_domain_stops_the_run(mode, foreign, tmp_path,
     run = Run(bag)   # closed, and what it holds is said
     closed, n = bag_holds(bag, run.config['controller']['observers'])
     assert closed
+    # The reference loop's first ticks do not depend on the duration: run as many as needed.
+    rosmotor(['reference', '--bag', ref, '--duration', '%.3f' % ((n + 2) / 1000.0),
+              '--quiet'], ros_env)
     # A stop may come between the messages of a tick, which the bag then keeps.
     _assert_prefix_of(ref, bag, n, partial=True)
     assert 1000 <= n < LONG * 1000

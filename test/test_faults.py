@@ -112,14 +112,15 @@ def test_a_stuck_run_names_what_the_clock_waits_for(tmp_path, ros_env, domain, m
     from rosmotor import config
     from rosmotor.graph.launch import Graph
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    # Both waits short (the defaults are 10 s and 60 s); the clock checks its tick at least
-    # every 0.5 s, so it has said what it waits for long before the launcher gives up.
+    # Both waits shorter than their defaults (10 s and 60 s). The clock says again what tick 0
+    # waits for whenever that changes, so its last line names the silent observer once every
+    # other node has started, however long that takes within the launcher's 30 s.
     cfg = config.load(overrides=[('sim_clock.duration', 2.0), ('sim_clock.stall_log', 1.0)])
     # An SM observer that lives but never answers: the clock waits on tick 0 for ever.
     silent = [sys.executable, '-c', 'import time; time.sleep(300)']
     out = io.StringIO()
     g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': silent}, stream=out,
-              stall_timeout=11.0)
+              stall_timeout=30.0)
     assert g.run(show_progress=False) == 1
     said = out.getvalue()
     assert 'no progress for' in said, said
@@ -173,7 +174,9 @@ def test_malformed_yaml_refused(tmp_path, ros_env):
 @pytest.mark.timeout(240)
 def test_bad_runtime_parameters_refused_run_unaffected(tmp_path, ros_env):
     bag = str(tmp_path / 'bag')
-    with running(['launch', '--bag', bag, '--duration', '12', '--quiet',
+    # Paced, and far longer than the test: every refusal meets a running graph, however long
+    # each command takes. It runs on for 500 ticks after the last one, then stops by Ctrl-C.
+    with running(['launch', '--bag', bag, '--duration', '3600', '--quiet',
                   '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
         wait_for_ticks(p, 100)
         for node, name, value, why in [
@@ -184,10 +187,13 @@ def test_bad_runtime_parameters_refused_run_unaffected(tmp_path, ros_env):
             assert r.returncode != 0, (node, name, r.stdout)
             assert why in r.stderr.lower() or why in r.stderr, r.stderr
             assert 'Traceback' not in r.stderr
-        out, err = p.communicate(timeout=200)
-    assert p.returncode == 0, err
+        wait_for_ticks(p, wait_for_ticks(p, 0) + 500)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
     n, problems, ended = integrity(read_raw(bag), 1000000, LOCKSTEP)
-    assert (n, problems, ended) == (12000, [], {})
+    assert (problems, ended) == ([], {}) and n >= 600
+    assert 'holds %d complete ticks' % n in err, err
 
 
 def _foreign_bag(path):

@@ -1,11 +1,13 @@
 """The node graph over real DDS reproduces the reference loop bit for bit."""
 import os
+import signal
 
 import pytest
 
 from graphutil import assert_same_bag, rosmotor, running, start, wait_for_ticks
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import Run
+from rosmotor.wire.baginfo import integrity
 
 pytestmark = pytest.mark.graph
 RUN = ['--observer', 'ii_observer', '--noise', '3e-4', '--duration', '3', '--quiet']
@@ -61,10 +63,14 @@ def test_scheduled_swap_equals_reference(tmp_path, ros_env):
 
 @pytest.mark.timeout(300)
 def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
-    """`rosmotor param set` swaps the observer mid-run; an unknown name is refused."""
+    """
+    `rosmotor param set` swaps the observer mid-run; an unknown name is refused.
+
+    The run is far longer than the test: it is stopped by Ctrl-C once the swap is
+    recorded and 500 ticks have run after it, however long each command took.
+    """
     bag = str(tmp_path / 'live')
-    with running(['launch', '--bag', bag, '--duration', '20', '--quiet',
-                  '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
+    with running(['launch', '--bag', bag, '--duration', '3600', '--quiet'], ros_env) as p:
         bad = rosmotor(['param', 'set', '/controller', 'active_observer', 'kalman'], ros_env,
                        timeout=60, check=False)
         assert bad.returncode != 0
@@ -77,19 +83,22 @@ def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
         ok = rosmotor(['param', 'set', '/controller', 'active_observer', 'sm_observer'],
                       ros_env, timeout=60)
         assert 'active_observer' in ok.stdout
-        out, err = p.communicate(timeout=240)
-    assert p.returncode == 0, err
+        # Accepted means applied from the controller's next tick on: 500 ticks after now.
+        wait_for_ticks(p, wait_for_ticks(p, 0) + 500)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
     run = Run(bag)
     swaps = run.strings('/controller/active_observer')
     assert [s for _, s in swaps] == ['ii_observer', 'sm_observer']
     t_swap = swaps[1][0]
     torque = run.series('/controller/torque')
     n = len(torque['t'])
-    assert n == 20000
     k = int(t_swap // 1000000)
+    assert 100 <= k < n, (k, n)
     assert set(torque['frame_id'][:k]) == {'ii_observer'}
     assert set(torque['frame_id'][k:]) == {'sm_observer'}
     # The unknown name did not disturb the run: every tick of every topic is there.
-    for topic in msgs.topics(['ii_observer', 'sm_observer']):
-        if topic.lockstep:
-            assert len(run.raw[topic.name]) == n, topic.name
+    lockstep = [t.name for t in msgs.topics(['ii_observer', 'sm_observer']) if t.lockstep]
+    assert integrity(run.raw, 1000000, lockstep) == (n, [], {})
+    assert 'holds %d complete ticks' % n in err, err

@@ -50,7 +50,8 @@ def test_offline_listing_has_every_parameter_with_its_rule(ros_env, tmp_path):
 @pytest.mark.timeout(300)
 def test_live_listing_reads_the_running_nodes(tmp_path, ros_env):
     bag = str(tmp_path / 'live')
-    with running(['launch', '--bag', bag, '--duration', '20', '--quiet', '--param',
+    # Paced, and far longer than the test: it runs until the Ctrl-C below.
+    with running(['launch', '--bag', bag, '--duration', '3600', '--quiet', '--param',
                   'ii_observer.k1=3.5', '--param', 'sim_clock.real_time_factor=2.0'],
                  ros_env) as p:
         wait_for_ticks(p, 100)

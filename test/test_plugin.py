@@ -12,6 +12,7 @@ sweeps it one run at a time.
 """
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -97,18 +98,25 @@ def test_launch_param_compare_replay_with_the_plugin(env, tmp_path):
 @pytest.mark.timeout(300)
 def test_live_swap_to_the_plugin(env, tmp_path):
     bag = str(tmp_path / 'live')
-    args = ['launch', '--bag', bag, '--duration', '20', '--quiet', '--param',
-            'controller.observers=[ii_observer, hg_observer]', '--param',
-            'sim_clock.real_time_factor=2.0']
+    # Far longer than the test: stopped by Ctrl-C once the swap has run for 500 ticks.
+    args = ['launch', '--bag', bag, '--duration', '3600', '--quiet', '--param',
+            'controller.observers=[ii_observer, hg_observer]']
     with running(args, env) as p:
         wait_for_ticks(p, 200)
         ok = rosmotor(['param', 'set', '/controller', 'active_observer', 'hg_observer'], env,
                       timeout=60)
         assert 'active_observer' in ok.stdout
-        out, err = p.communicate(timeout=240)
-    assert p.returncode == 0, err
-    swaps = Run(bag).strings('/controller/active_observer')
+        wait_for_ticks(p, wait_for_ticks(p, 0) + 500)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    run = Run(bag)
+    swaps = run.strings('/controller/active_observer')
     assert [s for _, s in swaps] == ['ii_observer', 'hg_observer']
+    frames = run.series('/controller/torque')['frame_id']
+    k = swaps[1][0] // 1000000
+    assert 200 <= k < len(frames)
+    assert set(frames[:k]) == {'ii_observer'} and set(frames[k:]) == {'hg_observer'}
 
 
 @pytest.mark.timeout(300)

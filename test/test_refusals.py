@@ -70,7 +70,8 @@ def test_replay_refuses_a_bad_rate(rate, tmp_path, ros_env):
 @pytest.mark.timeout(300)
 def test_param_set_of_an_unknown_name_lists_the_node_parameters(tmp_path, ros_env):
     bag = str(tmp_path / 'live')
-    with running(['launch', '--bag', bag, '--duration', '20', '--quiet',
+    # Paced, and far longer than the test: it runs until the Ctrl-C below.
+    with running(['launch', '--bag', bag, '--duration', '3600', '--quiet',
                   '--param', 'sim_clock.real_time_factor=2.0'], ros_env) as p:
         wait_for_ticks(p, 100)
         r = rosmotor(['param', 'set', '/controller', 'nosuchparam', '1'], ros_env,

@@ -284,8 +284,9 @@ def test_real_ros2_cli_on_a_live_graph(ws, domain, tmp_path):
                          or 'Node not found' in said)
             if not unreached or time.monotonic() > deadline:
                 return r
-    # Paced at real time and long enough for slow discovery; the test ends it by Ctrl-C.
-    args = ['--duration', '120', '--bag', bag, '--param', 'sim_clock.real_time_factor=1.0']
+    # Paced at real time and far longer than the test, however slow discovery is; the test
+    # ends it by Ctrl-C.
+    args = ['--duration', '3600', '--bag', bag, '--param', 'sim_clock.real_time_factor=1.0']
     with _launched(ws, domain, args) as p:
         wait_for_ticks(p, 200)
         # Discovery without the daemon takes its time on a loaded machine: ask until all show.

@@ -44,6 +44,7 @@ class SimClockNode(RosmotorNode):
         self.t0 = None
         self.next_check = 0.0
         self.seen_k, self.seen_t = -1, 0.0   # the tick poll() last saw, and since when
+        self.said = None                     # what the clock last said that tick waits for
         # Each of these has exactly one publisher in a graph: a second one is another graph's.
         self.single = ['/clock'] + [t.name for t in msgs.topics(self.cfg['observers'])
                                     if t.lockstep and t.name != '/clock']
@@ -159,12 +160,13 @@ class SimClockNode(RosmotorNode):
     def _check_stall(self):
         now = time.monotonic()
         if self.k != self.seen_k:
-            self.seen_k, self.seen_t = self.k, now
-        elif self.seen_t and now - self.seen_t > self.cfg['stall_log']:
+            self.seen_k, self.seen_t, self.said = self.k, now, None
+        elif now - self.seen_t > self.cfg['stall_log']:
             what = self.missing()
-            if what:
-                # Once per stuck tick: the launcher quotes this line when it stops a stuck run.
-                self.seen_t = 0.0
+            if what and what != self.said:
+                # Once per stuck tick, and again if what it waits for changes (nodes still
+                # starting answer later): the launcher quotes the last line when it stops.
+                self.said, self.seen_t = what, now
                 self.get_logger().warning('tick %d: waiting for %s' % (self.k, ', '.join(what)))
 
     def poll(self):
