@@ -7,6 +7,7 @@ passed, and exits 0 only if every test passed every run.
 """
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -34,7 +35,12 @@ def _outcomes(junit):
     return out
 
 
+def _stop(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 def main(argv=None):
+    signal.signal(signal.SIGTERM, _stop)    # the busy loops and the runs' files go too
     p = argparse.ArgumentParser(prog='scripts/flake-check', description=__doc__.strip())
     p.add_argument('-n', '--runs', type=int, default=10, help='runs of the tests (default 10)')
     p.add_argument('tests', nargs='+', metavar='TEST', help='pytest node ids or files')
@@ -42,17 +48,27 @@ def main(argv=None):
     if a.runs < 1:
         p.error('--runs must be at least 1')
     cores = os.cpu_count() or 1
-    busy = [subprocess.Popen([sys.executable, '-c', BUSY], stdin=subprocess.DEVNULL)
-            for _ in range(cores)]
     passed, seen, failed_runs = {}, {}, []
-    try:
-        with tempfile.TemporaryDirectory(prefix='flake-check-') as tmp:
+    busy = []
+    with tempfile.TemporaryDirectory(prefix='flake-check-') as tmp:
+        # One compiled cache for every run, warmed once before the load starts.
+        env = dict(os.environ, ROSMOTOR_CACHE_DIR=os.path.join(tmp, 'cache'),
+                   ROSMOTOR_TEST_WARMUP='0')
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        subprocess.run([sys.executable, os.path.join(root, 'test', 'warmup.py')], env=env,
+                       check=True, timeout=900)
+        # The loops end with this process, however it ends (SIGKILL included).
+        from rosmotor.nodes.env import die_with_parent
+        busy = [subprocess.Popen([sys.executable, '-c', BUSY], stdin=subprocess.DEVNULL,
+                                 preexec_fn=lambda: die_with_parent(signal.SIGKILL))
+                for _ in range(cores)]
+        try:
             for i in range(a.runs):
                 junit = os.path.join(tmp, 'run%d.xml' % i)
                 cmd = [sys.executable, '-m', 'pytest', '-q', '-p', 'no:cacheprovider',
                        '-p', 'no:xdist', '--junitxml', junit] + a.tests
                 r = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                   text=True, timeout=7200)
+                                   text=True, timeout=7200, env=env)
                 outcomes = _outcomes(junit)
                 if r.returncode != 0:
                     failed_runs.append(i + 1)
@@ -66,10 +82,10 @@ def main(argv=None):
                       % (i + 1, a.runs, sum(o == 'passed' for o in outcomes.values()),
                          sum(o == 'failed' for o in outcomes.values()),
                          sum(o == 'skipped' for o in outcomes.values())), flush=True)
-    finally:
-        for b in busy:
-            b.kill()
-            b.wait()
+        finally:
+            for b in busy:
+                b.kill()
+                b.wait()
     print('flake-check: under %d busy loop(s), one per core:' % cores)
     for name in sorted(seen):
         print('  %s: passed %d of %d' % (name, passed[name], a.runs))

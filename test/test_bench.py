@@ -56,6 +56,19 @@ def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
         assert label in md, label
 
 
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('where', ['missing/bench.md', 'folder'])
+def test_an_out_that_cannot_be_written_is_refused_before_measuring(tmp_path, rosmotor_bin,
+                                                                    where):
+    (tmp_path / 'folder').mkdir()
+    r = subprocess.run([rosmotor_bin, 'bench', '--quick', '--out', str(tmp_path / where)],
+                       capture_output=True, text=True, timeout=50, cwd=str(tmp_path))
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('rosmotor: bench: --out %s: ' % (tmp_path / where))
+    assert 'nothing was measured' in lines[0] and r.stdout == ''
+
+
 def test_scalar_baseline_is_the_reference_loop():
     """The batch's baseline computes the paper scenario as the reference loop does."""
     from rosmotor.bench import compute

@@ -17,6 +17,9 @@ def cmd_bench(args):
     """
     from rosmotor.bench import plan as plan_mod
     from rosmotor.bench import procs, report, runner
+    where = _out_problem(args.out)
+    if where:
+        raise procs.BenchError('bench: --out %s: %s; nothing was measured' % (args.out, where))
     plan = plan_mod.QUICK if args.quick else plan_mod.FULL
     if args.repeat:
         plan = plan._replace(repeat=args.repeat)
@@ -41,6 +44,19 @@ def cmd_bench(args):
     print('\nbench: wrote %s and %s (tables and figures only: BENCHMARKS.md is written by '
           'hand from them)' % (args.out, data))
     return 0
+
+
+def _out_problem(path):
+    # Why the report could not be written at ``path`` once measured, or None.
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        return 'its folder %s does not exist' % folder
+    for f in (path, os.path.splitext(path)[0] + '.json'):
+        if os.path.isdir(f):
+            return '%s is a folder' % f
+    if not os.access(folder, os.W_OK):
+        return 'its folder %s cannot be written' % folder
+    return None
 
 
 def register(sub):
