@@ -213,6 +213,25 @@ def test_reestimating_needs_only_the_observer_being_rerun(plugin_site, tmp_path,
     assert r.returncode == 2 and 'hg_observer' in r.stderr and 'Traceback' not in r.stderr
 
 
+@pytest.mark.timeout(300)
+def test_compare_of_a_bag_whose_plugin_is_gone_writes_the_report(plugin_site, tmp_path):
+    # A colleague's bag: recorded with the plugin active, compared where it is not installed.
+    src, out = str(tmp_path / 'src'), tmp_path / 'cmp'
+    rosmotor(['reference', '--observer', 'hg_observer', '--duration', '0.5', '--quiet',
+              '--bag', src], dict(os.environ, PYTHONPATH=plugin_site))
+    r = rosmotor(['compare', src, '--out', str(out), '--window', '0.1'],
+                 dict(os.environ, PYTHONPATH=''))
+    assert 'Traceback' not in r.stderr
+    assert (out / 'report.html').stat().st_size > 0
+    assert 'hg_observer' in (out / 'report.md').read_text()
+
+
+def test_an_observer_that_is_not_installed_gets_a_colour_of_the_palette():
+    from rosmotor.observers import registry
+    c = registry.colour('nowhere_observer')
+    assert c in registry._PALETTE and c == registry.colour('nowhere_observer')
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('duration', ['1e9', '1e300'])
 @pytest.mark.parametrize('command', ['reference', 'launch', 'paper'])

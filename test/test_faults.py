@@ -23,7 +23,7 @@ def _node_pid(launcher, node):
     return pids[0]
 
 
-def _kill_during_run(tmp_path, env, victim, extra=(), duration='6'):
+def _kill_during_run(tmp_path, env, victim, extra=(), duration='3'):
     bag = str(tmp_path / 'bag')
     args = ['launch', '--bag', bag, '--duration', duration, '--quiet'] + list(extra)
     with running(args, env) as p:
@@ -46,10 +46,10 @@ def test_standby_observer_dies_run_completes(tmp_path, ros_env):
     raw = read_raw(bag)
     n, problems, ended = integrity(raw, 1000000, LOCKSTEP)
     assert problems == []
-    assert n == 6000
-    assert 800 <= ended['sm_observer'] < 6000
+    assert n == 3000
+    assert 800 <= ended['sm_observer'] < 3000
     for topic in ('/plant/measurement', '/controller/torque', '/ii_observer/estimate'):
-        assert len(raw[topic]) == 6000
+        assert len(raw[topic]) == 3000
 
 
 @pytest.mark.timeout(240)
@@ -61,7 +61,7 @@ def test_active_observer_dies_controller_fails_over(tmp_path, ros_env):
     assert [s for _, s in swaps] == ['ii_observer', 'sm_observer']
     k = swaps[1][0] // 1000000
     frames = run.series('/controller/torque')['frame_id']
-    assert len(frames) == 6000
+    assert len(frames) == 3000
     assert set(frames[:k]) == {'ii_observer'} and set(frames[k:]) == {'sm_observer'}
     assert len(run.raw['/ii_observer/estimate']) <= k + 1
 

@@ -12,6 +12,7 @@ that names it is refused; every other run goes on as if it were not installed.
 """
 from importlib import metadata
 import math
+import zlib
 
 from rosmotor.observers.base import Observer, ObserverError
 
@@ -215,7 +216,9 @@ def colour(name):
     try:
         cls = get(name)
     except ObserverError:
-        return 'k'
+        # Not installed here (a bag of a colleague's plugin): a colour of the palette, the
+        # same one for that name every time.
+        return _PALETTE[zlib.crc32(name.encode('utf-8')) % len(_PALETTE)]
     if cls.colour:
         return cls.colour
     plain = [n for n in names() if not get(n).colour]
