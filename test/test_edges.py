@@ -120,7 +120,7 @@ def _one_line(r, code, *words):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize('value', ['abc', '999', '-1', '1.5'])
+@pytest.mark.parametrize('value', ['abc', '999', '-1', '1.5', '08', '0227'])
 def test_a_bad_ros_domain_id_is_refused_in_one_line(value, short_bag, tmp_path, ros_env):
     env = dict(ros_env, ROS_DOMAIN_ID=value)
     for args in (['launch', '--duration', '0.1', '--bag', str(tmp_path / 'g')],

@@ -90,6 +90,12 @@ def user_domain():
     text = os.environ.get('ROS_DOMAIN_ID', '').strip()
     if not text:
         return None
+    if len(text) > 1 and text.startswith('0') and text.isdigit():
+        # rcl reads the value as C's strtoul(..., 0): 010 is domain 8 and 08 no number at
+        # all. Read one way here and another by rcl and every ros2 tool, it would split a graph.
+        raise DomainError('ROS_DOMAIN_ID=%r: a leading zero makes rcl read it as an octal '
+                          'number; write it without the zero, or unset it to get a free '
+                          'domain' % os.environ['ROS_DOMAIN_ID'])
     try:
         value = int(text, 10)
     except ValueError:
