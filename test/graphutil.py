@@ -1,5 +1,6 @@
 """Helpers for tests that run the node graph: start launches, compare bags."""
 import os
+import signal
 import subprocess
 import sys
 
@@ -56,6 +57,36 @@ def wait_for_ticks(launcher, ticks, timeout=120.0):
                 return done
         time.sleep(0.05)
     raise AssertionError('launch did not reach tick %d within %.0f s' % (ticks, timeout))
+
+
+def swap_then_stop(p, env, observer, ticks=500):
+    """
+    Swap the running launch ``p`` to ``observer`` (``rosmotor param set``), let it run
+    ``ticks`` more ticks, then Ctrl-C it; returns the launch's ``(stdout, stderr)``.
+    """
+    ok = rosmotor(['param', 'set', '/controller', 'active_observer', observer], env,
+                  timeout=60)
+    assert 'active_observer' in ok.stdout
+    # Accepted means applied from the controller's next tick on: ``ticks`` after now.
+    wait_for_ticks(p, wait_for_ticks(p, 0) + ticks)
+    p.send_signal(signal.SIGINT)
+    return p.communicate(timeout=120)
+
+
+def swapped_at(bag, first, second):
+    """
+    The tick of the one swap from ``first`` to ``second`` in ``bag``, checked against the
+    torque's observer on every tick; returns ``(Run, tick, ticks in the bag)``.
+    """
+    from rosmotor.wire.bag import Run
+    run = Run(bag)
+    swaps = run.strings('/controller/active_observer')
+    assert [s for _, s in swaps] == [first, second]
+    frames = run.series('/controller/torque')['frame_id']
+    k = int(swaps[1][0] // 1000000)
+    assert 0 < k < len(frames), (k, len(frames))
+    assert set(frames[:k]) == {first} and set(frames[k:]) == {second}
+    return run, k, len(frames)
 
 
 def children(pid):

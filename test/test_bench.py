@@ -58,14 +58,15 @@ def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize('where', ['missing/bench.md', 'folder'])
-def test_an_out_that_cannot_be_written_is_refused_before_measuring(tmp_path, rosmotor_bin,
-                                                                    where):
+def test_an_out_that_cannot_be_written_is_refused_before_measuring(tmp_path, where,
+                                                                   rosmotor_bin):
     (tmp_path / 'folder').mkdir()
     r = subprocess.run([rosmotor_bin, 'bench', '--quick', '--out', str(tmp_path / where)],
                        capture_output=True, text=True, timeout=50, cwd=str(tmp_path))
     assert r.returncode == 2, r.stdout + r.stderr
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith('rosmotor: bench: --out %s: ' % (tmp_path / where))
+    assert len(lines) == 1
+    assert lines[0].startswith('rosmotor: bench: --out %s: ' % (tmp_path / where))
     assert 'nothing was measured' in lines[0] and r.stdout == ''
 
 

@@ -1,10 +1,10 @@
 """The node graph over real DDS reproduces the reference loop bit for bit."""
 import os
-import signal
 
 import pytest
 
-from graphutil import assert_same_bag, rosmotor, running, start, wait_for_ticks
+from graphutil import assert_same_bag, rosmotor, running, start, swap_then_stop, swapped_at, \
+    wait_for_ticks
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import Run
 from rosmotor.wire.baginfo import integrity
@@ -80,24 +80,10 @@ def test_live_swap_is_recorded_and_bad_names_refused(tmp_path, ros_env):
                          timeout=60, check=False)
         assert wrong.returncode != 0 and 'read-only' in wrong.stderr.lower()
         wait_for_ticks(p, 100)    # a swap asked for before tick 0 is refused
-        ok = rosmotor(['param', 'set', '/controller', 'active_observer', 'sm_observer'],
-                      ros_env, timeout=60)
-        assert 'active_observer' in ok.stdout
-        # Accepted means applied from the controller's next tick on: 500 ticks after now.
-        wait_for_ticks(p, wait_for_ticks(p, 0) + 500)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=120)
+        out, err = swap_then_stop(p, ros_env, 'sm_observer')
     assert p.returncode == 130, err
-    run = Run(bag)
-    swaps = run.strings('/controller/active_observer')
-    assert [s for _, s in swaps] == ['ii_observer', 'sm_observer']
-    t_swap = swaps[1][0]
-    torque = run.series('/controller/torque')
-    n = len(torque['t'])
-    k = int(t_swap // 1000000)
-    assert 100 <= k < n, (k, n)
-    assert set(torque['frame_id'][:k]) == {'ii_observer'}
-    assert set(torque['frame_id'][k:]) == {'sm_observer'}
+    run, k, n = swapped_at(bag, 'ii_observer', 'sm_observer')
+    assert k >= 100
     # The unknown name did not disturb the run: every tick of every topic is there.
     lockstep = [t.name for t in msgs.topics(['ii_observer', 'sm_observer']) if t.lockstep]
     assert integrity(run.raw, 1000000, lockstep) == (n, [], {})

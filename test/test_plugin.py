@@ -12,13 +12,13 @@ sweeps it one run at a time.
 """
 import json
 import os
-import signal
 import subprocess
 import sys
 
 import pytest
 
-from graphutil import assert_same_bag, rosmotor, running, wait_for_ticks
+from graphutil import assert_same_bag, rosmotor, running, swap_then_stop, swapped_at, \
+    wait_for_ticks
 from rosmotor.wire.bag import Run
 
 pytestmark = pytest.mark.graph
@@ -103,20 +103,10 @@ def test_live_swap_to_the_plugin(env, tmp_path):
             'controller.observers=[ii_observer, hg_observer]']
     with running(args, env) as p:
         wait_for_ticks(p, 200)
-        ok = rosmotor(['param', 'set', '/controller', 'active_observer', 'hg_observer'], env,
-                      timeout=60)
-        assert 'active_observer' in ok.stdout
-        wait_for_ticks(p, wait_for_ticks(p, 0) + 500)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=120)
+        out, err = swap_then_stop(p, env, 'hg_observer')
     assert p.returncode == 130, err
-    run = Run(bag)
-    swaps = run.strings('/controller/active_observer')
-    assert [s for _, s in swaps] == ['ii_observer', 'hg_observer']
-    frames = run.series('/controller/torque')['frame_id']
-    k = swaps[1][0] // 1000000
-    assert 200 <= k < len(frames)
-    assert set(frames[:k]) == {'ii_observer'} and set(frames[k:]) == {'hg_observer'}
+    _, k, _ = swapped_at(bag, 'ii_observer', 'hg_observer')
+    assert k >= 200
 
 
 @pytest.mark.timeout(300)
