@@ -68,6 +68,14 @@ def swap_then_stop(p, env, observer, ticks=500):
                   timeout=60)
     assert 'active_observer' in ok.stdout
     # Accepted means applied from the controller's next tick on: ``ticks`` after now.
+    return run_on_then_stop(p, ticks)
+
+
+def run_on_then_stop(p, ticks=500):
+    """
+    Let the running launch ``p`` record ``ticks`` more ticks, then Ctrl-C it; returns the
+    launch's ``(stdout, stderr)``.
+    """
     wait_for_ticks(p, wait_for_ticks(p, 0) + ticks)
     p.send_signal(signal.SIGINT)
     return p.communicate(timeout=120)

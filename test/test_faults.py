@@ -7,7 +7,8 @@ import time
 
 import pytest
 
-from graphutil import alive, children, cmdline, rosmotor, running, start, wait_for_ticks
+from graphutil import alive, children, cmdline, rosmotor, run_on_then_stop, running, start, \
+    wait_for_ticks
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import read_raw, Run
 from rosmotor.wire.baginfo import integrity
@@ -187,9 +188,7 @@ def test_bad_runtime_parameters_refused_run_unaffected(tmp_path, ros_env):
             assert r.returncode != 0, (node, name, r.stdout)
             assert why in r.stderr.lower() or why in r.stderr, r.stderr
             assert 'Traceback' not in r.stderr
-        wait_for_ticks(p, wait_for_ticks(p, 0) + 500)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=120)
+        out, err = run_on_then_stop(p, 500)
     assert p.returncode == 130, err
     n, problems, ended = integrity(read_raw(bag), 1000000, LOCKSTEP)
     assert (problems, ended) == ([], {}) and n >= 600
