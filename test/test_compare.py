@@ -566,3 +566,24 @@ def test_the_error_window_selects_the_ticks_a_mask_selects(start):
         assert count == int(want.sum()) == int(mask.sum())
         assert np.array_equal(v[w], v[want])
         assert isinstance(w, slice) == (times is t or count in (0, len(t)))
+
+
+@pytest.mark.timeout(60)
+def test_band_percentiles_are_numpys_nanpercentile():
+    """The Monte-Carlo bands' percentiles equal np.nanpercentile, NaN seeds and inf included."""
+    import warnings
+    from rosmotor.analysis.figures import band_percentiles
+    rng = np.random.default_rng(7)
+    q = (0, 10, 50, 90, 100)
+    v = rng.normal(size=(3000, 5))
+    assert np.array_equal(band_percentiles(v, q), np.percentile(v, q, axis=1))
+    v[1000:, 2] = np.nan                     # a seed that diverged
+    v[200:210, :] = np.nan                   # no seed left
+    v[400:500, 3] = np.inf
+    v[rng.integers(0, 3000, 40), rng.integers(0, 5, 40)] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore', RuntimeWarning)
+        expected = np.nanpercentile(v, q, axis=1)
+        got = band_percentiles(v, q)
+    assert got.shape == (5, 3000) and np.isnan(got[:, 200:210]).all()
+    assert np.array_equal(got, expected, equal_nan=True)

@@ -337,6 +337,40 @@ def overlay_figures(runs, out_dir, stem, noise):
             for s in overlay_specs(runs, noise)]
 
 
+def band_percentiles(v, q):
+    """
+    ``np.nanpercentile(v, q, axis=1)``, the same numbers, vectorised.
+
+    numpy's nanpercentile goes row by row in Python once any NaN is present (a
+    diverged seed), about 0.4 ms a row: 15 s for the bands of one report. Rows
+    with the same NaN columns are taken together instead, without those columns.
+
+    Parameters
+    ----------
+    v : numpy.ndarray
+        ``(samples, runs)``.
+    q : sequence of float
+        Percentiles, 0 to 100.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(len(q), samples)``; NaN where a row holds only NaN.
+    """
+    v = np.asarray(v, dtype=float)
+    nan = np.isnan(v)
+    if not nan.any():
+        return np.percentile(v, q, axis=1)
+    out = np.full((len(q), v.shape[0]), np.nan)
+    patterns, which = np.unique(nan, axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    for i, pattern in enumerate(patterns):
+        if not pattern.all():
+            rows = which == i
+            out[:, rows] = np.percentile(v[rows][:, ~pattern], q, axis=1)
+    return out
+
+
 def band_figure(t, groups, path, title, ylabel):
     """
     Monte-Carlo bands: median and min-max (and 10-90 %) envelope over seeds.
@@ -362,7 +396,7 @@ def band_figure(t, groups, path, title, ylabel):
     with warnings.catch_warnings():
         warnings.simplefilter('ignore', RuntimeWarning)
         for label, colour, v in groups:
-            lo, p10, med, p90, hi = np.nanpercentile(v, [0, 10, 50, 90, 100], axis=1)
+            lo, p10, med, p90, hi = band_percentiles(v, (0, 10, 50, 90, 100))
             ax.fill_between(t, lo, hi, color=colour, alpha=0.15, linewidth=0)
             ax.fill_between(t, p10, p90, color=colour, alpha=0.3, linewidth=0)
             ax.plot(t, med, color=colour, linewidth=0.9,
