@@ -55,8 +55,19 @@ def ws(tmp_path_factory):
     env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(prefix), sys.prefix])
     env['PYTHONPATH'] = site[0]
     env['PATH'] = os.pathsep.join([str(prefix / 'bin'), env['PATH']])
-    return {'root': str(root), 'env': env, 'prefix': str(prefix),
-            'rosmotor': str(prefix / 'lib' / 'rosmotor' / 'rosmotor')}
+    exe = str(prefix / 'lib' / 'rosmotor' / 'rosmotor')
+    # The installed copy's compiled steps are cache entries of their own (its source has
+    # another path): compiled here once, not in the nodes of a test that times its run.
+    from rosmotor.graph.domains import lease
+    held = lease(exclude=(int(os.environ.get('ROS_DOMAIN_ID', '0') or 0),))
+    try:
+        r = subprocess.run([exe, 'launch', '--composed', '--duration', '0.02', '--quiet',
+                            '--bag', str(root / 'warm')], env=_env({'env': env}, held.domain_id),
+                           capture_output=True, text=True, timeout=600)
+    finally:
+        held.release()
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return {'root': str(root), 'env': env, 'prefix': str(prefix), 'rosmotor': exe}
 
 
 def _env(ws, domain):
@@ -135,12 +146,26 @@ def _nothing_left(ws):
     return left
 
 
+def _limit(seconds, startup_s):
+    """
+    A time limit of ``seconds`` on a quiet machine, as long as this run's own start-up took.
+
+    Starting the six nodes through ``ros2 run`` costs more than stopping them; on a loaded
+    machine both take longer, so a stop is measured against the start-up of the same run
+    (about 4 s on a quiet 2-core machine) and the verdict does not depend on the load.
+    """
+    return max(seconds, 1.5 * startup_s)
+
+
 @contextlib.contextmanager
 def _launched(ws, domain, args):
     """
     A background ``rosmotor launch`` of the workspace, killed by PID if the block leaves it.
+
+    ``p.started`` is the ``time.monotonic()`` of its start.
     """
     p = _launch(ws, domain, args)
+    p.started = time.monotonic()
     try:
         yield p
     finally:
@@ -170,6 +195,7 @@ def test_normal_end_through_ros2_run_leaves_nothing(ws, domain, tmp_path):
     seen = {}
     with _launched(ws, domain, run + ['--bag', bag]) as p:
         wait_for_ticks(p, 200)
+        startup_s = time.monotonic() - p.started
         seen = _ros2_run_nodes(ws)
         # From near the last tick (the run marker is refreshed every 0.25 s) to the exit:
         # the last few hundred ticks, then the whole stop.
@@ -182,7 +208,9 @@ def test_normal_end_through_ros2_run_leaves_nothing(ws, domain, tmp_path):
     assert 'did not stop' not in err and 'leftover' not in err, err
     assert _nothing_left(ws) == [], 'processes left after the launcher ended'
     assert all(not os.path.exists('/proc/%d' % pid) for pid in seen.values())
-    assert stop_s < 6.0, 'the graph took %.1f s to end after tick 2500 of 3000' % stop_s
+    limit = _limit(6.0, startup_s)
+    assert stop_s < limit, 'the graph took %.1f s to end after tick 2500 of 3000 (limit ' \
+        '%.1f s: it took %.1f s to start)' % (stop_s, limit, startup_s)
     subprocess.run([ws['rosmotor'], 'reference', '--quiet', '--bag', ref] + run,
                    env=ws['env'], check=True, timeout=120)
     assert_same_bag(ref, bag)
@@ -193,6 +221,8 @@ def test_normal_end_through_ros2_run_leaves_nothing(ws, domain, tmp_path):
 def test_stop_through_ros2_run_is_ordered_and_complete(how, ws, domain, tmp_path):
     bag = str(tmp_path / 'g')
     with _launched(ws, domain, ['--duration', '60', '--bag', bag]) as p:
+        wait_for_ticks(p, 200)
+        startup_s = time.monotonic() - p.started
         wait_for_ticks(p, 1500)
         t0 = time.monotonic()
         if how == 'ctrl-c':
@@ -204,7 +234,9 @@ def test_stop_through_ros2_run_is_ordered_and_complete(how, ws, domain, tmp_path
     assert _nothing_left(ws) == [], 'processes left after the stop'
     assert p.returncode == (130 if how == 'ctrl-c' else 143), err
     assert 'did not stop' not in err, err
-    assert took < 15.0, 'the stop took %.1f s' % took
+    limit = _limit(15.0, startup_s)
+    assert took < limit, 'the stop took %.1f s (limit %.1f s: it took %.1f s to start)' % (
+        took, limit, startup_s)
     run = Run(bag)   # closed: metadata.yaml, indexed
     n = len(run.raw['/clock'])
     assert 1500 <= n < 60000
