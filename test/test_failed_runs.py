@@ -61,6 +61,88 @@ def plugin_env(tmp_path_factory):
     return dict(os.environ, PYTHONPATH=site['rosmotor-boom-observer'])
 
 
+NAN_PLUGIN = '''
+"""An observer that writes NaN into its state on the step to tick 50."""
+from rosmotor.observers.base import Observer
+
+
+def nan_advance(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps):
+    x[0] = y_prev
+    if int(round(t0 / dt)) + 1 == 50:
+        x[1] = float('nan')
+
+
+def nan_output(k, x, p, y, est):
+    est[0], est[1], est[2], est[3] = y, x[1], 0.4, 1.0
+
+
+class NanObserver(Observer):
+    """Follows y with zero velocity; its velocity turns NaN on the step to tick 50."""
+
+    label = 'NAN'
+    states = ('xh1', 'xh2')
+    parameters = {}
+    advance_state = staticmethod(nan_advance)
+    output = staticmethod(nan_output)
+
+    def params(self, c):
+        return (0.0,)
+
+    def initial(self, c):
+        return (0.0, 0.0)
+'''
+
+
+@pytest.fixture(scope='module')
+def nan_env(tmp_path_factory):
+    src = write_plugin(str(tmp_path_factory.mktemp('nan_src')), 'rosmotor-nan-observer',
+                       ['nan_observer = obs:NanObserver'], body=NAN_PLUGIN)
+    site = install([src], str(tmp_path_factory.mktemp('nan')))
+    return {'PYTHONPATH': site['rosmotor-nan-observer']}
+
+
+@pytest.fixture(scope='module')
+def nan_reference(nan_env, tmp_path_factory):
+    """The reference run of the NaN observer: its bag and why it failed."""
+    bag = str(tmp_path_factory.mktemp('nan_ref') / 'bag')
+    r = subprocess.run([ROSMOTOR, 'reference', '--observer', 'nan_observer', '--duration',
+                        '1', '--bag', bag, '--quiet'], env=dict(os.environ, **nan_env),
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 3, r.stderr
+    return bag, run_info(bag)[FAILED]
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('mode', ['composed', 'multi-process'])
+def test_a_graph_run_whose_observer_diverges_leaves_a_failed_bag(nan_env, nan_reference, mode,
+                                                                 ros_env, tmp_path):
+    ref_bag, why = nan_reference
+    assert why.startswith('nan_observer diverged at tick 50 (t = 0.05 s): '), why
+    env = dict(ros_env, **nan_env)
+    bag = str(tmp_path / 'bag')
+    r = subprocess.run([ROSMOTOR, 'launch', '--observer', 'nan_observer', '--duration', '1',
+                        '--bag', bag, '--quiet'] + (['--composed'] if mode == 'composed' else []),
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 1, r.stderr
+    assert 'Traceback' not in r.stderr
+    assert _lines(r.stderr)[-2].endswith(
+        '; bag %s closed marked failed, with the 50 tick(s) computed before' % bag), r.stderr
+    # Marked as the reference marks it, with the ticks the reference computed.
+    assert run_info(bag)[FAILED] == why
+    with open(os.path.join(bag, 'metadata.yaml'), encoding='utf-8') as f:
+        custom = yaml.safe_load(f)['rosbag2_bagfile_information']['custom_data']
+    assert custom['rosmotor_failed'] == why
+    raw, ref = read_raw(bag), read_raw(ref_bag)
+    assert len(raw['/clock']) == len(ref['/clock']) == 50
+    assert raw['/nan_observer/estimate'] == ref['/nan_observer/estimate']
+    info = subprocess.run([ROSMOTOR, 'bag', 'info', bag], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert info.returncode == 1, info.stdout + info.stderr
+    assert _lines(info.stderr) == ['rosmotor: bag %s: FAILED (the run stopped: %s); 50 '
+                                   'complete ticks readable' % (bag, why)]
+
+
 def _lines(text):
     return [line for line in text.splitlines() if line.strip()]
 

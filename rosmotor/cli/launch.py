@@ -10,7 +10,7 @@ from rosmotor.cli.diskspace import check_room
 from rosmotor.graph import processes
 from rosmotor.graph.launch import describe_bag, Graph
 from rosmotor.nodes.live import summary_lines
-from rosmotor.wire.bag import bag_holds
+from rosmotor.wire.bag import bag_holds, failed_bag
 
 
 def cmd_launch(args):
@@ -50,6 +50,10 @@ def cmd_launch(args):
         print('launch: stopped at tick %d; %s' % (g.ticks_recorded, held), file=sys.stderr)
     else:
         why = ', '.join(g.failed) or ('no progress' if g.stalled else 'see above')
+        marked = failed_bag(bag, observers) if holds and holds[0] else None
+        if marked is not None:
+            held = 'bag %s closed marked failed, with the %d tick(s) computed before' % (
+                bag, marked)
         print('launch: run failed (%s); %s' % (why, held), file=sys.stderr)
     if live is not None:
         for line in summary_lines(g.live_summary()):

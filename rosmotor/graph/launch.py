@@ -5,8 +5,11 @@ Starts each node with ``ros2 run rosmotor <node>`` where a ROS 2 install knows
 the package, else the installed executables; localhost-only discovery and a
 ROS_DOMAIN_ID of its own unless the user set them. On Ctrl-C or SIGTERM it
 stops the clock first, lets the recorder close the bag, then stops the rest.
-Exits non-zero naming any node that died or failed to start.
+A node that diverged is said beside the run description first, so that the
+recorder closes the bag marked failed. Exits non-zero naming any node that died
+or failed to start.
 """
+from contextlib import suppress
 import copy
 import os
 import re
@@ -16,11 +19,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import List, Optional
 
 from rosmotor import config as config_mod
 from rosmotor.errors import RosmotorError
 from rosmotor.graph import domains, processes
 from rosmotor.progress import TickProgress
+from rosmotor.wire import bag as bag_mod
 from rosmotor.wire.bag import BagError, check_bag_path
 
 
@@ -120,6 +125,7 @@ class Graph:
         self.killed = []
         self.n = config_mod.ticks(cfg)
         self.workdir = None
+        self.run_file = ''
         self.lease = None
         self.bag_lease = None
         self.run_marker = None
@@ -155,7 +161,7 @@ class Graph:
         run = {'source': 'graph', 'observer': self.cfg['controller']['active_observer'],
                'ticks': self.n, 'composed': self.composed, 'config': stored}
         run.update(self.run_extra)
-        run_file = os.path.join(self.workdir, 'run.yaml')
+        self.run_file = run_file = os.path.join(self.workdir, 'run.yaml')
         with open(run_file, 'w', encoding='utf-8') as f:
             f.write(config_mod.dump_yaml(run))
         cfg = copy.deepcopy(self.cfg)
@@ -370,6 +376,7 @@ class Graph:
                     self._announce_exit(n)
             if fatal:
                 self.failed += fatal
+                self._mark_failed(fatal)
                 return 0
             now = time.monotonic()
             if now - last_show > 0.25:
@@ -390,6 +397,27 @@ class Graph:
                     self.stalled = True
                     return 0
             time.sleep(0.05)
+
+    def divergence(self, node: str) -> Optional[str]:
+        """
+        The line in which ``node`` said it diverged (tick, time, variable), or None.
+        """
+        if node not in self.procs or self.procs[node].returncode != 3:
+            return None
+        said = re.findall(r'(\S+ diverged at tick \d+.*?)(?:; stopping)?$',
+                          self.tail(node, 40), re.M)
+        return said[-1] if said else None
+
+    def _mark_failed(self, nodes: List[str]) -> None:
+        """
+        Tell the recorder, before it is stopped, that a node diverged: it marks the bag failed.
+
+        A node killed or crashed is not marked: the bag holds every tick up to it, as on a stop.
+        """
+        why = [w for w in map(self.divergence, nodes) if w]
+        if why and not self.composed:
+            with suppress(OSError):
+                bag_mod.mark_run_failed(self.run_file, '; '.join(why))
 
     def _show_live(self):
         """

@@ -98,6 +98,8 @@ class RosmotorNode(Node):
 
     # Set when any node of this process stops on an error (composed runs end then).
     failed = False
+    # Why the first node of this process that diverged stopped (the recorder's bag says so).
+    failure = None
     # {topic: callback} while a composed graph is built: what the nodes publish
     # on these topics is also handed to the callback directly (the recorder).
     local_sinks = None
@@ -234,10 +236,13 @@ class RosmotorNode(Node):
         """
         Report a non-finite state (tick and variable) and stop this node.
         """
-        self.get_logger().error('%s; stopping' % err.describe(self.clock_ticks.dt))
+        why = err.describe(self.clock_ticks.dt)
+        self.get_logger().error('%s; stopping' % why)
         self.exit_code = 3
         self.done = True
         RosmotorNode.failed = True
+        if RosmotorNode.failure is None:
+            RosmotorNode.failure = why
 
     def close(self):
         """

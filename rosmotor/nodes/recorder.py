@@ -5,7 +5,9 @@ Subscribes to the SPEC topics as raw CDR (no re-serialisation) and writes each
 tick, complete, in canonical topic order with log time = header stamp. It
 reports its progress on /recorder/progress (the clock lets it lag a bounded
 number of ticks) and ends when it holds every message of the last tick. On
-Ctrl-C or SIGTERM it closes the bag with every complete tick.
+Ctrl-C or SIGTERM it closes the bag with every complete tick; marked failed when a
+node of the run diverged (in its process, or as the launcher wrote beside the run
+description: :func:`rosmotor.wire.bag.mark_run_failed`).
 
 If the bag cannot be written (a full disk), it prints one line naming the bag
 and the cause, leaves the bag unclosed with what reached the disk (readable
@@ -175,8 +177,10 @@ class RecorderNode(RosmotorNode):
     def close(self):
         if self.write_failed is not None:
             return
+        # A node diverged: in this process (composed), or as the launcher says (its marker).
+        failed = RosmotorNode.failure or bag_mod.run_failure(self.cfg['run_file'])
         try:
-            self.writer.close()
+            self.writer.close(failed=failed)
         except BagWriteError as e:
             _write_failure[0] = self._write_failed(e)
             return

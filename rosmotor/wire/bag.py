@@ -281,6 +281,35 @@ def reserve_bag(path: str, handed_over: bool = False, share: bool = False) -> 'B
 LIBRARY = 'rosbags-0.11.9'
 #: The custom_data key and run-description key of a bag whose run failed.
 FAILED = 'failed'
+#: The file beside a graph run's run description in which the launcher says why the run
+#: failed (a node diverged): the recorder then closes the bag marked failed.
+FAILED_MARKER = 'failed'
+
+
+def mark_run_failed(run_file: str, why: str) -> None:
+    """
+    Say, beside the run description ``run_file``, that the run failed and why.
+
+    Written whole (a temporary file, then renamed), so a reader sees all of it or nothing.
+    """
+    marker = os.path.join(os.path.dirname(run_file), FAILED_MARKER)
+    with open(marker + '.tmp', 'w', encoding='utf-8') as f:
+        f.write(why.strip() + '\n')
+    os.replace(marker + '.tmp', marker)
+
+
+def run_failure(run_file: str) -> Optional[str]:
+    """
+    Why the run of ``run_file`` failed (:func:`mark_run_failed`), or None.
+    """
+    if not run_file:
+        return None
+    try:
+        with open(os.path.join(os.path.dirname(run_file), FAILED_MARKER),
+                  encoding='utf-8') as f:
+            return f.read().strip() or None
+    except OSError:
+        return None
 
 
 class _TickPacker:
