@@ -5,7 +5,9 @@ The plugin case uses a throw-away observer package, installed into a temporary
 directory that only the child processes see (PYTHONPATH), with test/pluginutil.py:
 its advance() raises on the step to tick 500.
 """
+import json
 import os
+import re
 import subprocess
 import sys
 
@@ -238,3 +240,34 @@ def test_bag_info_of_a_failed_bag_exits_non_zero(tmp_path, capsys):
     out, err = io.StringIO(), io.StringIO()
     assert bag_info(bag, stream=out, err=err) == 1
     assert 'FAILED (the run stopped: a test)' in err.getvalue()
+
+
+@pytest.mark.timeout(300)
+def test_the_report_marks_a_failed_run_in_its_rows_and_figure_titles(
+        nan_env, nan_reference, tmp_path):
+    failed, why = nan_reference
+    env = dict(os.environ, **nan_env)
+    good = str(tmp_path / 'good')
+    r = subprocess.run([ROSMOTOR, 'reference', '--duration', '0.2', '--bag', good, '--quiet'],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / 'cmp'
+    cmp = subprocess.run([ROSMOTOR, 'compare', failed, good, '--out', str(out), '--window',
+                          '0.01'], env=env, capture_output=True, text=True, timeout=240)
+    assert cmp.returncode == 0, cmp.stdout + cmp.stderr
+    mark = 'FAILED at tick 50: %s' % why
+    md = (out / 'report.md').read_text(encoding='utf-8')
+    rows = [line for line in md.splitlines() if line.startswith(('| bag', '| good'))]
+    assert len(rows) == 2, md
+    assert rows[0].startswith('| bag (%s) |' % mark), rows[0]
+    assert 'FAILED' not in rows[1]
+    assert '**%s** (50 of 1000 planned ticks).' % mark in md
+    # Each of the failed run's four figures and the four overlays that hold it.
+    metrics = json.loads((out / 'metrics.json').read_text(encoding='utf-8'))
+    assert [m['failed'] for m in metrics] == [mark, None]
+    page = (out / 'report.html').read_text(encoding='utf-8')
+    titles = re.findall(r'"text":"(F[1-4] [^"]*)","x":0.5', page)
+    assert len(titles) == 12, titles
+    marked = [t for t in titles if t.endswith('\\u003cbr\\u003e' + mark)
+              or t.endswith('\\u003cbr\\u003ebag ' + mark)]
+    assert len(marked) == 8 and all(' - good:' not in t for t in marked), titles

@@ -222,6 +222,8 @@ def run_specs(run):
     name = _obs_name(run)
     c = _colour(run)
     title = '%s: %s, noise a = %g' % (run.label, name, run.noise)
+    if getattr(run, 'failure', None):
+        title += '\n' + run.failure
     xh2 = run.active_estimate('xh2')
 
     def ln(label, v, colour=c, group=None, **kw):
@@ -259,6 +261,9 @@ def overlay_specs(runs, noise):
     F1-F4 with several runs (one per observer) on the same axes, as :class:`Figure` specs.
     """
     title = 'noise a = %g: %s' % (noise, ' vs '.join(_obs_name(r) for r in runs))
+    failed = ['%s %s' % (r.label, r.failure) for r in runs if getattr(r, 'failure', None)]
+    if failed:
+        title += '\n' + '; '.join(failed)
     specs = [
         ('F1', 'position tracking', ('(a) r and x1', '(b) r - x1'),
          lambda r: (r.x1, r.r - r.x1), True),

@@ -118,7 +118,7 @@ def figure_json(spec):
                 view['yaxis%s.range' % ('' if row == 1 else row)] = r
         buttons.append({'label': 't >= %g s' % LATE, 'method': 'relayout', 'args': [view]})
     fig.update_layout(
-        title={'text': html.escape(spec.title), 'font': {'size': 14}, 'x': 0.5,
+        title={'text': _title(spec.title), 'font': {'size': 14}, 'x': 0.5,
                'xanchor': 'center'},
         height=_height(n), margin={'l': 70, 'r': 20, 't': 80, 'b': 45},
         hovermode='x', template='plotly_white', legend={'groupclick': 'togglegroup'},
@@ -126,6 +126,11 @@ def figure_json(spec):
                       'x': 0.0, 'xanchor': 'left', 'y': 1.0, 'yanchor': 'bottom',
                       'pad': {'b': 30}, 'showactive': True}])
     return fig.to_json()
+
+
+def _title(text: str) -> str:
+    # A figure's title, escaped; its lines (a failed run's mark) as plotly's line breaks.
+    return html.escape(text).replace('\n', '<br>')
 
 
 _CSS = """

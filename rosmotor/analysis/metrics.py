@@ -14,6 +14,7 @@ torque belong to the recorded loop (:attr:`RunData.open_loop`).
 """
 import math
 import os
+from typing import Optional
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from rosmotor.core.loop import control_over, ESTIMATE
 from rosmotor.core.models import ControlParams
 from rosmotor.observers import registry
 from rosmotor.wire import msgs
-from rosmotor.wire.bag import BagError, Run
+from rosmotor.wire.bag import BagError, FAILED, Run
 from rosmotor.wire.msgs import DecodeError
 
 #: Start [s] of the window of the error metrics (the paper's transient is over by then).
@@ -340,6 +341,16 @@ class RunData:
         """
         return float(self.t[-1] + self.dt) if len(self.t) else 0.0
 
+    @property
+    def failure(self) -> Optional[str]:
+        """
+        ``FAILED at tick N: why`` for a run that failed part-way (its bag says so), else None.
+
+        N is the first tick the bag lacks: the run held every tick before it.
+        """
+        why = self.info.get(FAILED)
+        return 'FAILED at tick %d: %s' % (len(self.t), why) if why else None
+
 
 def _rms(v):
     # np.mean's own sum and division (the same floats), over the finite values only.
@@ -411,7 +422,8 @@ def run_metrics(run, window_start=WINDOW_START):
     dict
         JSON-ready: ``bag``, ``label``, ``source``, ``observer``,
         ``observer_segments``, ``noise``, ``noise_model``, ``seed``,
-        ``reference``, ``duration``, ``ticks``, ``window_start`` and, over
+        ``reference``, ``duration``, ``ticks``, ``failed`` (:attr:`RunData.failure`,
+        None for a run that did not fail), ``window_start`` and, over
         the window, ``rms_tracking_error`` (r - x1), ``rms_velocity_error``
         (x2 - xh2 of the active observer), ``rms_torque_error`` (u - u*),
         ``rms_velocity`` and ``rms_ideal_torque`` (rms of x2 and u*, the scales),
@@ -442,6 +454,7 @@ def run_metrics(run, window_start=WINDOW_START):
         'reference': cfg['controller']['reference'],
         'duration': run.duration,
         'ticks': int(len(run.t)),
+        'failed': run.failure,
     }
     head.update(out)
     head.update({

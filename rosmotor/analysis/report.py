@@ -190,6 +190,12 @@ def _observer_cell(m):
     return _obs(m['observer'])
 
 
+def _run_cell(m):
+    # A run that failed part-way says so, with its tick and cause, in its own row.
+    failed = m.get('failed')
+    return m['label'] if not failed else '%s (%s)' % (m['label'], _cell(failed))
+
+
 def metrics_table(metrics):
     """
     The metrics of the runs as a markdown table (one row per run).
@@ -216,7 +222,7 @@ def metrics_table(metrics):
                                                      settle)))
         th = m['theta_error_final']
         lines.append('| %s | %s | %g | %s | %s | %s | %s | %s | %s | %s | %s |' % (
-            m['label'], _observer_cell(m), m['noise'],
+            _run_cell(m), _observer_cell(m), m['noise'],
             _loop(m, _fmt(m['rms_tracking_error'])), _fmt(m['rms_velocity_error']),
             _loop(m, _fmt(m['rms_torque_error'])), _loop(m, _fmt(m['chattering'])),
             _fmt(th[0], '%+.3g'), _fmt(th[1], '%+.3g'), cells[0], cells[1]))
@@ -361,6 +367,9 @@ def _write(runs, out_dir, window_start, title, sections):
                '`%s`: %s, noise a = %g (%s, seed %s), reference %s, %g s, source %s.'
                % (r.path, _observer_cell(m), m['noise'], m['noise_model'], m['seed'],
                   m['reference'], m['duration'], m['source']), '']
+        if m['failed']:
+            md += ['**%s** (%d of %s planned ticks).'
+                   % (m['failed'], m['ticks'], r.info.get('ticks', '?')), '']
         md += ['![%s](%s)' % (os.path.basename(p), os.path.relpath(p, out_dir))
                for p in paths]
         md.append('')
