@@ -293,3 +293,27 @@ def test_launch_on_a_real_full_tmpfs(small_disk, ros_env):
     code, text = _info(bag)
     assert code == 1 and 'write error: No space left on device' in text
     assert _readable(text) > 0
+
+
+@pytest.fixture
+def three_mb_disk(tmp_path):
+    """
+    A real 3 MB tmpfs (root only; skipped otherwise), unmounted afterwards.
+    """
+    yield from mounted_tmpfs(str(tmp_path / 'small'), '3m')
+
+
+@pytest.mark.timeout(120)
+def test_grid_on_a_real_full_tmpfs_is_refused_naming_the_disk(three_mb_disk, rosmotor_bin,
+                                                              ros_env, tmp_path):
+    """Two 150 s runs cannot fit in 3 MB: refused in one line, before any pool or graph."""
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text('- {observer: ii_observer}\n- {observer: sm_observer}\n')
+    out = os.path.join(three_mb_disk, 'grid')
+    p = subprocess.run([rosmotor_bin, 'grid', str(grid), '--out', out, '--quiet'],
+                       env=ros_env, capture_output=True, text=True, timeout=100)
+    assert p.returncode == EXIT_DISK, p.stderr
+    line = _one_line(p.stderr)
+    assert 'sim_clock.duration 150 s' in line and 'the 2 bags would take at least' in line
+    assert '%s has' % three_mb_disk in line and 'scheduler' not in line
+    assert os.listdir(three_mb_disk) == []

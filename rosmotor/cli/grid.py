@@ -8,6 +8,7 @@ import time
 
 from rosmotor import config as config_mod
 from rosmotor.cli.common import check_jobs
+from rosmotor.cli.diskspace import check_room
 from rosmotor.errors import RosmotorError
 
 #: Keys of one run of a grid file.
@@ -161,6 +162,8 @@ def cmd_grid(args):
     if taken:
         raise GridError('--out %s: already holds %s (choose a new directory)'
                         % (args.out, ', '.join(taken)))
+    # Every bag is written under --out, wherever its run runs: they must fit there together.
+    check_room([(cfg, os.path.join(out, name)) for name, cfg, _ in runs])
     jobs = jobs or min(len(runs), os.cpu_count() or 1)
     t0 = time.monotonic()
     client, where = make_client(args.scheduler, jobs)
