@@ -238,3 +238,52 @@ def test_parameters_of_one_class_with_other_item_types_get_their_own_compiled_fo
         plant_step, 'the plant', PlantParams(4.0, 5.0, 6.0), fixed_types=True)
     assert compiled(plant_step, 'the plant', p, fixed_types=True) is not compiled(
         plant_step, 'the plant', q, fixed_types=True)
+
+
+ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+
+
+def _cli(args, **env):
+    e = dict(os.environ, **env)
+    e.pop('ROSMOTOR_JIT', None)
+    r = subprocess.run([ROSMOTOR] + args, env=e, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert 'Traceback' not in r.stderr
+    return [ln for ln in r.stderr.splitlines() if 'compiled cache' in ln]
+
+
+@pytest.mark.timeout(1200)
+def test_a_damaged_cache_entry_is_replaced_once_and_said_in_one_line(tmp_path):
+    cache = str(tmp_path / 'cache')
+    run = ['reference', '--duration', '0.2', '--quiet', '--bag']
+    assert _cli(run + [str(tmp_path / 'a')], ROSMOTOR_CACHE_DIR=cache) == []
+    data = glob.glob(os.path.join(cache, '**', '*.nbc'), recursive=True)
+    index = glob.glob(os.path.join(cache, '**', '*.nbi'), recursive=True)
+    assert data and index
+    for f in data:
+        with open(f, 'wb') as out:
+            out.write(b'junk')
+    for f in index:
+        open(f, 'wb').close()
+    lines = _cli(run + [str(tmp_path / 'b')], ROSMOTOR_CACHE_DIR=cache)
+    assert len(lines) == 1, lines
+    assert lines[0] == ('rosmotor: compiled cache %s cannot be read (EOFError: Ran out of '
+                        'input); its damaged entries are compiled anew and replaced'
+                        % os.path.join(cache, 'jit')), lines
+    # Replaced: the next run reads it, and says nothing.
+    assert all(os.path.getsize(f) > 0 for f in index)
+    assert _cli(run + [str(tmp_path / 'c')], ROSMOTOR_CACHE_DIR=cache) == []
+
+
+@pytest.mark.timeout(1200)
+def test_a_cache_that_cannot_be_written_is_said_once_by_a_sweep_of_two_workers(tmp_path):
+    blocker = tmp_path / 'file'
+    blocker.write_text('not a folder')
+    (tmp_path / 'tmp').mkdir()
+    lines = _cli(['sweep', '--param', 'ii_observer.k1', '--values', '1,2,3,4', '--duration',
+                  '0.2', '--jobs', '2', '--out', str(tmp_path / 'sweep')],
+                 ROSMOTOR_CACHE_DIR=str(blocker / 'sub'), TMPDIR=str(tmp_path / 'tmp'))
+    assert len(lines) == 1, lines
+    assert lines[0].startswith('rosmotor: compiled cache %s (' % (blocker / 'sub' / 'jit'))
+    fallback = tmp_path / 'tmp' / ('rosmotor-jit-%d' % os.getuid())
+    assert lines[0].endswith('; using %s' % fallback), lines

@@ -12,12 +12,14 @@ every compiled function is cached in a folder named by a hash of the source
 files of every function compiled into it (found by following the functions it
 calls, their closures and the globals they read) and of the values of those
 globals. An edit anywhere in that code gives a new folder, hence a fresh
-compile. A cache folder that cannot be written, or a damaged one, is left for
-the next fallback (another folder, then no cache), said in one line.
+compile. A cache folder that cannot be written is left for the next fallback
+(another folder, then no cache), said once per command; a damaged entry (numba
+cannot read it) is compiled anew and replaced, said in one line.
 
 ``ROSMOTOR_JIT=0`` (or ``NUMBA_DISABLE_JIT=1``) runs everything in Python, with
 the same floats.
 """
+import glob
 import hashlib
 import os
 import sys
@@ -349,28 +351,47 @@ def _writable(folder: str) -> Optional[str]:
 
 
 _FOLDER: Dict[str, Optional[str]] = {}
+_ROOT: List[Optional[str]] = []
 
 
-def _cache_folder(key: str) -> Optional[str]:
-    # The first usable of the configured folder and a temporary one; None: no cache.
-    if key in _FOLDER:
-        return _FOLDER[key]
+def cache_root() -> Optional[str]:
+    """
+    The folder compiled code is cached in: :func:`cache_base`, else a temporary one, else None.
+
+    Found once per process, and said in one line when it is not :func:`cache_base`. A
+    command that forks workers asks first, so that they inherit the answer and the line
+    is said once for the command, not once a worker.
+    """
+    if _ROOT:
+        return _ROOT[0]
     tried = []
     out = None
     for base in (cache_base(), os.path.join(tempfile.gettempdir(),
                                             'rosmotor-jit-%d' % os.getuid())):
-        folder = os.path.join(base, key)
-        why = _writable(folder)
+        why = _writable(base)
         if why is None:
-            out = folder
+            out = base
             break
         tried.append('%s (%s)' % (base, why))
     if tried:
         say('compiled cache %s cannot be written; %s' % (
-            ', '.join(tried), 'using %s' % os.path.dirname(out) if out else
-            'compiling without a cache'))
-    _FOLDER[key] = out
+            ', '.join(tried), 'using %s' % out if out else 'compiling without a cache'))
+    _ROOT.append(out)
     return out
+
+
+def _cache_folder(key: str) -> Optional[str]:
+    # The folder of the entry ``key`` under the cache root; None: no cache.
+    if key not in _FOLDER:
+        root = cache_root()
+        folder = None if root is None else os.path.join(root, key)
+        why = None if folder is None else _writable(folder)
+        if why is not None:
+            say('compiled cache %s cannot be written (%s); compiling without a cache'
+                % (folder, why))
+            folder = None
+        _FOLDER[key] = folder
+    return _FOLDER[key]
 
 
 def _dispatcher(fn: Callable, folder: Optional[str]) -> Any:
@@ -424,11 +445,10 @@ class Compiled:
         self.reason: Optional[str] = None
         self.fn: Callable = fn
         self._first = jit_enabled()
-        self._cached = False
+        self._folder: Optional[str] = None
         if self._first:
-            folder = _cache_folder(self.key)
-            self._cached = folder is not None
-            self.fn = _dispatcher(fn, folder)
+            self._folder = _cache_folder(self.key)
+            self.fn = _dispatcher(fn, self._folder)
 
     @property
     def is_compiled(self) -> bool:
@@ -456,8 +476,10 @@ class Compiled:
         except errors as e:
             self.fallback(e)
         except Exception as e:  # noqa: B902 - anything from the cache: retry without it
-            if not self._cached:
+            if self._folder is None:
                 raise
+            if _from_cache(e) and _drop_entry(self._folder):
+                return self._replace(args, e)
             retry = _numba().njit(self.py_func)
             try:
                 out = retry(*args)
@@ -467,10 +489,26 @@ class Compiled:
             except Exception:  # noqa: B902 - not the cache: the function's own error
                 raise e
             say('compiled cache of %s cannot be read (%s: %s); compiling without it'
-                % (self.what, type(e).__name__, str(e).splitlines()[0] if str(e) else ''))
+                % (self.what, type(e).__name__, _first_line(e)))
             self.fn = retry
             return out
         return self.fn(*args)
+
+    def _replace(self, args: Tuple[Any, ...], damaged: Exception) -> Any:
+        # The entry that could not be read is gone: compile into a new one, said once.
+        retry = _dispatcher(self.py_func, self._folder)
+        try:
+            out = retry(*args)
+        except jit_errors() as e:
+            self.fallback(e)
+            return self.fn(*args)
+        if not _REPAIRED:
+            _REPAIRED.append(self._folder)
+            say('compiled cache %s cannot be read (%s: %s); its damaged entries are compiled '
+                'anew and replaced' % (os.path.dirname(self._folder or ''),
+                                       type(damaged).__name__, _first_line(damaged)))
+        self.fn = retry
+        return out
 
     def fallback(self, e: Exception) -> None:
         """
@@ -483,6 +521,41 @@ class Compiled:
             self.fn = self.on_refuse(self.reason) or self.py_func
         else:
             say('%s runs in Python: numba cannot compile it (%s)' % (self.what, self.reason))
+
+
+#: The first entry of this process found damaged and replaced (said once).
+_REPAIRED: List[Optional[str]] = []
+
+
+def _first_line(e: BaseException) -> str:
+    return str(e).splitlines()[0] if str(e) else ''
+
+
+def _from_cache(e: BaseException) -> bool:
+    # Whether numba raised ``e`` while it read its cache (an entry truncated or overwritten).
+    tb = e.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.endswith(os.path.join('numba', 'core',
+                                                                'caching.py')):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _drop_entry(folder: str) -> bool:
+    """
+    Remove the cache entry in ``folder`` (numba's index and data files); True if it is gone.
+
+    The folder is named by the hash of everything compiled into the entry, so nothing
+    else lives in it.
+    """
+    try:
+        for f in glob.glob(os.path.join(glob.escape(folder), '**', '*.nb[ic]'),
+                           recursive=True):
+            os.remove(f)
+    except OSError:
+        return False
+    return True
 
 
 def _reason(e: Exception) -> str:

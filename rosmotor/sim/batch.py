@@ -17,6 +17,7 @@ import time
 from typing import Any, Callable, List, Optional, Sequence
 
 from rosmotor.config import ticks
+from rosmotor.core.jit import cache_root, jit_enabled
 from rosmotor.errors import RosmotorError
 from rosmotor.sim.reference import trace
 
@@ -105,6 +106,8 @@ def run_local(cfgs: Sequence[dict], reduce: Callable[..., Any], jobs: int = 1,
                 progress(done, total)
         return out
     parts = pieces(len(cfgs), jobs * PIECES_PER_JOB)
+    if jit_enabled():
+        cache_root()    # the workers inherit it: a cache that cannot be used is said once
     ctx = multiprocessing.get_context('fork')
     out = []
     with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx) as ex:
