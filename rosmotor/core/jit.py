@@ -22,6 +22,7 @@ the same floats.
 import glob
 import hashlib
 import os
+import re
 import sys
 import tempfile
 import types
@@ -558,11 +559,30 @@ def _drop_entry(folder: str) -> bool:
     return True
 
 
+#: Where numba's message nests the error of a function called from the one compiled.
+_NESTED = 'Rejected as the implementation raised a specific error:'
+#: numba's lines around the reason: the stage that failed, where, the source.
+_WRAPPER = re.compile(r'^(\w+Error: )?Failed in |^During:|^File |^\^|^raised from |^<source')
+
+
 def _reason(e: Exception) -> str:
-    # numba's message, its first meaningful line.
-    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    for ln in lines:
-        if not ln.startswith(('Failed in', 'During:', 'File ', '^', 'Use of unsupported')) \
-                or ln.startswith('Use of unsupported'):
-            return ln
-    return lines[0] if lines else type(e).__name__
+    """
+    numba's reason, from its innermost error (a function it calls, it calls, ...), one line.
+
+    numba wraps the error of a called function in its caller's (``No implementation
+    of function ... found for signature``) as often as calls nest; the root cause is
+    the innermost. Memory addresses are left out: the line is the same every run.
+    """
+    text = str(e).rsplit(_NESTED, 1)[-1]
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    reason = None
+    for i, ln in enumerate(lines):
+        if not _WRAPPER.match(ln):
+            reason = ln
+            if ln.endswith('found for signature:') and i + 1 < len(lines) \
+                    and lines[i + 1].startswith('>>>'):
+                reason = '%s %s' % (ln, lines[i + 1][3:].strip())
+            break
+    if reason is None:
+        reason = lines[0] if lines else type(e).__name__
+    return re.sub(r' at 0x[0-9a-fA-F]+', '', reason)

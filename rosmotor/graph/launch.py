@@ -29,6 +29,12 @@ from rosmotor.wire import bag as bag_mod
 from rosmotor.wire.bag import BagError, check_bag_path
 
 
+#: What the nodes say once of how they compile (:func:`rosmotor.core.jit.say`), which the
+#: launcher says again, once a run.
+NOTE_PREFIX = 'rosmotor: '
+NOTE_WORDS = ('runs in Python: numba cannot compile', 'compiled cache')
+
+
 class LaunchError(RosmotorError):
     """
     The graph could not be run; the message names the node.
@@ -141,6 +147,9 @@ class Graph:
         self.live = live
         self.live_file = None
         self.live_shown = False
+        self.notes = []
+        self._log_at = {}
+        self._showing = False
 
     # -- set-up -------------------------------------------------------------
     def _prepare(self):
@@ -381,6 +390,7 @@ class Graph:
             now = time.monotonic()
             if now - last_show > 0.25:
                 self._show_live()
+                self._relay_notes()
                 done = self._progress()
                 domains.register_run(self.domain, self.bag, done)
                 if show is not None:
@@ -419,6 +429,30 @@ class Graph:
             with suppress(OSError):
                 bag_mod.mark_run_failed(self.run_file, '; '.join(why))
 
+    def _relay_notes(self):
+        """
+        Say here, once a run, what a node said once in its log of how it compiles.
+
+        An observer numba cannot compile (and why), a compiled cache that cannot be
+        written: a line each node process says once, in a log that is removed after
+        the run. Lines said by several nodes are said once.
+        """
+        for node, child in self.procs.items():
+            at = self._log_at.get(node, 0)
+            try:
+                with open(child.log, 'rb') as f:
+                    f.seek(at)
+                    text = f.read()
+            except (OSError, TypeError):
+                continue
+            whole = text[:text.rfind(b'\n') + 1]
+            self._log_at[node] = at + len(whole)
+            for line in whole.decode('utf-8', 'replace').splitlines():
+                if line.startswith(NOTE_PREFIX) and any(w in line for w in NOTE_WORDS) \
+                        and line not in self.notes:
+                    self.notes.append(line)
+                    self.stream.write('%s%s\n' % ('\n' if self._showing else '', line))
+
     def _show_live(self):
         """
         Say once where the live view listens, as soon as it does.
@@ -453,6 +487,7 @@ class Graph:
             self._prepare()
             if show_progress:
                 show = TickProgress(self.stream, self.cfg['sim_clock']['dt'], 'launch')
+                self._showing = True
             for node in self._nodes():
                 self._start(node)
             if self._exits_survivable():
@@ -460,6 +495,7 @@ class Graph:
             code = self._watch(show)
         finally:
             self.stop_all()
+            self._relay_notes()
             self._close_ros()
             for s, h in old.items():
                 signal.signal(s, h)
