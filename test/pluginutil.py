@@ -97,3 +97,13 @@ def install(sources, target):
         assert p.returncode == 0, text
         out[os.path.basename(site)] = site
     return out
+
+
+def one_plugin(tmp_path_factory, dist, entry, body):
+    """
+    Write and install the one-module plugin ``dist`` (entry point ``entry``, source ``body``).
+
+    Returns the environment entries that let a child process see it (``PYTHONPATH``).
+    """
+    src = write_plugin(str(tmp_path_factory.mktemp(dist + '-src')), dist, [entry], body=body)
+    return {'PYTHONPATH': install([src], str(tmp_path_factory.mktemp(dist)))[dist]}

@@ -11,7 +11,7 @@ import re
 import subprocess
 import sys
 
-from pluginutil import install, write_plugin
+from pluginutil import install, one_plugin, write_plugin
 import pytest
 from rosbags.rosbag2 import Reader
 import yaml
@@ -97,10 +97,8 @@ class NanObserver(Observer):
 
 @pytest.fixture(scope='module')
 def nan_env(tmp_path_factory):
-    src = write_plugin(str(tmp_path_factory.mktemp('nan_src')), 'rosmotor-nan-observer',
-                       ['nan_observer = obs:NanObserver'], body=NAN_PLUGIN)
-    site = install([src], str(tmp_path_factory.mktemp('nan')))
-    return {'PYTHONPATH': site['rosmotor-nan-observer']}
+    return one_plugin(tmp_path_factory, 'rosmotor-nan-observer',
+                      'nan_observer = obs:NanObserver', NAN_PLUGIN)
 
 
 @pytest.fixture(scope='module')

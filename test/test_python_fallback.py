@@ -8,7 +8,7 @@ import os
 import subprocess
 import sys
 
-from pluginutil import install, write_plugin
+from pluginutil import one_plugin
 import pytest
 
 ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
@@ -50,10 +50,8 @@ LINE = ("rosmotor: observer dict_observer runs in Python: numba cannot compile i
 
 @pytest.fixture(scope='module')
 def dict_env(tmp_path_factory):
-    src = write_plugin(str(tmp_path_factory.mktemp('dict_src')), 'rosmotor-dict-observer',
-                       ['dict_observer = obs:DictObserver'], body=PLUGIN)
-    site = install([src], str(tmp_path_factory.mktemp('dict')))
-    return {'PYTHONPATH': site['rosmotor-dict-observer']}
+    return one_plugin(tmp_path_factory, 'rosmotor-dict-observer',
+                      'dict_observer = obs:DictObserver', PLUGIN)
 
 
 @pytest.mark.graph
