@@ -5,11 +5,13 @@ The plugin case uses a throw-away observer package, installed into a temporary
 directory that only the child processes see (PYTHONPATH), with test/pluginutil.py:
 its advance() raises on the step to tick 500.
 """
+import json
 import os
+import re
 import subprocess
 import sys
 
-from pluginutil import install, write_plugin
+from pluginutil import install, one_plugin, write_plugin
 import pytest
 from rosbags.rosbag2 import Reader
 import yaml
@@ -59,6 +61,86 @@ def plugin_env(tmp_path_factory):
                        ['boom_observer = obs:BoomObserver'], body=PLUGIN)
     site = install([src], str(tmp_path_factory.mktemp('boom')))
     return dict(os.environ, PYTHONPATH=site['rosmotor-boom-observer'])
+
+
+NAN_PLUGIN = '''
+"""An observer that writes NaN into its state on the step to tick 50."""
+from rosmotor.observers.base import Observer
+
+
+def nan_advance(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps):
+    x[0] = y_prev
+    if int(round(t0 / dt)) + 1 == 50:
+        x[1] = float('nan')
+
+
+def nan_output(k, x, p, y, est):
+    est[0], est[1], est[2], est[3] = y, x[1], 0.4, 1.0
+
+
+class NanObserver(Observer):
+    """Follows y with zero velocity; its velocity turns NaN on the step to tick 50."""
+
+    label = 'NAN'
+    states = ('xh1', 'xh2')
+    parameters = {}
+    advance_state = staticmethod(nan_advance)
+    output = staticmethod(nan_output)
+
+    def params(self, c):
+        return (0.0,)
+
+    def initial(self, c):
+        return (0.0, 0.0)
+'''
+
+
+@pytest.fixture(scope='module')
+def nan_env(tmp_path_factory):
+    return one_plugin(tmp_path_factory, 'rosmotor-nan-observer',
+                      'nan_observer = obs:NanObserver', NAN_PLUGIN)
+
+
+@pytest.fixture(scope='module')
+def nan_reference(nan_env, tmp_path_factory):
+    """The reference run of the NaN observer: its bag and why it failed."""
+    bag = str(tmp_path_factory.mktemp('nan_ref') / 'bag')
+    r = subprocess.run([ROSMOTOR, 'reference', '--observer', 'nan_observer', '--duration',
+                        '1', '--bag', bag, '--quiet'], env=dict(os.environ, **nan_env),
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 3, r.stderr
+    return bag, run_info(bag)[FAILED]
+
+
+@pytest.mark.graph
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize('mode', ['composed', 'multi-process'])
+def test_a_graph_run_whose_observer_diverges_leaves_a_failed_bag(nan_env, nan_reference, mode,
+                                                                 ros_env, tmp_path):
+    ref_bag, why = nan_reference
+    assert why.startswith('nan_observer diverged at tick 50 (t = 0.05 s): '), why
+    env = dict(ros_env, **nan_env)
+    bag = str(tmp_path / 'bag')
+    r = subprocess.run([ROSMOTOR, 'launch', '--observer', 'nan_observer', '--duration', '1',
+                        '--bag', bag, '--quiet'] + (['--composed'] if mode == 'composed' else []),
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 1, r.stderr
+    assert 'Traceback' not in r.stderr
+    assert _lines(r.stderr)[-2].endswith(
+        '; bag %s closed marked failed, with the 50 tick(s) computed before' % bag), r.stderr
+    # Marked as the reference marks it, with the ticks the reference computed.
+    assert run_info(bag)[FAILED] == why
+    with open(os.path.join(bag, 'metadata.yaml'), encoding='utf-8') as f:
+        custom = yaml.safe_load(f)['rosbag2_bagfile_information']['custom_data']
+    assert custom['rosmotor_failed'] == why
+    raw, ref = read_raw(bag), read_raw(ref_bag)
+    assert len(raw['/clock']) == len(ref['/clock']) == 50
+    assert raw['/nan_observer/estimate'] == ref['/nan_observer/estimate']
+    info = subprocess.run([ROSMOTOR, 'bag', 'info', bag], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert info.returncode == 1, info.stdout + info.stderr
+    assert _lines(info.stderr) == ['rosmotor: bag %s: FAILED (the run stopped: %s); 50 '
+                                   'complete ticks readable' % (bag, why)]
 
 
 def _lines(text):
@@ -156,3 +238,34 @@ def test_bag_info_of_a_failed_bag_exits_non_zero(tmp_path, capsys):
     out, err = io.StringIO(), io.StringIO()
     assert bag_info(bag, stream=out, err=err) == 1
     assert 'FAILED (the run stopped: a test)' in err.getvalue()
+
+
+@pytest.mark.timeout(300)
+def test_the_report_marks_a_failed_run_in_its_rows_and_figure_titles(
+        nan_env, nan_reference, tmp_path):
+    failed, why = nan_reference
+    env = dict(os.environ, **nan_env)
+    good = str(tmp_path / 'good')
+    r = subprocess.run([ROSMOTOR, 'reference', '--duration', '0.2', '--bag', good, '--quiet'],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / 'cmp'
+    cmp = subprocess.run([ROSMOTOR, 'compare', failed, good, '--out', str(out), '--window',
+                          '0.01'], env=env, capture_output=True, text=True, timeout=240)
+    assert cmp.returncode == 0, cmp.stdout + cmp.stderr
+    mark = 'FAILED at tick 50: %s' % why
+    md = (out / 'report.md').read_text(encoding='utf-8')
+    rows = [line for line in md.splitlines() if line.startswith(('| bag', '| good'))]
+    assert len(rows) == 2, md
+    assert rows[0].startswith('| bag (%s) |' % mark), rows[0]
+    assert 'FAILED' not in rows[1]
+    assert '**%s** (50 of 1000 planned ticks).' % mark in md
+    # Each of the failed run's four figures and the four overlays that hold it.
+    metrics = json.loads((out / 'metrics.json').read_text(encoding='utf-8'))
+    assert [m['failed'] for m in metrics] == [mark, None]
+    page = (out / 'report.html').read_text(encoding='utf-8')
+    titles = re.findall(r'"text":"(F[1-4] [^"]*)","x":0.5', page)
+    assert len(titles) == 12, titles
+    marked = [t for t in titles if t.endswith('\\u003cbr\\u003e' + mark)
+              or t.endswith('\\u003cbr\\u003ebag ' + mark)]
+    assert len(marked) == 8 and all(' - good:' not in t for t in marked), titles
