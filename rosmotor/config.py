@@ -594,3 +594,32 @@ def ticks(cfg):
     """
     c = cfg['sim_clock']
     return int(round(c['duration'] / c['dt']))
+
+
+def run_nodes(cfg: dict) -> list:
+    """
+    The nodes of one graph run: clock, plant, the observers it runs, controller, recorder.
+    """
+    return ['sim_clock', 'plant'] + list(cfg['controller']['observers']) + \
+        ['controller', 'recorder']
+
+
+def parse_nodes(text: str, cfg: dict) -> list:
+    """
+    The nodes of ``--nodes A,B,...``, in graph order.
+
+    Raises
+    ------
+    ConfigError
+        In one line naming the first name that is not a node of this run.
+    """
+    every = run_nodes(cfg)
+    names = [n.strip() for n in text.split(',')]
+    for n in names:
+        if n not in every:
+            why = ('an empty name' if not n else 'no node %r in this run' % n)
+            raise ConfigError('--nodes %s: %s (its nodes: %s)' % (text, why, ','.join(every)))
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError('--nodes %s: %s named twice' % (text, dup[0]))
+    return [n for n in every if n in names]

@@ -113,11 +113,11 @@ def test_a_stuck_run_names_what_the_clock_waits_for(tmp_path, ros_env, domain, m
     from rosmotor import config
     from rosmotor.graph.launch import Graph
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    # Both waits shorter than their defaults (10 s and 60 s). The clock says again what tick 0
-    # waits for whenever that changes, so its last line names the silent observer once every
-    # other node has started, however long that takes within the launcher's 30 s.
+    # The launcher's wait shorter than its default (60 s). Tick 0 waits for every node of the
+    # run to be on the graph, and the clock says every 5 s which are not, so its last line
+    # names the silent observer once every other node has started, within the launcher's 30 s.
     cfg = config.load(overrides=[('sim_clock.duration', 2.0), ('sim_clock.stall_log', 1.0)])
-    # An SM observer that lives but never answers: the clock waits on tick 0 for ever.
+    # An SM observer that lives but never starts its node: the clock waits before tick 0.
     silent = [sys.executable, '-c', 'import time; time.sleep(300)']
     out = io.StringIO()
     g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': silent}, stream=out,
@@ -125,8 +125,8 @@ def test_a_stuck_run_names_what_the_clock_waits_for(tmp_path, ros_env, domain, m
     assert g.run(show_progress=False) == 1
     said = out.getvalue()
     assert 'no progress for' in said, said
-    assert ('launch: sim_clock: tick 0: waiting for /sm_observer/estimate, '
-            '/sm_observer/parameters\n') in said, said
+    assert ('launch: sim_clock: tick 0: waiting for nodes sm_observer (not on the graph '
+            'yet)\n') in said, said
     assert not [k for k in g.procs.values() if k.poll() is None]
 
 

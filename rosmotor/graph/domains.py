@@ -8,6 +8,7 @@ life of the holder, so two launches (or two test runs) never share one.
 import fcntl
 import os
 import random
+import re
 import tempfile
 
 from rosmotor.errors import RosmotorError
@@ -126,7 +127,9 @@ def hold_graph(domain_id):
     DomainInUse
         If another rosmotor graph on this machine holds it.
     """
-    fd = _try_lock(os.path.join(_lock_dir(), '%d.graph.lock' % domain_id))
+    # One lock per network namespace: two halves of a graph in namespaces of one machine
+    # (the tests of a graph on two hosts) are on two hosts as far as DDS goes.
+    fd = _try_lock(os.path.join(_lock_dir(), '%d.graph%s.lock' % (domain_id, netns_tag())))
     if fd is None:
         others = [b for _, d, b, _ in active_runs() if d == domain_id]
         raise DomainInUse(
@@ -188,17 +191,69 @@ def reserve_bag(path):
     return bag_mod.reserve_bag(path, share=True)
 
 
-def child_env(domain_id=None, base=None):
+def child_env(domain_id=None, base=None, peers=None):
     """
     Environment for a child process: localhost-only discovery unless the user
-    chose otherwise, and ``domain_id`` if given.
+    chose otherwise, ``domain_id`` if given, and ``peers`` (:func:`peer_env`) if given.
     """
     env = dict(os.environ if base is None else base)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', LOCALHOST)
     if domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(domain_id)
+    if peers:
+        env.update(peer_env(peers))
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env
+
+
+def netns_tag() -> str:
+    """
+    A tag naming this process's network namespace (``''`` where it cannot be read).
+
+    Graph locks carry it: two network namespaces of one machine are two hosts to DDS.
+    """
+    try:
+        return '.net%d' % os.stat('/proc/self/ns/net').st_ino
+    except OSError:
+        return ''
+
+
+class PeerError(RosmotorError):
+    """
+    A ``--peers`` value that names no host; the message says which.
+    """
+
+
+_HOST = re.compile(r'^[A-Za-z0-9]([A-Za-z0-9.:-]*[A-Za-z0-9])?$')
+
+
+def parse_peers(text: str) -> list:
+    """
+    The hosts of ``--peers HOST[,HOST...]`` (addresses or host names).
+
+    Raises
+    ------
+    PeerError
+        In one line naming the first entry that is no host.
+    """
+    hosts = [h.strip() for h in text.split(',')]
+    for h in hosts:
+        if not _HOST.match(h):
+            raise PeerError('--peers %s: %s is not a host name or address (give HOST[,HOST...],'
+                            ' e.g. --peers 192.168.1.20)' % (text, repr(h) if h else 'an empty '
+                                                             'entry'))
+    return hosts
+
+
+def peer_env(peers) -> dict:
+    """
+    What ``--peers`` sets: DDS also discovers ``peers``; automatic discovery stays local.
+
+    ``ROS_STATIC_PEERS`` lists the other hosts of the graph; with
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` nothing is multicast to the
+    network, and only those hosts are contacted (seen with Fast DDS, Jazzy).
+    """
+    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': LOCALHOST, 'ROS_STATIC_PEERS': ';'.join(peers)}
 
 
 def _runs_dir():

@@ -6,6 +6,10 @@ the package, else the installed executables; localhost-only discovery and a
 ROS_DOMAIN_ID of its own unless the user set them. On Ctrl-C or SIGTERM it
 stops the clock first, lets the recorder close the bag, then stops the rest.
 Exits non-zero naming any node that died or failed to start.
+
+With ``nodes`` it runs only those nodes of the graph, and the rest runs
+elsewhere (another host, another launcher; :mod:`rosmotor.graph.hosts`): the
+launchers of one run stop together, and each says in one line why it ended.
 """
 import copy
 import os
@@ -104,11 +108,29 @@ class Graph:
         Serve the run to Foxglove at this ``(host, port)`` (:mod:`rosmotor.nodes.live`).
     stall_timeout : float
         Wall seconds without a recorded tick after which the run is stopped as stuck.
+    nodes : list of str, optional
+        Run only these nodes of the graph here (the others run elsewhere).
+    peers : list of str, optional
+        The other hosts of the run: DDS discovery reaches them too (:func:`domains.peer_env`).
+    peer_timeout : float, optional
+        With ``nodes``: seconds without a word from another launcher of the run, or
+        without a complete tick, after which the other side's nodes count as lost.
     """
 
     def __init__(self, cfg, bag, composed=False, commands=None, stream=None,
-                 run_extra=None, domain=None, live=None, stall_timeout=60.0):
-        self.cfg, self.bag, self.composed = cfg, os.path.abspath(bag), composed
+                 run_extra=None, domain=None, live=None, stall_timeout=60.0, nodes=None,
+                 peers=None, peer_timeout=None):
+        self.every = config_mod.run_nodes(cfg)
+        self.own = [n for n in self.every if nodes is None or n in nodes]
+        self.partial = self.own != self.every
+        self.peers = list(peers or [])
+        self.peer_timeout = peer_timeout
+        self.watch = None
+        self.end = None          # with nodes: why this side ended (hosts.End)
+        if 'recorder' not in self.own:
+            bag = None           # the bag is written where the recorder runs
+        self.cfg, self.composed = cfg, composed
+        self.bag = os.path.abspath(bag) if bag is not None else None
         self.commands = commands or {}
         self.stream = stream if stream is not None else sys.stderr
         self.run_extra = run_extra or {}
@@ -138,11 +160,12 @@ class Graph:
 
     # -- set-up -------------------------------------------------------------
     def _prepare(self):
-        try:
-            self.bag_lease = domains.reserve_bag(self.bag)
-        except domains.BagInUse as e:
-            raise BagError(str(e))
-        check_bag_path(self.bag)
+        if self.bag is not None:
+            try:
+                self.bag_lease = domains.reserve_bag(self.bag)
+            except domains.BagInUse as e:
+                raise BagError(str(e))
+            check_bag_path(self.bag)
         if self.live is not None:
             from rosmotor.nodes.live import check_address
             check_address(*self.live)
@@ -152,21 +175,26 @@ class Graph:
             self.live_file = os.path.join(self.workdir, 'live.json')
         stored = copy.deepcopy(self.cfg)
         stored['recorder'].update(bag='', run_file='', progress_file='')
+        from rosmotor.wire.beats import host_name
         run = {'source': 'graph', 'observer': self.cfg['controller']['active_observer'],
-               'ticks': self.n, 'composed': self.composed, 'config': stored}
+               'ticks': self.n, 'composed': self.composed, 'config': stored,
+               'hosts': {host_name(): list(self.own)}}
         run.update(self.run_extra)
         run_file = os.path.join(self.workdir, 'run.yaml')
         with open(run_file, 'w', encoding='utf-8') as f:
             f.write(config_mod.dump_yaml(run))
         cfg = copy.deepcopy(self.cfg)
         self.progress_file = os.path.join(self.workdir, 'progress')
-        cfg['recorder'].update(bag=self.bag, run_file=run_file,
+        cfg['recorder'].update(bag=self.bag or '', run_file=run_file,
                                progress_file=self.progress_file)
         self.params = os.path.join(self.workdir, 'params.yaml')
         with open(self.params, 'w', encoding='utf-8') as f:
             f.write(config_mod.to_params_yaml(cfg))
-        self.env = domains.child_env(self.domain)
-        self.run_marker = domains.register_run(self.domain, self.bag)
+        self.env = domains.child_env(self.domain, peers=self.peers)
+        if self.peers:
+            # The launcher's own participant finds the other hosts' nodes as they do.
+            os.environ.update(domains.peer_env(self.peers))
+        self.run_marker = domains.register_run(self.domain, self.bag or '-')
 
     def _hold_domain(self):
         """
@@ -182,8 +210,9 @@ class Graph:
         if self.composed:
             return ['composed']
         live = ['live'] if self.live is not None else []
-        return live + ['recorder', 'controller'] + list(self.cfg['controller']['observers']) + \
+        order = ['recorder', 'controller'] + list(self.cfg['controller']['observers']) + \
             ['plant', 'sim_clock']
+        return live + [n for n in order if n in self.own]
 
     def _command(self, node):
         cmd = self._base_command(node)
@@ -198,7 +227,8 @@ class Graph:
         if node in self.commands:
             return list(self.commands[node])
         if node == 'composed':
-            return [sys.executable, '-m', 'rosmotor.nodes.composed']
+            part = ['--nodes', ','.join(self.own)] if self.partial else []
+            return [sys.executable, '-m', 'rosmotor.nodes.composed'] + part
         if node == 'live':
             return [sys.executable, '-m', 'rosmotor.nodes.live']
         if self._ros2 is False:
@@ -215,7 +245,7 @@ class Graph:
             raise LaunchError('node %s failed to start: %s (%s)' % (node, e, ' '.join(cmd)))
 
     # -- monitoring ---------------------------------------------------------
-    def _progress(self):
+    def _read_progress(self):
         try:
             with open(self.progress_file) as f:
                 return int(f.read().split()[0])
@@ -258,7 +288,8 @@ class Graph:
             # It never ran: a run without the observer it was asked for is no run at all.
             self.never_started.add(node)
             return False
-        return any(self.procs[o].poll() is None for o in observers if o != node)
+        return any(self.procs[o].poll() is None for o in observers
+                   if o != node and o in self.procs)
 
     def _announce_exit(self, node):
         """
@@ -303,10 +334,18 @@ class Graph:
         # Hidden (a leading underscore): `ros2 node list` shows the graph's nodes only.
         n = rclpy.create_node('_rosmotor_launch_%d' % os.getpid(), context=context)
         self._ros = (context, n, n.create_publisher(String, NODE_EXIT_TOPIC, NODE_EXIT_QOS))
+        if self.partial:
+            from rosmotor.graph import hosts
+            timeout = self.peer_timeout if self.peer_timeout is not None \
+                else hosts.PEER_TIMEOUT_S
+            self.watch = hosts.PeerWatch(n, self.own, self.every, self.cfg['sim_clock']['dt'],
+                                         timeout, self.stream)
 
     def _close_ros(self):
         if self._ros is not None:
             import rclpy
+            if self.watch is not None:
+                self.watch.close()
             context, n, _ = self._ros
             n.destroy_node()
             rclpy.try_shutdown(context=context)
@@ -354,10 +393,16 @@ class Graph:
         final = 'composed' if self.composed else 'recorder'
         while True:
             if self.stop_requested:
-                self.stream.write('\nlaunch: stopping (clock first, then recorder)\n')
+                if not self.partial:
+                    self.stream.write('\nlaunch: stopping (clock first, then recorder)\n')
                 return 128 + int(self.stop_signal or signal.SIGINT)
-            p = self.procs[final]
-            if p.poll() is not None:
+            if self.watch is not None:
+                self.watch.spin()
+                self.end = self.watch.check()
+                if self.end is not None:
+                    return self.end.code
+            p = self.procs.get(final)
+            if p is not None and p.poll() is not None:
                 if p.returncode != 0:
                     self.failed.append(final)
                 return 0
@@ -375,11 +420,12 @@ class Graph:
             if now - last_show > 0.25:
                 self._show_live()
                 done = self._progress()
-                domains.register_run(self.domain, self.bag, done)
+                domains.register_run(self.domain, self.bag or '-', done)
                 if show is not None:
                     show(done, self.n)
                 last_show = now
-                if done != last_done:
+                if done != last_done or self.watch is not None:
+                    # Split across hosts, the watch tells a stuck run (hosts.PeerWatch).
                     last_done, last_change = done, now
                 elif now - last_change > self._stall_limit():
                     self.stream.write('\nlaunch: no progress for %.0f s (stuck at tick %d); '
@@ -390,6 +436,28 @@ class Graph:
                     self.stalled = True
                     return 0
             time.sleep(0.05)
+
+    def _progress(self):
+        if self.watch is not None and 'recorder' not in self.own:
+            return self.watch.tick + 1    # the recorder runs elsewhere: what it said
+        return self._read_progress()
+
+    def _end_state(self, code):
+        """
+        What this side tells the other launchers of the run as it stops: state and why.
+        """
+        if self.end is not None:
+            return ('stopping' if self.end.code == 130 else 'done' if self.end.code == 0
+                    else 'lost'), self.end.line[len('launch: '):]
+        if self.stop_requested:
+            name = signal.Signals(self.stop_signal or signal.SIGINT).name
+            return 'stopping', 'Ctrl-C' if name == 'SIGINT' else name
+        if self.failed:
+            return 'failed', 'node %s exited with code %s' % (
+                self.failed[0], self.procs[self.failed[0]].returncode)
+        if self.stalled:
+            return 'failed', 'no progress'
+        return 'done', ''
 
     def _show_live(self):
         """
@@ -425,13 +493,19 @@ class Graph:
             self._prepare()
             if show_progress:
                 show = TickProgress(self.stream, self.cfg['sim_clock']['dt'], 'launch')
+            if self.partial:
+                self._open_ros()    # before the nodes: their peers hear of this side at once
             for node in self._nodes():
                 self._start(node)
             if self._exits_survivable():
                 self._open_ros()
             code = self._watch(show)
         finally:
+            if self.watch is not None:
+                self.watch.report(*self._end_state(code))
             self.stop_all()
+            if self.watch is not None:
+                self.watch.spin()   # the last word of this side, with its last tick
             self._close_ros()
             for s, h in old.items():
                 signal.signal(s, h)

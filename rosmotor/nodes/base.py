@@ -40,6 +40,12 @@ NODE_EXIT_TOPIC = '/rosmotor/node_exit'
 NODE_EXIT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
                            reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Each launcher of a graph split across hosts reports here its host, its nodes and its
+# state (rosmotor.graph.hosts); the recorder keeps who ran what.
+LAUNCH_TOPIC = '/rosmotor/launch'
+LAUNCH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
 
 
 _PTYPE = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,

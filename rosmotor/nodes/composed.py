@@ -17,30 +17,41 @@ from rosmotor.nodes.env import die_with_parent_if_asked, ensure_localhost
 from rosmotor.wire.bag import BagError
 
 
-def build(observers, cli_args, with_recorder=True, live=None):
+def build(observers, cli_args, with_recorder=True, live=None, only=None):
     """
     Create the graph's nodes (recorder first, clock last).
 
     The recorder is fed by the other nodes directly (their publishers hand it
     each message they publish) instead of by its subscriptions; the bag is the
     same. A live view (:class:`rosmotor.nodes.live.LiveView`) is handed each
-    message after the recorder.
+    message after the recorder. With ``only`` (node names), just those nodes are
+    built, the rest of the graph runs elsewhere, and the recorder, if built,
+    hears every topic through its subscriptions.
     """
     from rosmotor.nodes.controller import ControllerNode
     from rosmotor.nodes.observer import ObserverNode
     from rosmotor.nodes.plant import PlantNode
     from rosmotor.nodes.recorder import RecorderNode
     from rosmotor.nodes.sim_clock import SimClockNode
-    RosmotorNode.local_sinks = {} if with_recorder or live is not None else None
+
+    def wanted(name):
+        return only is None or name in only
+    with_recorder = with_recorder and wanted('recorder')
+    whole = only is None
+    RosmotorNode.local_sinks = {} if whole and (with_recorder or live is not None) else None
     try:
         nodes = [RecorderNode(cli_args=cli_args)] if with_recorder else []
         if live is not None:
             sinks = RosmotorNode.local_sinks
             for topic in live.topics:
                 sinks[topic] = _then(sinks.get(topic), live.sink(topic))
-        nodes.append(ControllerNode(cli_args=cli_args))
-        nodes += [ObserverNode(name, cli_args=cli_args) for name in observers]
-        nodes += [PlantNode(cli_args=cli_args), SimClockNode(cli_args=cli_args)]
+        if wanted('controller'):
+            nodes.append(ControllerNode(cli_args=cli_args))
+        nodes += [ObserverNode(name, cli_args=cli_args) for name in observers if wanted(name)]
+        if wanted('plant'):
+            nodes.append(PlantNode(cli_args=cli_args))
+        if wanted('sim_clock'):
+            nodes.append(SimClockNode(cli_args=cli_args))
     finally:
         RosmotorNode.local_sinks = None
     return nodes
@@ -78,12 +89,14 @@ def main(args=None):
     """
     argv = sys.argv if args is None else args
     rest = remove_ros_args(argv)[1:]
-    live_at = live_file = None
-    if rest[:1] == ['--live'] and len(rest) in (2, 4) and rest[2:3] in ([], ['--live-file']):
+    live_at = live_file = only = None
+    if rest[:1] == ['--nodes'] and len(rest) == 2:
+        only = rest[1].split(',')
+    elif rest[:1] == ['--live'] and len(rest) in (2, 4) and rest[2:3] in ([], ['--live-file']):
         live_at, live_file = rest[1], (rest[3] if len(rest) == 4 else None)
     elif rest:
-        print('composed: usage: composed [--live [HOST:]PORT [--live-file FILE]] '
-              '--ros-args --params-file FILE', file=sys.stderr)
+        print('composed: usage: composed [--nodes NODE,... | --live [HOST:]PORT '
+              '[--live-file FILE]] --ros-args --params-file FILE', file=sys.stderr)
         return 2
     cli_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
     ensure_localhost()
@@ -101,12 +114,13 @@ def main(args=None):
             view = live.for_run(cfg, *live.parse_address(live_at))
             if live_file:
                 live.write_summary(live_file, view.summary())
-        nodes = build(list(observers), cli_args, live=view)
+        nodes = build(list(observers), cli_args, live=view, only=only)
         share_time_source(nodes)
-        recorder = nodes[0]
+        recorder = nodes[0] if nodes[0].get_name() == 'recorder' else None
 
         def until():
-            return recorder.done or RosmotorNode.failed
+            # Without the recorder here, the launcher stops this part of the graph.
+            return (recorder is not None and recorder.done) or RosmotorNode.failed
         spin(nodes, until=until)
         bad = [n.get_name() for n in nodes if n.exit_code]
         if bad:

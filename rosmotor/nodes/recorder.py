@@ -19,10 +19,12 @@ import sys
 
 import yaml
 
-from rosmotor.nodes.base import LATCHED_QOS, PROGRESS_TOPIC, RosmotorNode, run_node
+from rosmotor.nodes.base import LATCHED_QOS, LAUNCH_QOS, LAUNCH_TOPIC, PROGRESS_TOPIC, \
+    RosmotorNode, run_node
 from rosmotor.wire import bag as bag_mod
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import BagError, BagWriteError, BagWriter
+from rosmotor.wire.beats import merge_hosts, read_beat
 
 #: Exit code of a recorder stopped because the disk of its bag is full (ENOSPC,
 #: EDQUOT), so that the launcher can say so; any other write error exits 2.
@@ -81,6 +83,9 @@ class RecorderNode(RosmotorNode):
         self.expected = [True] * len(self.lockstep)
         self.n_expected = len(self.lockstep)
         self.on_node_exit(self._on_node_exit)
+        # Who ran what: each launcher of the run says so (the hosts of a split graph).
+        self.order = ['sim_clock', 'plant'] + list(cfg['observers']) + ['controller', 'recorder']
+        self.raw_sub(LAUNCH_TOPIC, msgs.STRING, self._on_launcher, LAUNCH_QOS)
 
     def _on_node_exit(self, name):
         if name not in self.cfg['observers']:
@@ -111,6 +116,15 @@ class RecorderNode(RosmotorNode):
             if k == self.next:
                 self._flush()
         return callback
+
+    def _on_launcher(self, data):
+        said = read_beat(msgs.decode_string(data))
+        if said is None or self.write_failed is not None or self.writer.closed:
+            return
+        hosts = {h: list(n) for h, n in (self.writer.run.get('hosts') or {}).items()}
+        if merge_hosts(hosts, said['host'], said['nodes'], self.order):
+            with suppress(OSError):
+                self.writer.set_run('hosts', hosts)
 
     def _on_string(self, data):
         self.strings.append(msgs.unpadded_string(data))

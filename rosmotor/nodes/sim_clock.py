@@ -6,6 +6,10 @@ waits for has arrived, matched by header stamp: /controller/torque and each
 running observer's estimate and parameters (and, within ``recorder_window``
 ticks, the recorder's progress). Pacing: as fast as possible, or
 ``real_time_factor`` simulated seconds per wall second.
+
+Tick 0 waits until every node of the run (plant, the observers, controller,
+recorder) is on the ROS graph, wherever it runs; until then the clock says every
+:data:`NODES_WAIT_LOG_S` seconds which nodes it still waits for.
 """
 import sys
 import time
@@ -17,6 +21,10 @@ from rosmotor.wire import msgs
 # Wall seconds between two looks at the ROS graph for a foreign graph.
 GRAPH_CHECK_S = 0.5
 GRAPH_NODES = ('sim_clock', 'plant', 'controller', 'recorder')
+#: Wall seconds between two lines naming the nodes that tick 0 still waits for.
+NODES_WAIT_LOG_S = 5.0
+#: Wall seconds between two looks at the graph while tick 0 waits for nodes.
+NODES_POLL_S = 0.05
 
 
 class SimClockNode(RosmotorNode):
@@ -40,6 +48,9 @@ class SimClockNode(RosmotorNode):
             self.bits[topic] = 1 << bit
             self.raw_sub(topic, msgs.JOINT_STATE, self._marker(topic, 1 << bit))
         self.on_node_exit(self._on_node_exit)
+        # The nodes tick 0 waits for; an observer announced ended is no longer waited for.
+        self.required = ['plant'] + list(self.cfg['observers']) + ['controller', 'recorder']
+        self.wait_log = None     # when the clock next says which nodes it waits for
         self.raw_sub(PROGRESS_TOPIC, msgs.CLOCK, self._on_progress)
         self.t0 = None
         self.next_check = 0.0
@@ -68,6 +79,8 @@ class SimClockNode(RosmotorNode):
     def _on_node_exit(self, name):
         if name not in self.cfg['observers']:
             return
+        if name in self.required:
+            self.required.remove(name)
         for topic in msgs.observer_topics(name):
             self.full &= ~self.bits.get(topic, 0)
         self.get_logger().warning('%s ended: no longer waiting for it (tick %d)'
@@ -169,14 +182,39 @@ class SimClockNode(RosmotorNode):
                 self.said, self.seen_t = what, now
                 self.get_logger().warning('tick %d: waiting for %s' % (self.k, ', '.join(what)))
 
+    def missing_nodes(self):
+        """
+        The nodes of the run that are not on the ROS graph (yet), in graph order.
+        """
+        names = {name for name, ns in self.get_node_names_and_namespaces() if ns == '/'}
+        return [n for n in self.required if n not in names]
+
+    def _nodes_ready(self):
+        """
+        True once every node of the run is on the graph; says every 5 s which are not.
+        """
+        missing = self.missing_nodes()
+        now = time.monotonic()
+        if not missing:
+            return True
+        if self.wait_log is None:
+            self.wait_log = now + NODES_WAIT_LOG_S
+        elif now >= self.wait_log:
+            self.wait_log = now + NODES_WAIT_LOG_S
+            self.get_logger().warning('tick 0: waiting for nodes %s (not on the graph yet)'
+                                      % ', '.join(missing))
+        return False
+
     def poll(self):
         self._check_graph()
         if self.done:
             return None
-        self._check_stall()
         if self.k < 0:
+            if not self._nodes_ready():
+                return NODES_POLL_S
             self.t0 = time.monotonic()
             self._publish(0)
+        self._check_stall()
         self._advance()
         wait = self._wait()
         return wait if wait > 0.0 else None

@@ -421,6 +421,20 @@ class BagWriter:
             self._cid[t.name] = cid
         self._digest = {t.name: schemas[t.msgtype][1] for t in self.topics}
 
+    @property
+    def closed(self) -> bool:
+        """
+        True once the bag is closed (or given up).
+        """
+        return self._w is None
+
+    def set_run(self, key: str, value: Any) -> None:
+        """
+        Change one entry of the run description while the bag is open (and on disk now).
+        """
+        self.run[key] = value
+        self._rewrite_run_file()
+
     def _rewrite_run_file(self):
         name = os.path.join(self.path, RUN_FILE)
         with open(name + '.tmp', 'w', encoding='utf-8') as f:

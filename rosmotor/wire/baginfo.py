@@ -99,6 +99,10 @@ def bag_info(path, stream=sys.stdout, err=None):
         if key in run:
             w('   %s: %s' % (key, run[key]))
     w('\n')
+    hosts = run.get('hosts')
+    if isinstance(hosts, dict) and hosts:
+        said = ['%s (%s)' % (h, ', '.join(map(str, n))) for h, n in sorted(hosts.items())]
+        w('hosts:    %s\n' % '; '.join(said))
     code = 0
     raw = damage = None
     if os.path.isfile(os.path.join(path, 'metadata.yaml')):
