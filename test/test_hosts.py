@@ -164,3 +164,15 @@ def test_a_fault_ends_both_sides_in_one_line(kind, hosts, ros_env, tmp_path):
         assert la.startswith('launch: stopped by Ctrl-C on desk; '), la
         assert lb.startswith('launch: ii_observer,sm_observer,controller on desk: stopped by '
                              'Ctrl-C; '), lb
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('args, said', [
+    (['--nodes', 'plant,kalman'], "--nodes plant,kalman: no node 'kalman' in this run"),
+    (['--nodes', 'plant', '--peers', 'a b'], "--peers a b: 'a b' is not a host name"),
+    (['--nodes', 'controller', '--bag', 'x'], '--bag x: the recorder does not run here'),
+])
+def test_bad_split_refused_in_one_line(args, said, ros_env, tmp_path):
+    r = rosmotor(['launch', '--quiet'] + args, ros_env, timeout=50, check=False)
+    assert r.returncode == 2
+    assert r.stderr.startswith('rosmotor: ' + said) and r.stderr.count('\n') == 1, r.stderr

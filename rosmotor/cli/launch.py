@@ -123,11 +123,12 @@ def _end_part(g, code):
     else:
         line = 'launch: %s: run failed (%s)' % (here, g._end_state(code)[1])
     line += '; last complete tick %d' % last if last >= 0 else '; no tick completed'
-    print(line + held, file=sys.stderr if code else sys.stdout)
     if code in (0, 128 + signal.SIGINT, 128 + signal.SIGTERM):
         g.cleanup()
     elif g.workdir is not None:
         print('launch: node logs kept in %s' % g.workdir, file=sys.stderr)
+    # The last line says it all: why this side ended, and what the bag holds.
+    print(line + held, file=sys.stderr if code else sys.stdout)
     return code
 
 
