@@ -42,7 +42,8 @@ def start(host, nodes, env, extra, bag=None):
 def last_line(p):
     """Wait for a side to end; its exit code and the one line it ended with."""
     out, err = p.communicate(timeout=60)
-    lines = [s for s in (out + err).splitlines() if s.strip()]
+    # The last line goes to stdout after a complete run, else to stderr.
+    lines = [s for s in (out if p.returncode == 0 else err).splitlines() if s.strip()]
     return p.returncode, (lines[-1] if lines else ''), out + err
 
 
