@@ -37,7 +37,8 @@ _HEAVY_FIXTURES = frozenset(('domain', 'ros_env', 'ros_context', 'bags', 'compar
 #: first: with a whole module to a worker, a long one started last would run on alone.
 #: A hint only; modules not listed start after these, in their usual order.
 LONGEST_FIRST = {
-    'test_bench': 160, 'test_ros2cli': 150, 'test_faults': 140, 'test_compare': 140,
+    'test_bench': 160, 'test_hosts': 150, 'test_ros2cli': 150, 'test_faults': 140,
+    'test_compare': 140,
     'test_plugin': 90, 'test_dask': 105, 'test_jit_cache': 105, 'test_oracle': 100,
     'test_long': 80, 'test_plugin_faults': 78, 'test_live': 76, 'test_edges': 71,
     'test_bags': 71, 'test_html_report': 62, 'test_graph': 60, 'test_crosstalk': 56,

@@ -156,10 +156,10 @@ def test_a_fault_ends_both_sides_in_one_line(kind, hosts, ros_env, tmp_path):
         assert lb.startswith('launch: lost sim_clock, plant, recorder (on robot): '), lb
     elif kind == 'desk killed':
         assert ca == cb == 1, out_a + out_b
-        assert la.startswith('launch: the run failed on desk (node composed exited with code '
-                             '-9)'), la
+        lost = 'node composed (ii_observer, sm_observer, controller) exited with code -9'
+        assert la.startswith('launch: the run failed on desk (%s); ' % lost), la
         assert lb.startswith('launch: ii_observer,sm_observer,controller on desk: run failed '
-                             '(node composed exited with code -9)'), lb
+                             '(%s); ' % lost), lb
     else:
         assert ca == cb == 130, out_a + out_b
         assert la.startswith('launch: stopped by Ctrl-C on desk; '), la

@@ -453,8 +453,9 @@ class Graph:
             name = signal.Signals(self.stop_signal or signal.SIGINT).name
             return 'stopping', 'Ctrl-C' if name == 'SIGINT' else name
         if self.failed:
-            return 'failed', 'node %s exited with code %s' % (
-                self.failed[0], self.procs[self.failed[0]].returncode)
+            node = self.failed[0]
+            lost = '%s (%s)' % (node, ', '.join(self.own)) if node == 'composed' else node
+            return 'failed', 'node %s exited with code %s' % (lost, self.procs[node].returncode)
         if self.stalled:
             return 'failed', 'no progress'
         return 'done', ''
