@@ -14,12 +14,17 @@ from typing import Any, Callable, NamedTuple, Optional
 import yaml
 
 from rosmotor.errors import RosmotorError
-from rosmotor.observers import registry
 
-#: Every registered observer (entry-point group ``rosmotor.observers``), rosmotor's own first.
-OBSERVERS = registry.names()
-NODES = ('sim_clock', 'plant') + OBSERVERS + ('controller', 'recorder')
+# OBSERVERS (every registered observer, entry-point group ``rosmotor.observers``,
+# rosmotor's own first), NODES and SCHEMA are worked out when first read, not at import:
+# reading them discovers the plugins (see __getattr__ below).
 WILDCARD = '/**'
+
+
+def _registry():
+    # Imported when first needed: importing the configuration loads no plugin.
+    from rosmotor.observers import registry
+    return registry
 
 
 class ConfigError(RosmotorError, ValueError):
@@ -44,8 +49,8 @@ def check_plugin(name):
     """
     Raise PluginError if ``name`` is an installed observer plugin that cannot be used.
     """
-    if name not in OBSERVERS and name in registry.broken():
-        raise PluginError(registry.problem(name))
+    if name not in _observers() and name in _registry().broken():
+        raise PluginError(_registry().problem(name))
 
 
 class Param(NamedTuple):
@@ -118,16 +123,16 @@ def require_observer(name, what='--observer'):
     Raise unless ``name`` is a usable registered observer (``what`` names the request).
     """
     check_plugin(name)
-    if name not in OBSERVERS:
-        raise ConfigError('%s %s: %s' % (what, name, registry.problem(name)))
+    if name not in _observers():
+        raise ConfigError('%s %s: %s' % (what, name, _registry().problem(name)))
 
 
 def _observer_list(v):
     if not v:
         return 'must name at least one observer'
     for name in v:
-        if name not in OBSERVERS:
-            return registry.problem(name)
+        if name not in _observers():
+            return _registry().problem(name)
     if len(set(v)) != len(v):
         return 'must not repeat an observer'
     return None
@@ -153,8 +158,8 @@ def parse_schedule(text):
         if not sep or not math.isfinite(t) or t < 0.0:
             raise ValueError('entry %r must be TIME:OBSERVER with TIME >= 0' % item)
         name = name.strip()
-        if name not in OBSERVERS:
-            raise ValueError(registry.problem(name))
+        if name not in _observers():
+            raise ValueError(_registry().problem(name))
         if out and t <= out[-1][0]:
             raise ValueError('times must increase (%g after %g)' % (t, out[-1][0]))
         out.append((t, name))
@@ -182,7 +187,7 @@ def rule_text(node, name):
     """
     What ``node.name`` allows, in words (empty when any value of its kind is allowed).
     """
-    spec = SCHEMA[node][name]
+    spec = _schema()[node][name]
     check = spec.check
     if check is None:
         return ''
@@ -222,46 +227,6 @@ def _node(shared, **own):
     return d
 
 
-SCHEMA = {
-    'sim_clock': _node(
-        ('dt', 'duration', 'observers'),
-        real_time_factor=Param('float', 'pace: simulated/wall seconds; 0 = as fast as possible',
-                               _nonneg, 0.0, _INF, runtime=True),
-        recorder_window=Param('int', 'ticks the recorder may lag; 0 = do not wait for it',
-                              _int_min(0), 0, 1000000),
-        stall_log=Param('float', 'wall seconds a tick may wait before the clock logs what it '
-                        'waits for', _positive, 0.0, _INF, runtime=True)),
-    'plant': _node(
-        ('dt', 'substeps', 'vartheta'),
-        theta1=Param('float', 'viscous friction coefficient', _nonneg, 0.0, _INF),
-        theta2=Param('float', 'Coulomb friction coefficient', _nonneg, 0.0, _INF),
-        x1_0=Param('float', 'initial position x1(0)', _finite),
-        x2_0=Param('float', 'initial velocity x2(0)', _finite),
-        noise_model=Param('str', 'measurement noise model: paper or gaussian',
-                          _choice('paper', 'gaussian')),
-        noise=Param('float', 'noise amplitude a (0: noise-free)', _nonneg, 0.0, _INF),
-        seed=Param('int', 'seed of the noise generator', _int_min(0), 0, 2 ** 31 - 1)),
-    'controller': _node(
-        ('dt', 'vartheta', 'observers'),
-        alpha1=Param('float', 'position gain alpha1', _positive, 0.0, _INF),
-        alpha2=Param('float', 'velocity gain alpha2', _positive, 0.0, _INF),
-        active_observer=Param('str', 'observer whose estimate the controller uses',
-                              _choice(*OBSERVERS), runtime=True),
-        swap_schedule=Param('str', "scheduled swaps 'TIME:OBSERVER, ...'", _schedule),
-        reference=Param('str', 'reference profile: paper, constant or sines',
-                        _choice('paper', 'constant', 'sines')),
-        reference_value=Param('float', 'constant value, or offset of the sines', _finite),
-        sines_amplitudes=Param('float[]', 'amplitudes of the sines', None),
-        sines_frequencies=Param('float[]', 'angular frequencies of the sines [rad/s]', None)),
-    'recorder': _node(
-        ('dt', 'duration', 'observers'),
-        bag=Param('str', 'output bag directory (must not exist)', None),
-        run_file=Param('str', 'YAML run description to store in the bag (the launcher '
-                       'writes it)', None),
-        progress_file=Param('str', 'file the recorder keeps the last recorded tick in', None)),
-}
-
-
 def _observer_param(op):
     """
     The schema entry of a parameter an observer plugin declares.
@@ -271,16 +236,82 @@ def _observer_param(op):
     return Param(op.kind, op.description, op.check, lo, hi, op.runtime, op.default)
 
 
-for _name in OBSERVERS:
-    SCHEMA[_name] = _node(('dt', 'substeps', 'vartheta'), **{
-        k: _observer_param(v) for k, v in registry.get(_name).parameters.items()})
+def _build_schema(observers):
+    """
+    ``{node: {name: Param}}`` of every node, the observers' from their plugins.
+    """
+    schema = {
+        'sim_clock': _node(
+            ('dt', 'duration', 'observers'),
+            real_time_factor=Param('float', 'pace: simulated/wall seconds; 0 = as fast as '
+                                   'possible', _nonneg, 0.0, _INF, runtime=True),
+            recorder_window=Param('int', 'ticks the recorder may lag; 0 = do not wait for it',
+                                  _int_min(0), 0, 1000000),
+            stall_log=Param('float', 'wall seconds a tick may wait before the clock logs what it '
+                            'waits for', _positive, 0.0, _INF, runtime=True)),
+        'plant': _node(
+            ('dt', 'substeps', 'vartheta'),
+            theta1=Param('float', 'viscous friction coefficient', _nonneg, 0.0, _INF),
+            theta2=Param('float', 'Coulomb friction coefficient', _nonneg, 0.0, _INF),
+            x1_0=Param('float', 'initial position x1(0)', _finite),
+            x2_0=Param('float', 'initial velocity x2(0)', _finite),
+            noise_model=Param('str', 'measurement noise model: paper or gaussian',
+                              _choice('paper', 'gaussian')),
+            noise=Param('float', 'noise amplitude a (0: noise-free)', _nonneg, 0.0, _INF),
+            seed=Param('int', 'seed of the noise generator', _int_min(0), 0, 2 ** 31 - 1)),
+        'controller': _node(
+            ('dt', 'vartheta', 'observers'),
+            alpha1=Param('float', 'position gain alpha1', _positive, 0.0, _INF),
+            alpha2=Param('float', 'velocity gain alpha2', _positive, 0.0, _INF),
+            active_observer=Param('str', 'observer whose estimate the controller uses',
+                                  _choice(*observers), runtime=True),
+            swap_schedule=Param('str', "scheduled swaps 'TIME:OBSERVER, ...'", _schedule),
+            reference=Param('str', 'reference profile: paper, constant or sines',
+                            _choice('paper', 'constant', 'sines')),
+            reference_value=Param('float', 'constant value, or offset of the sines', _finite),
+            sines_amplitudes=Param('float[]', 'amplitudes of the sines', None),
+            sines_frequencies=Param('float[]', 'angular frequencies of the sines [rad/s]', None)),
+        'recorder': _node(
+            ('dt', 'duration', 'observers'),
+            bag=Param('str', 'output bag directory (must not exist)', None),
+            run_file=Param('str', 'YAML run description to store in the bag (the launcher '
+                           'writes it)', None),
+            progress_file=Param('str', 'file the recorder keeps the last recorded tick in', None)),
+    }
+    for name in observers:
+        schema[name] = _node(('dt', 'substeps', 'vartheta'), **{
+            k: _observer_param(v) for k, v in _registry().get(name).parameters.items()})
+    return schema
+
+
+def __getattr__(name):
+    # OBSERVERS, NODES and SCHEMA: the plugins are discovered when one is first read.
+    if name in ('OBSERVERS', 'NODES', 'SCHEMA'):
+        observers = _registry().names()
+        schema = _build_schema(observers)
+        globals().update(OBSERVERS=observers, SCHEMA=schema,
+                         NODES=('sim_clock', 'plant') + observers + ('controller', 'recorder'))
+        return globals()[name]
+    raise AttributeError('module %r has no attribute %r' % (__name__, name))
+
+
+def _schema():
+    return globals().get('SCHEMA') or __getattr__('SCHEMA')
+
+
+def _observers():
+    return globals().get('OBSERVERS') or __getattr__('OBSERVERS')
+
+
+def _nodes():
+    return globals().get('NODES') or __getattr__('NODES')
 
 
 def coerce(node, name, value):
     """
     Convert ``value`` to the kind of ``node.name``; raise ConfigError if it cannot.
     """
-    spec = SCHEMA[node][name]
+    spec = _schema()[node][name]
     what = '%s.%s' % (node, name)
     try:
         if spec.kind == 'float':
@@ -323,7 +354,7 @@ def check_value(node, name, value):
     """
     Return None if ``value`` (already coerced) obeys the rule of ``node.name``.
     """
-    check = SCHEMA[node][name].check
+    check = _schema()[node][name].check
     return check(value) if check else None
 
 
@@ -392,11 +423,11 @@ def _sections(doc, path):
     out = {}
     for key, body in doc.items():
         node = str(key).lstrip('/') if key != WILDCARD else WILDCARD
-        if node in registry.broken():
+        if node in _registry().broken():
             continue    # an unusable plugin's section: refused only where a run uses it
-        if node != WILDCARD and node not in SCHEMA:
+        if node != WILDCARD and node not in _schema():
             raise ConfigError('config file %s: unknown node %r (known: %s)'
-                              % (path, key, ', '.join(NODES)))
+                              % (path, key, ', '.join(_nodes())))
         if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
             raise ConfigError('config file %s: %s needs a ros__parameters mapping' % (path, key))
         out[node] = body['ros__parameters']
@@ -428,11 +459,11 @@ def load(path=None, overrides=(), base=None):
         Naming the file, node or parameter and the rule it breaks.
     """
     if base is None:
-        base = {n: {} for n in SCHEMA}
+        base = {n: {} for n in _schema()}
         files = [default_config_path()]
     else:
         base = {n: dict(v) for n, v in base.items()}
-        base.update({n: {} for n in SCHEMA if n not in base})
+        base.update({n: {} for n in _schema() if n not in base})
         files = []
     if path is not None:
         files.append(path)
@@ -441,9 +472,9 @@ def load(path=None, overrides=(), base=None):
         sections = _sections(_read_yaml(f), f)
         shared = sections.pop(WILDCARD, {})
         for key in shared:
-            if key != 'use_sim_time' and not any(key in s for s in SCHEMA.values()):
+            if key != 'use_sim_time' and not any(key in s for s in _schema().values()):
                 raise ConfigError('config file %s: unknown parameter /**.%s' % (f, key))
-        for node, spec in SCHEMA.items():
+        for node, spec in _schema().items():
             for key, value in shared.items():
                 if key in spec:
                     cfg[node][key] = coerce(node, key, value)
@@ -459,16 +490,16 @@ def load(path=None, overrides=(), base=None):
         node, _, name = item.partition('.')
         node = node.lstrip('/')
         check_plugin(node)
-        if node not in SCHEMA:
+        if node not in _schema():
             raise ConfigError('--param %s: unknown parameter, no node %r (NODE.NAME with NODE '
-                              'one of %s)' % (item, node, ', '.join(NODES)))
-        if name not in SCHEMA[node]:
+                              'one of %s)' % (item, node, ', '.join(_nodes())))
+        if name not in _schema()[node]:
             raise ConfigError('--param %s: unknown parameter, %s has no %r (its parameters: %s)'
-                              % (item, node, name, ', '.join(SCHEMA[node])))
+                              % (item, node, name, ', '.join(_schema()[node])))
         cfg[node][name] = coerce(node, name, value)
         if name in SHARED:
             # A shared value (dt, duration, ...) means one thing for the whole graph.
-            for other, spec in SCHEMA.items():
+            for other, spec in _schema().items():
                 if name in spec:
                     cfg[other][name] = copy.deepcopy(cfg[node][name])
     validate(cfg)
@@ -482,9 +513,9 @@ def _fill_defaults(cfg):
     A parameters file (or a bag recorded before a plugin was installed) need not
     have a section for every registered observer.
     """
-    for node in OBSERVERS:
+    for node in _observers():
         section = cfg[node]
-        for name, spec in SCHEMA[node].items():
+        for name, spec in _schema()[node].items():
             if name in section:
                 continue
             if name in SHARED:
@@ -520,7 +551,7 @@ def validate(cfg):
     An unusable observer plugin the run names is reported first, as what it is.
     """
     _check_named_observers(cfg)
-    for node, spec in SCHEMA.items():
+    for node, spec in _schema().items():
         for name in spec:
             if name not in cfg[node]:
                 raise ConfigError('%s.%s: missing from the configuration' % (node, name))
@@ -531,14 +562,14 @@ def validate(cfg):
         if err:
             raise ConfigError(err)
     for name in SHARED:
-        values = {repr(cfg[n][name]) for n in SCHEMA if name in SCHEMA[n]}
+        values = {repr(cfg[n][name]) for n in _schema() if name in _schema()[n]}
         if len(values) > 1:
             raise ConfigError('%s differs between nodes (%s): it must be one value for the '
                               'whole graph' % (name, ', '.join(sorted(values))))
 
 
 def _check_named_observers(cfg):
-    for node, spec in SCHEMA.items():
+    for node, spec in _schema().items():
         if isinstance(cfg[node].get('observers'), list):
             for name in cfg[node]['observers']:
                 check_plugin(name)
@@ -581,7 +612,7 @@ def to_params_yaml(cfg):
     Render a configuration as a ROS 2 parameters file, one section per node.
     """
     doc = {}
-    for node in NODES:
+    for node in _nodes():
         params = {'use_sim_time': True}
         params.update(cfg[node])
         doc[node] = {'ros__parameters': params}

@@ -8,6 +8,7 @@ line on stderr naming the parameter, no traceback, no bag written).
 import math
 import os
 import subprocess
+import sys
 
 import pytest
 
@@ -309,3 +310,17 @@ def test_cli_accepts_good_values(rosmotor_bin, tmp_path):
         '--param', 'ii_observer.k1=2', '--param', 'sim_clock.dt=0.002', '--noise', '3e-4'])
     assert proc.returncode == 0, proc.stderr
     assert os.path.isfile(os.path.join(bag, 'metadata.yaml'))
+
+
+@pytest.mark.timeout(60)
+def test_importing_the_bag_writer_or_the_configuration_loads_no_plugin():
+    """Plugins are discovered when a command first reads the observers, never at import."""
+    code = ('import sys\n'
+            'import rosmotor.wire.bag, rosmotor.config, rosmotor.wire.baginfo\n'
+            'print(sorted(m for m in sys.modules if m.startswith("rosmotor.observers")))\n'
+            'from rosmotor import config\n'
+            'print(config.OBSERVERS[:2], "ii_observer" in config.SCHEMA)\n')
+    r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                       timeout=50)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ['[]', "('ii_observer', 'sm_observer') True"]

@@ -498,6 +498,7 @@ class Graph:
                         and line not in self.notes:
                     self.notes.append(line)
                     self.stream.write('%s%s\n' % ('\n' if self._showing else '', line))
+
     def _progress(self):
         if self.watch is not None and 'recorder' not in self.own:
             return self.watch.tick + 1    # the recorder runs elsewhere: what it said
