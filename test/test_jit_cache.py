@@ -252,6 +252,20 @@ def _cli(args, **env):
     return [ln for ln in r.stderr.splitlines() if 'compiled cache' in ln]
 
 
+def _warm_copy(folder):
+    """
+    ``folder`` made a copy of the test run's warm compiled entries (empty if it has none).
+
+    For a test about what is said of a cache, not about compiling into an empty one.
+    """
+    run_cache = os.environ.get('ROSMOTOR_CACHE_DIR')
+    if run_cache and os.path.isdir(os.path.join(run_cache, 'jit')):
+        shutil.copytree(os.path.join(run_cache, 'jit'), folder)
+    else:
+        os.makedirs(folder)
+    return folder
+
+
 @pytest.mark.timeout(1200)
 def test_a_damaged_cache_entry_is_replaced_once_and_said_in_one_line(tmp_path):
     cache = str(tmp_path / 'cache')
@@ -280,10 +294,11 @@ def test_a_cache_that_cannot_be_written_is_said_once_by_a_sweep_of_two_workers(t
     blocker = tmp_path / 'file'
     blocker.write_text('not a folder')
     (tmp_path / 'tmp').mkdir()
+    fallback = tmp_path / 'tmp' / ('rosmotor-jit-%d' % os.getuid())
+    _warm_copy(str(fallback))
     lines = _cli(['sweep', '--param', 'ii_observer.k1', '--values', '1,2,3,4', '--duration',
                   '0.2', '--jobs', '2', '--out', str(tmp_path / 'sweep')],
                  ROSMOTOR_CACHE_DIR=str(blocker / 'sub'), TMPDIR=str(tmp_path / 'tmp'))
     assert len(lines) == 1, lines
     assert lines[0].startswith('rosmotor: compiled cache %s (' % (blocker / 'sub' / 'jit'))
-    fallback = tmp_path / 'tmp' / ('rosmotor-jit-%d' % os.getuid())
     assert lines[0].endswith('; using %s' % fallback), lines
