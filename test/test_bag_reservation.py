@@ -16,6 +16,7 @@ from graphutil import rosmotor
 from rosmotor import config
 from rosmotor.wire import bag as bag_mod
 from rosmotor.wire.bag import BagInUse, BagWriter, HOLDER_ENV, reserve_bag
+from rosmotor.wire.bag import lock as lock_mod
 
 ROSMOTOR = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
 OBSERVERS = ['ii_observer', 'sm_observer']
@@ -105,7 +106,7 @@ def test_removing_the_lock_file_keeps_the_reservation_race_safe(tmp_path, tmpdir
     env, locks = tmpdir_env
     bag = str(tmp_path / 'bag')
     first = reserve_bag(bag)
-    lock = bag_mod._lock_path(bag)
+    lock = lock_mod._lock_path(bag)
     real_open, opened = os.open, []
 
     def open_then_holder_lets_go(path, flags, mode=0o777):

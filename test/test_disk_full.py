@@ -18,6 +18,7 @@ from rosmotor.cli import main as cli
 from rosmotor.sim.reference import run_to_bag
 from rosmotor.wire import bag as bag_mod
 from rosmotor.wire.bag import BagWriteError, EXIT_DISK, scan_stream
+from rosmotor.wire.bag import writer as writer_mod
 from rosmotor.wire.baginfo import bag_info
 
 LOCKSTEP = ['/clock', '/plant/measurement', '/plant/state', '/controller/torque']
@@ -122,7 +123,7 @@ def test_reference_on_a_disk_full_from_the_start(tmp_path, capsys, monkeypatch):
             f.close()
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return f
-    monkeypatch.setattr(bag_mod, 'open', full_open, raising=False)
+    monkeypatch.setattr(writer_mod, 'open', full_open, raising=False)
     bag = str(tmp_path / 'bag')
     code = cli.main(['reference', '--duration', '0.5', '--bag', bag, '--quiet'])
     line = _one_line(capsys.readouterr().err)

@@ -16,9 +16,9 @@ from rosbags.rosbag2 import Reader
 from rosmotor import config
 from rosmotor.analysis import metrics
 from rosmotor.sim.reference import run_to_bag
-from rosmotor.wire import bag as bag_mod
 from rosmotor.wire import mcapfile, msgs
 from rosmotor.wire.bag import BagError, BagWriter, Messages, read_messages, read_raw, Run
+from rosmotor.wire.bag import packed as packed_mod, reader as reader_mod
 
 OBSERVERS = ['ii_observer', 'sm_observer', 'ekf_observer']
 # name: (duration, settings); 3 s is three 1 MiB chunks, so ticks straddle chunks.
@@ -55,12 +55,12 @@ def _library(path):
 
 
 def _fast_path_taken(path):
-    r = bag_mod._reader(path)
+    r = reader_mod._reader(path)
     try:
         topics = {c.topic for c in r.connections}
     finally:
         r.close()
-    return bag_mod._read_indexed(path, topics) is not None
+    return packed_mod.read_indexed(path, topics) is not None
 
 
 def _assert_same_series(fast, slow, topic):
@@ -223,7 +223,7 @@ def test_messages_behave_as_the_list():
 def test_run_data_equals_the_one_of_the_general_paths(bags, name, monkeypatch):
     """RunData read by the fast paths holds the arrays the library and the decoder give."""
     fast = metrics.RunData(bags[name])
-    monkeypatch.setattr(bag_mod, '_read_indexed', lambda path, topics: None)
+    monkeypatch.setattr(reader_mod, 'read_indexed', lambda path, topics: None)
     monkeypatch.setattr(msgs, 'decode_joint_state_payloads', lambda data, bounds: None)
     slow = metrics.RunData(bags[name])
     for key in ('t', 'y', 'x1', 'x2', 'r', 'dr', 'ddr', 'u', 'u_star'):

@@ -444,11 +444,11 @@ def test_bag_writer_writes_the_bytes_rosbags_writes(path, tmp_path, monkeypatch)
                              ('controller.swap_schedule', '1.5:sm_observer')])
     fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
     if path == 'message':
-        from rosmotor.wire import bag as bag_mod
+        from rosmotor.wire.bag import writer as writer_mod
 
         def by_message(self, layout):
             # Each message of the packed ticks given to write() on its own.
-            packer = bag_mod._TickPacker([(0, shape) for _, shape in layout])
+            packer = writer_mod._TickPacker([(0, shape) for _, shape in layout])
 
             def write(stamps, doubles):
                 for k, s in enumerate(stamps.tolist()):

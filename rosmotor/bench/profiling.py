@@ -27,7 +27,7 @@ CATEGORIES = (
     ('core math: RK4, models, checks, noise',
      lambda f, n: f.startswith('<rk4') or 'rosmotor/core/' in f or 'rosmotor/observers/' in f),
     ("bag writing (rosmotor's MCAP writer, zstd)",
-     lambda f, n: 'rosbags' in f or 'rosmotor/wire/bag.py' in f or 'zstd' in f or 'mcap' in f),
+     lambda f, n: 'rosbags' in f or 'rosmotor/wire/bag/' in f or 'zstd' in f or 'mcap' in f),
     ('node logic: matching by stamp, spin loop, done checks',
      lambda f, n: 'rosmotor/nodes/' in f or 'rosmotor/bench/' in f),
     ('start-up: imports, node creation, shutdown',
