@@ -6,9 +6,11 @@ with rosbags (and the mcap library). The trajectories are recomputed here by a
 straightforward implementation of SPEC sections 1-3 that shares no code with
 rosmotor.core: same inputs, same numbers.
 """
+import io
 import math
 import os
 import shutil
+import struct
 import subprocess
 import sys
 
@@ -18,6 +20,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
+import rosmotor
 from rosmotor import config
 from rosmotor.wire import msgs
 from rosmotor.wire.bag import BagError, BagWriter, read_raw, Run, RUN_FILE, run_info
@@ -425,24 +428,94 @@ def _rosbags_copy(src, dst):
     w.close()
 
 
+def _signed_with_crcs(data, library):
+    """
+    The MCAP file ``data`` that rosbags wrote, signed ``library`` and with every CRC filled in.
+
+    rosbags writes every CRC field 0 ("not computed"); rosmotor writes them.
+    Written here on the specification (https://mcap.dev/spec), apart from
+    rosmotor's writer: the header's library replaced (the offsets after it
+    moved by the change of its length), each chunk's CRC-32 of its
+    decompressed records, the data end's of every byte before it, the
+    footer's of the summary through the footer's offsets.
+    """
+    import zlib
+
+    from backports import zstd
+    u32, u64 = struct.Struct('<I'), struct.Struct('<Q')
+    out, at, delta = bytearray(data[:8]), 8, 0
+    summary_start = None
+
+    def shift(body, where):
+        (v,) = u64.unpack_from(body, where)
+        if v:
+            u64.pack_into(body, where, v + delta)
+
+    while at < len(data) - 8:
+        op, n = struct.unpack_from('<BQ', data, at)
+        body = bytearray(data[at + 9:at + 9 + n])
+        at += 9 + n
+        if op == 0x01:      # header: profile, library
+            k = u32.unpack_from(body, 0)[0]
+            lib = library.encode()
+            delta = len(lib) - u32.unpack_from(body, 4 + k)[0]
+            body = body[:4 + k] + u32.pack(len(lib)) + lib
+        elif op == 0x06:    # chunk: times, size, CRC, compression, records
+            assert u32.unpack_from(body, 24)[0] == 0
+            k = u32.unpack_from(body, 28)[0]
+            assert bytes(body[32:32 + k]) == b'zstd'
+            records = zstd.decompress(bytes(body[32 + k + 8:]))
+            u32.pack_into(body, 24, zlib.crc32(records))
+        elif op == 0x08:    # chunk index: its chunk's offset, the message indexes' offsets
+            shift(body, 16)
+            for e in range(36, 36 + u32.unpack_from(body, 32)[0], 10):
+                shift(body, e + 2)
+        elif op == 0x0D:    # metadata index: the metadata record's offset
+            shift(body, 0)
+        elif op == 0x0E:    # summary offset: the group's offset
+            shift(body, 1)
+        elif op == 0x0F:    # data end
+            assert u32.unpack_from(body, 0)[0] == 0
+            u32.pack_into(body, 0, zlib.crc32(bytes(out)))
+            summary_start = len(out) + 9 + n
+        elif op == 0x02:    # footer: the summary's and the summary offsets' offsets, CRC
+            assert u32.unpack_from(body, 16)[0] == 0
+            shift(body, 0)
+            shift(body, 8)
+            assert u64.unpack_from(body, 0)[0] == summary_start
+            head = struct.pack('<BQ', op, n) + bytes(body[:16])
+            u32.pack_into(body, 16, zlib.crc32(head, zlib.crc32(bytes(out[summary_start:]))))
+        out += struct.pack('<BQ', op, len(body)) + body
+    assert data[at:] == data[:8]
+    return bytes(out + data[at:])
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('path', ['block', 'tick', 'message'])
 def test_bag_writer_writes_the_bytes_rosbags_writes(path, tmp_path, monkeypatch):
     """
     BagWriter's own MCAP writer gives the bag rosbags' Writer.write gives, byte for byte.
 
+    Byte for byte but for what rosmotor writes and rosbags does not: the
+    header's library (rosmotor's, not rosbags') and the CRC fields, which
+    rosbags leaves 0; :func:`_signed_with_crcs` fills them into rosbags'
+    file on the specification, so that every other byte is compared as it is.
+
     ``block``: the reference loop's blocks of packed ticks (a swap changes the
     torque's layout); ``tick``: the same ticks packed one at a time;
     ``message``: one record per write, as the recorder node writes.
     Long enough for several 1 MiB chunks, so chunks close within packed ticks;
-    the file names (inside metadata records) are of equal length so that every
-    byte can be compared. rosbags' writer gets the same messages in the same
+    the two bags have one name, in two folders, so that every byte can be
+    compared, the CRCs over the file names inside metadata records included.
+    rosbags' writer gets the same messages in the same
     order (:func:`_rosbags_copy`).
     """
     from rosmotor.sim.reference import run_to_bag
     cfg = config.load(None, [('sim_clock.duration', 4.0), ('plant.noise', 3e-4),
                              ('controller.swap_schedule', '1.5:sm_observer')])
-    fast, lib = str(tmp_path / 'bag-fast'), str(tmp_path / 'bag-libr')
+    (tmp_path / 'fast').mkdir()
+    (tmp_path / 'libr').mkdir()
+    fast, lib = str(tmp_path / 'fast' / 'bag'), str(tmp_path / 'libr' / 'bag')
     if path == 'message':
         from rosmotor.wire.bag import writer as writer_mod
 
@@ -469,12 +542,25 @@ def test_bag_writer_writes_the_bytes_rosbags_writes(path, tmp_path, monkeypatch)
         monkeypatch.setattr(BagWriter, 'ticks_writer', ticks_writer)
     run_to_bag(cfg, fast)
     _rosbags_copy(fast, lib)
+    with open(os.path.join(lib, 'bag.mcap'), 'rb') as f:
+        raw = f.read()
+    with open(os.path.join(lib, 'bag.mcap'), 'wb') as f:
+        f.write(_signed_with_crcs(raw, 'rosmotor-' + rosmotor.__version__))
 
     def files(d):
         name = os.path.basename(d)
         return {f.replace(name + '.mcap', '*.mcap'): open(os.path.join(d, f), 'rb').read()
                 .replace(name.encode() + b'.mcap', b'*.mcap') for f in os.listdir(d)}
     a, b = files(fast), files(lib)
+    # The helper's offsets after a header of another length: mcap's readers, through the
+    # summary and front to back, read every message with its CRCs checked.
+    from mcap.reader import NonSeekingReader, SeekingReader
+    longer = _signed_with_crcs(raw, 'a library of another length')
+    with open(os.path.join(fast, 'bag.mcap'), 'rb') as f:
+        ours = f.read()
+    counts = [sum(1 for _ in kind(io.BytesIO(data), validate_crcs=True).iter_messages())
+              for kind in (NonSeekingReader, SeekingReader) for data in (longer, ours)]
+    assert counts == [counts[0]] * 4 and counts[0] > 4000 * 9
     assert sorted(a) == ['*.mcap', 'metadata.yaml', RUN_FILE]
     assert len(a['*.mcap']) > 3 * 2 ** 20 / 4   # several chunks (zstd takes about 4x)
     del a[RUN_FILE]

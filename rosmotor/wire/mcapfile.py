@@ -5,19 +5,23 @@ The writer streams one file front to back: the header, then chunks of
 records (schemas, channels, messages), each followed by its message index
 records, and on :meth:`ChunkWriter.finish` the data end, the summary
 (schemas, channels, chunk indexes, metadata index, statistics), the summary
-offsets and the footer. CRC fields hold 0, which the specification defines
-as "not computed". A chunk is closed after the message that takes it past
-``chunk_size`` bytes, and a chunk holding only schemas and channels is
-written too, as rosbags' writer does, so the files are byte for byte the
-ones rosbags writes (tested against its writer; mcap's and rosbags' readers
-read them).
+offsets and the footer. Every CRC field is written: each chunk's (of its
+records, uncompressed), the data section's (in the data end record) and the
+summary's (in the footer), as CRC-32 (:func:`zlib.crc32`, the one the
+specification names). A chunk is closed after the message that takes it
+past ``chunk_size`` bytes, and a chunk holding only schemas and channels is
+written too, as rosbags' writer does, so the files are the ones rosbags
+writes but for the header's library and the CRC fields, which rosbags
+leaves 0 (tested against its writer; mcap's and rosbags' readers read them
+and check the CRCs).
 
 :func:`read_summary` and :func:`chunk_records` read such a file back
-through its summary, for the packed reading of :mod:`rosmotor.wire.bag`.
+through its summary, for the packed reading of :mod:`rosmotor.wire.bag`;
+:func:`check_crcs` checks every CRC of a file.
 """
-import binascii
 import struct
 from typing import BinaryIO, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
+import zlib
 
 import numpy as np
 
@@ -46,6 +50,12 @@ _CHUNK_HEAD = struct.Struct('<QQQI')   # start, end, uncompressed size, uncompre
 class McapError(ValueError):
     """
     An MCAP file whose records are not what the specification lays out.
+    """
+
+
+class CrcError(McapError):
+    """
+    A chunk whose records are not those its CRC was computed on: the file is damaged.
     """
 
 
@@ -98,12 +108,15 @@ class ChunkWriter:
         #: Messages written per channel id, in the order the channels were added.
         self.counts: Dict[int, int] = {}
         self._start, self._end = NO_START, 0
+        # The CRC of what was written since the section began (the data section first).
+        self._crc = 0
         self._new_chunk()
         self._put(MAGIC + record(OP_HEADER, _string(profile) + _string(library)))
 
     def _put(self, data):
         self.f.write(data)
         self.pos += len(data)
+        self._crc = zlib.crc32(data, self._crc)
 
     def _new_chunk(self):
         self.buf = bytearray()
@@ -231,10 +244,10 @@ class ChunkWriter:
         """
         Write the open chunk, its message index records, and keep its chunk index.
         """
-        raw = bytes(self.buf)
+        raw = self.buf
         packed = self.compress(raw)
         start = self.pos
-        self._put(record(OP_CHUNK, _CHUNK_HEAD.pack(self.lo, self.hi, len(raw), 0)
+        self._put(record(OP_CHUNK, _CHUNK_HEAD.pack(self.lo, self.hi, len(raw), zlib.crc32(raw))
                          + _string(self.compression) + _U64.pack(len(packed)) + packed))
         end = self.pos
         offsets = []
@@ -268,9 +281,10 @@ class ChunkWriter:
             self._put(record(OP_METADATA, _string(name) + _map(pairs)))
             meta_index.append(record(OP_METADATA_INDEX, _U64.pack(at) + _U64.pack(self.pos - at)
                                      + _string(name)))
-        self._put(record(OP_DATA_END, _U32.pack(0)))
+        self._put(record(OP_DATA_END, _U32.pack(self._crc)))
         groups = []
         summary_start = self.pos
+        self._crc = 0
         for op, recs in ((OP_SCHEMA, self.schemas), (OP_CHANNEL, self.channels),
                          (OP_CHUNK_INDEX, self.chunk_indexes), (OP_METADATA_INDEX, meta_index)):
             at = self.pos
@@ -286,8 +300,9 @@ class ChunkWriter:
         groups.append((OP_STATISTICS, at, self.pos - at))
         offsets_start = self.pos
         self._put(b''.join(record(OP_SUMMARY_OFFSET, struct.pack('<BQQ', *g)) for g in groups))
-        self._put(record(OP_FOOTER, _U64.pack(summary_start) + _U64.pack(offsets_start)
-                         + _U32.pack(0)) + MAGIC)
+        # The summary's CRC runs from its start through the footer's offsets.
+        head = _RECORD.pack(OP_FOOTER, 20) + _U64.pack(summary_start) + _U64.pack(offsets_start)
+        self._put(head + _U32.pack(zlib.crc32(head, self._crc)) + MAGIC)
 
 
 class ChunkInfo(NamedTuple):
@@ -403,8 +418,11 @@ def chunk_records(f: BinaryIO, chunk: ChunkInfo,
         if compression not in decompress:
             raise McapError('unknown compression %r' % compression)
         data = decompress[compression](data, size)
-    if len(data) != size or (crc and binascii.crc32(data) != crc):
+    if len(data) != size:
         raise McapError('chunk at offset %d is damaged' % chunk.offset)
+    if crc and zlib.crc32(data) != crc:
+        raise CrcError('the chunk at offset %d (log times %d .. %d ns) fails its CRC check'
+                       % (chunk.offset, chunk.start_time, chunk.end_time))
     return data
 
 
@@ -429,3 +447,134 @@ def message_index(f: BinaryIO, chunk: ChunkInfo):
         return None
     e = np.concatenate(entries)
     return np.concatenate(cids), e[:, 0], e[:, 1]
+
+
+class Damage(NamedTuple):
+    """
+    A part of an MCAP file that fails its CRC check, or a record that cannot be read.
+
+    ``chunk`` is the chunk's number in the file (1 for the first) and its log
+    times span ``start_time .. end_time`` [ns]; 0 for any other part
+    (``part`` says which: 'data section', 'summary', 'record').
+    """
+
+    part: str
+    chunk: int
+    offset: int
+    start_time: int
+    end_time: int
+    detail: str
+
+
+class CrcCheck(NamedTuple):
+    """
+    What :func:`check_crcs` found: the CRCs checked, the ones not written, the damage.
+    """
+
+    chunks: int
+    checked: List[str]
+    absent: List[str]
+    damage: List[Damage]
+
+
+def check_crcs(f: BinaryIO, decompress: Dict[str, Callable[[bytes, int], bytes]]) -> CrcCheck:
+    """
+    Check every CRC of an MCAP file: each chunk's, the data section's and the summary's.
+
+    The file is read front to back, record by record, without its summary or
+    index, so a damaged summary does not hide a damaged chunk. A CRC field of
+    0 is "not computed" (rosbags writes them so): it is listed in ``absent``.
+
+    Parameters
+    ----------
+    decompress : dict
+        ``{compression: decompress(data, uncompressed_size)}`` besides '' (none).
+    """
+    f.seek(0)
+    if f.read(len(MAGIC)) != MAGIC:
+        raise McapError('no MCAP magic at the start')
+    data_crc = zlib.crc32(MAGIC)
+    pos, chunks, damage = len(MAGIC), 0, []
+    checked, absent = [], []
+    data_end = summary_crc = None
+    while True:
+        head = f.read(_RECORD.size)
+        if len(head) < _RECORD.size:
+            damage.append(Damage('record', 0, pos, 0, 0, 'the file ends within a record'))
+            break
+        op, length = _RECORD.unpack(head)
+        body = f.read(length)
+        if len(body) < length:
+            damage.append(Damage('record', 0, pos, 0, 0, 'a record runs beyond the file'))
+            break
+        if op == OP_FOOTER:
+            if length < 20:
+                damage.append(Damage('record', 0, pos, 0, 0, 'the footer is too short'))
+                break
+            (summary_start,) = _U64.unpack_from(body, 0)
+            (stored,) = _U32.unpack_from(body, 16)
+            if stored and summary_start and data_end is not None:
+                summary_crc = zlib.crc32(head + body[:16], summary_crc)
+                _expect(stored, summary_crc, 'summary', pos, damage, checked)
+            elif not stored:
+                absent.append('summary')
+            break
+        if op == OP_DATA_END:
+            data_end = pos
+            (stored,) = _U32.unpack_from(body, 0) if length >= 4 else (0,)
+            if stored:
+                _expect(stored, data_crc, 'data section', pos, damage, checked)
+            else:
+                absent.append('data section')
+            summary_crc = 0
+        elif data_end is None:
+            data_crc = zlib.crc32(body, zlib.crc32(head, data_crc))
+        else:
+            summary_crc = zlib.crc32(body, zlib.crc32(head, summary_crc))
+        if op == OP_CHUNK and data_end is None:
+            chunks += 1
+            _check_chunk(body, chunks, pos, decompress, damage, checked, absent)
+        pos += len(head) + length
+    return CrcCheck(chunks, checked, absent, damage)
+
+
+def _expect(stored, actual, part, offset, damage, checked):
+    if stored == actual:
+        checked.append(part)
+    else:
+        damage.append(Damage(part, 0, offset, 0, 0, _mismatch(stored, actual)))
+
+
+def _mismatch(stored, actual):
+    return 'fails its CRC check (0x%08x written, 0x%08x read)' % (stored, actual)
+
+
+def _check_chunk(body, number, offset, decompress, damage, checked, absent):
+    # One chunk record's body: its CRC against its records, decompressed.
+    try:
+        lo, hi, size, stored = _CHUNK_HEAD.unpack_from(body, 0)
+        compression, at = _read_string(body, _CHUNK_HEAD.size)
+        (n,) = _U64.unpack_from(body, at)
+    except (struct.error, McapError, UnicodeDecodeError):
+        damage.append(Damage('chunk', number, offset, 0, 0, 'its header cannot be read'))
+        return
+    if not stored:
+        absent.append('chunk %d' % number)
+        return
+    records = bytes(body[at + 8:at + 8 + n])
+    try:
+        if compression:
+            records = decompress[compression](records, size)
+    except KeyError:
+        damage.append(Damage('chunk', number, offset, lo, hi,
+                             'unknown compression %r' % compression))
+        return
+    except Exception as e:  # noqa: B902 - a damaged stream raises what its codec raises
+        damage.append(Damage('chunk', number, offset, lo, hi,
+                             'cannot be decompressed (%s)' % (str(e) or type(e).__name__)))
+        return
+    actual = zlib.crc32(records)
+    if stored == actual:
+        checked.append('chunk %d' % number)
+    else:
+        damage.append(Damage('chunk', number, offset, lo, hi, _mismatch(stored, actual)))

@@ -12,6 +12,7 @@ from typing import Any, Callable, Dict, Optional
 
 import numpy as np
 
+from rosmotor import __version__
 from rosmotor.config import dump_yaml
 from rosmotor.wire import mcapfile, msgs
 from rosmotor.wire.bag.base import (
@@ -45,9 +46,8 @@ def _yaml(data):
     return out.getvalue()
 
 
-#: The rosbag2 header's library field, as rosbags writes it: the bags keep the bytes
-#: they had when rosbags' writer made them.
-LIBRARY = 'rosbags-0.11.9'
+#: The MCAP header's library field: who wrote the bag.
+LIBRARY = 'rosmotor-' + __version__
 
 
 class _TickPacker:
@@ -124,9 +124,10 @@ class BagWriter:
     Streams messages into a new rosbag2/MCAP bag (chunked, zstd-compressed).
 
     The MCAP file is written by :class:`rosmotor.wire.mcapfile.ChunkWriter`
-    and metadata.yaml on close, as rosbags' writer writes them (the same
-    bytes; tested). The bag path is reserved (:func:`reserve_bag`) for the
-    writer's life.
+    and metadata.yaml on close, as rosbags' writer writes them, but signed
+    by rosmotor (:data:`LIBRARY`) and with every CRC of the MCAP file
+    written (tested). The bag path is reserved (:func:`reserve_bag`) for
+    the writer's life.
 
     Parameters
     ----------
