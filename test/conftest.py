@@ -29,6 +29,7 @@ FAST_MODULES = frozenset((
     'test_config', 'test_convergence', 'test_core', 'test_ekf', 'test_fastread', 'test_msgs',
     'test_observers', 'test_oracle', 'test_progress', 'test_refusals', 'test_style',
     'test_sweep', 'test_trace', 'test_compare', 'test_fastpath', 'test_reference_bag',
+    'test_bag_crc',
 ))
 #: Fixtures that mean a test runs on DDS, or needs many runs or a full disk first.
 _HEAVY_FIXTURES = frozenset(('domain', 'ros_env', 'ros_context', 'bags', 'compared',

@@ -11,12 +11,14 @@ the recorded measurement and torque and records what it estimates.
 import glob
 import os
 import sys
+from typing import List, Tuple
 
 
 from rosmotor.config import dump_yaml
-from rosmotor.wire import msgs
+from rosmotor.wire import mcapfile, msgs
 from rosmotor.wire.bag import (
     BagError, FAILED, failed_bag, read_raw, run_info, scan_stream, write_error)
+from rosmotor.wire.bag.packed import decompressors
 
 
 def _mcap_file(path):
@@ -53,6 +55,48 @@ def integrity(raw, dt_ns, lockstep):
                                 % (t, k, msgs.stamp_of(data), k * dt_ns))
                 break
     return n, problems, ended
+
+
+def crc_check(path: str, dt_ns: int) -> Tuple[List[str], str]:
+    """
+    Check every CRC of a bag's MCAP file (:func:`rosmotor.wire.mcapfile.check_crcs`).
+
+    Returns
+    -------
+    tuple
+        ``(damage, summary)``: one phrase per damaged part, naming a damaged
+        chunk and the ticks it holds (none for a sound file), and one phrase
+        saying what was checked.
+    """
+    try:
+        with open(_mcap_file(path), 'rb') as f:
+            found = mcapfile.check_crcs(f, decompressors())
+    except (OSError, mcapfile.McapError) as e:
+        return ['the MCAP file cannot be read (%s)' % e], 'not checked'
+    damage = []
+    for d in found.damage:
+        if d.part == 'chunk':
+            where = 'chunk %d of %d (offset %d' % (d.chunk, found.chunks, d.offset)
+            if d.end_time:
+                where += ', ticks %d .. %d' % (d.start_time // dt_ns, d.end_time // dt_ns)
+            damage.append(where + ') ' + d.detail)
+        elif d.part == 'record':
+            damage.append('the record at offset %d: %s' % (d.offset, d.detail))
+        else:
+            damage.append('the %s %s' % (d.part, d.detail))
+    checked, absent = _parts(found.checked), _parts(found.absent)
+    summary = 'the CRCs of %s check out' % checked if checked else 'no CRC checked'
+    if absent:
+        summary += '; none written (0, not computed) for %s' % absent
+    return damage, summary
+
+
+def _parts(names):
+    # 'chunk 1', 'chunk 2', 'summary' -> '2 chunk(s) and the summary'
+    n = sum(1 for p in names if p.startswith('chunk '))
+    parts = (['%d chunk(s)' % n] if n else []) + ['the ' + p for p in names
+                                                  if not p.startswith('chunk ')]
+    return ', '.join(parts[:-1]) + ' and ' + parts[-1] if len(parts) > 1 else ''.join(parts)
 
 
 def failure_note(path):
@@ -100,10 +144,13 @@ def bag_info(path, stream=sys.stdout, err=None):
             w('   %s: %s' % (key, run[key]))
     w('\n')
     code = 0
-    raw = damage = None
+    raw = damage = crc = None
+    crc_damage: List[str] = []
     if os.path.isfile(os.path.join(path, 'metadata.yaml')):
+        # Bytes that are not what was written are never read as data.
+        crc_damage, crc = crc_check(path, dt_ns)
         try:
-            raw = read_raw(path)
+            raw = None if crc_damage else read_raw(path)
         except BagError as e:
             # The index or summary is broken (e.g. a truncated file): the stream may still
             # hold complete ticks, so scan it as for a bag that was not closed.
@@ -134,12 +181,15 @@ def bag_info(path, stream=sys.stdout, err=None):
             w('integrity: DAMAGED\n' + ''.join('  - %s\n' % p for p in problems))
         else:
             w('integrity: every lockstep topic holds ticks 0..%d, no gaps\n' % (n - 1))
+        w('crc:      %s\n' % crc)
     else:
         code = 1
         counts, last, problem = scan_stream(_mcap_file(path))
         n = min((counts.get(t, 0) for t in lockstep), default=0)
         failed = write_error(path)
-        if damage is not None:
+        if crc_damage:
+            why = 'DAMAGED (the MCAP file fails its CRC check: %s)' % '; '.join(crc_damage)
+        elif damage is not None:
             why = ('DAMAGED (metadata.yaml present, but the MCAP file cannot be read through '
                    'its index: %s)' % damage)
         elif failed is not None:

@@ -4,6 +4,7 @@ The packed reading of a rosmotor bag: each MCAP chunk's messages cut out at once
 from collections.abc import Sequence
 import os
 import struct
+from typing import Callable, Dict
 
 import numpy as np
 import yaml
@@ -79,7 +80,10 @@ class Messages(Sequence):
         return 'Messages(%d)' % len(self)
 
 
-def _decompressors():
+def decompressors() -> Dict[str, Callable[[bytes, int], bytes]]:
+    """
+    ``{compression: decompress(data, uncompressed_size)}`` of the compressions bags use.
+    """
     from backports import zstd
     return {'zstd': lambda data, size: zstd.decompress(data)}
 
@@ -114,7 +118,7 @@ def _chunk_messages(f, chunk, wanted):
     index = mcapfile.message_index(f, chunk)
     if index is None:
         return None
-    raw = mcapfile.chunk_records(f, chunk, _decompressors())
+    raw = mcapfile.chunk_records(f, chunk, decompressors())
     size = len(raw)
     buf = np.frombuffer(raw, dtype=np.uint8)
     cids, times, offs = index

@@ -1,7 +1,6 @@
 """
 Reading rosmotor bags: the run description, the messages, and what an unclosed bag holds.
 """
-from contextlib import suppress
 import glob
 import os
 from typing import Optional, Sequence
@@ -9,7 +8,7 @@ from typing import Optional, Sequence
 import numpy as np
 import yaml
 
-from rosmotor.wire import msgs
+from rosmotor.wire import mcapfile, msgs
 from rosmotor.wire.bag.base import BagError, FAILED, FORMAT, RUN_FILE
 from rosmotor.wire.bag.packed import Messages, read_indexed
 
@@ -18,7 +17,8 @@ def scan_stream(mcap_path):
     """
     Count the readable messages of an MCAP file, tolerating a truncated tail.
 
-    Reads the record stream from the start (no summary, no index needed).
+    Reads the record stream from the start (no summary, no index needed),
+    checking each chunk's CRC: the count stops before a damaged chunk.
 
     Returns
     -------
@@ -31,7 +31,7 @@ def scan_stream(mcap_path):
     problem = None
     with open(mcap_path, 'rb') as f:
         try:
-            for rec in StreamReader(f).records:
+            for rec in StreamReader(f, validate_crcs=True).records:
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message):
@@ -143,7 +143,7 @@ def read_messages(path, topics=None):
     Raises
     ------
     BagError
-        When the bag or its message data is unreadable.
+        When the bag or its message data is unreadable, or a chunk fails its CRC check.
     """
     r = _reader(path)
     try:
@@ -152,11 +152,19 @@ def read_messages(path, topics=None):
         if not conns:
             return {}
         fast = None
-        with suppress(Exception):
-            # Anything amiss (a broken file included) is left to the library, whose
-            # reading is the reference, and whose errors are reported.
+        try:
             if len({c.topic for c in conns}) == len(conns):
                 fast = read_indexed(path, set(out))
+        except mcapfile.CrcError as e:
+            # Data that is not what was written is never decoded.
+            err = BagError('bag %s: damaged: %s (`rosmotor bag info` names the ticks it '
+                           'holds)' % (path, e))
+            err.reason = str(e)
+            raise err from None
+        except Exception:  # noqa: B902
+            # Anything else amiss (a broken file included) is left to the library, whose
+            # reading is the reference, and whose errors are reported.
+            pass
         if fast is not None:
             return {topic: fast.get(topic) or Messages.of(()) for topic in out}
         lists = {topic: [] for topic in out}
