@@ -170,7 +170,9 @@ def test_a_flipped_bit_in_a_chunk_is_named_with_its_ticks(bag, tmp_path):
     with Reader(bad) as r, pytest.raises(Exception, match='checksum mismatch'):
         for _ in r.messages():
             pass
-    with pytest.raises(BagError, match='fails its CRC check'):
+    # rosmotor's readers leave the chunk to rosbags' reader, which refuses it as well.
+    with pytest.raises(BagError, match=r'^bag %s: unreadable message data \(Chunk checksum '
+                       'mismatch' % bad):
         read_raw(bad)
     code, out, err = _info(bad)
     assert code == 1

@@ -66,7 +66,8 @@ def crc_check(path: str, dt_ns: int) -> Tuple[List[str], str]:
     tuple
         ``(damage, summary)``: one phrase per damaged part, naming a damaged
         chunk and the ticks it holds (none for a sound file), and one phrase
-        saying what was checked.
+        saying what was checked. A file cut short or otherwise malformed is
+        left to the reading of the bag, whose reason names it.
     """
     try:
         with open(_mcap_file(path), 'rb') as f:
@@ -81,7 +82,8 @@ def crc_check(path: str, dt_ns: int) -> Tuple[List[str], str]:
                 where += ', ticks %d .. %d' % (d.start_time // dt_ns, d.end_time // dt_ns)
             damage.append(where + ') ' + d.detail)
         elif d.part == 'record':
-            damage.append('the record at offset %d: %s' % (d.offset, d.detail))
+            # A file cut short or malformed: what its reading reports (and scans) says more.
+            continue
         else:
             damage.append('the %s %s' % (d.part, d.detail))
     checked, absent = _parts(found.checked), _parts(found.absent)
@@ -91,7 +93,7 @@ def crc_check(path: str, dt_ns: int) -> Tuple[List[str], str]:
     return damage, summary
 
 
-def _parts(names):
+def _parts(names: List[str]) -> str:
     # 'chunk 1', 'chunk 2', 'summary' -> '2 chunk(s) and the summary'
     n = sum(1 for p in names if p.startswith('chunk '))
     parts = (['%d chunk(s)' % n] if n else []) + ['the ' + p for p in names

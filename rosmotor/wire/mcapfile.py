@@ -413,11 +413,13 @@ def chunk_records(f: BinaryIO, chunk: ChunkInfo,
     _, _, size, crc = _CHUNK_HEAD.unpack_from(b, 9)
     compression, at = _read_string(b, 9 + _CHUNK_HEAD.size)
     (n,) = _U64.unpack_from(b, at)
-    data = bytes(b[at + 8:at + 8 + n])
+    data = memoryview(b)[at + 8:at + 8 + n]
     if compression:
         if compression not in decompress:
             raise McapError('unknown compression %r' % compression)
         data = decompress[compression](data, size)
+    else:
+        data = bytes(data)
     if len(data) != size:
         raise McapError('chunk at offset %d is damaged' % chunk.offset)
     if crc and zlib.crc32(data) != crc:
@@ -494,9 +496,11 @@ def check_crcs(f: BinaryIO, decompress: Dict[str, Callable[[bytes, int], bytes]]
     if f.read(len(MAGIC)) != MAGIC:
         raise McapError('no MCAP magic at the start')
     data_crc = zlib.crc32(MAGIC)
-    pos, chunks, damage = len(MAGIC), 0, []
-    checked, absent = [], []
-    data_end = summary_crc = None
+    pos, chunks, summary_crc = len(MAGIC), 0, 0
+    damage: List[Damage] = []
+    checked: List[str] = []
+    absent: List[str] = []
+    data_end: Optional[int] = None
     while True:
         head = f.read(_RECORD.size)
         if len(head) < _RECORD.size:
@@ -526,7 +530,6 @@ def check_crcs(f: BinaryIO, decompress: Dict[str, Callable[[bytes, int], bytes]]
                 _expect(stored, data_crc, 'data section', pos, damage, checked)
             else:
                 absent.append('data section')
-            summary_crc = 0
         elif data_end is None:
             data_crc = zlib.crc32(body, zlib.crc32(head, data_crc))
         else:
@@ -538,18 +541,21 @@ def check_crcs(f: BinaryIO, decompress: Dict[str, Callable[[bytes, int], bytes]]
     return CrcCheck(chunks, checked, absent, damage)
 
 
-def _expect(stored, actual, part, offset, damage, checked):
+def _expect(stored: int, actual: int, part: str, offset: int, damage: List['Damage'],
+            checked: List[str]) -> None:
     if stored == actual:
         checked.append(part)
     else:
         damage.append(Damage(part, 0, offset, 0, 0, _mismatch(stored, actual)))
 
 
-def _mismatch(stored, actual):
+def _mismatch(stored: int, actual: int) -> str:
     return 'fails its CRC check (0x%08x written, 0x%08x read)' % (stored, actual)
 
 
-def _check_chunk(body, number, offset, decompress, damage, checked, absent):
+def _check_chunk(body: bytes, number: int, offset: int,
+                 decompress: Dict[str, Callable[[bytes, int], bytes]], damage: List['Damage'],
+                 checked: List[str], absent: List[str]) -> None:
     # One chunk record's body: its CRC against its records, decompressed.
     try:
         lo, hi, size, stored = _CHUNK_HEAD.unpack_from(body, 0)

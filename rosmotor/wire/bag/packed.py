@@ -173,12 +173,16 @@ def _cut(buf, starts, sizes):
     return msgs.gather(buf, starts, sizes)
 
 
+_SAFE_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
 def _mcap_of(path):
     """
     The one MCAP file of a rosbag2 bag whose metadata.yaml names it, or None.
     """
     with open(os.path.join(path, 'metadata.yaml'), encoding='utf-8') as f:
-        info = yaml.safe_load(f)['rosbag2_bagfile_information']
+        # libyaml's safe loader where PyYAML has it: the same data, a tenth of the time.
+        info = yaml.load(f, Loader=_SAFE_LOADER)['rosbag2_bagfile_information']
     files = info.get('relative_file_paths') or []
     if info.get('storage_identifier') != 'mcap' or len(files) != 1 or \
             info.get('compression_mode') or info.get('compression_format'):

@@ -1,6 +1,7 @@
 """
 Reading rosmotor bags: the run description, the messages, and what an unclosed bag holds.
 """
+from contextlib import suppress
 import glob
 import os
 from typing import Optional, Sequence
@@ -8,7 +9,7 @@ from typing import Optional, Sequence
 import numpy as np
 import yaml
 
-from rosmotor.wire import mcapfile, msgs
+from rosmotor.wire import msgs
 from rosmotor.wire.bag.base import BagError, FAILED, FORMAT, RUN_FILE
 from rosmotor.wire.bag.packed import Messages, read_indexed
 
@@ -152,19 +153,13 @@ def read_messages(path, topics=None):
         if not conns:
             return {}
         fast = None
-        try:
+        with suppress(Exception):
+            # Anything amiss (a broken file included) is left to the library, whose
+            # reading is the reference, and whose errors are reported. A chunk that fails
+            # its CRC (mcapfile.CrcError) is too: rosbags checks the CRC as well, and
+            # refuses the chunk rather than decode it.
             if len({c.topic for c in conns}) == len(conns):
                 fast = read_indexed(path, set(out))
-        except mcapfile.CrcError as e:
-            # Data that is not what was written is never decoded.
-            err = BagError('bag %s: damaged: %s (`rosmotor bag info` names the ticks it '
-                           'holds)' % (path, e))
-            err.reason = str(e)
-            raise err from None
-        except Exception:  # noqa: B902
-            # Anything else amiss (a broken file included) is left to the library, whose
-            # reading is the reference, and whose errors are reported.
-            pass
         if fast is not None:
             return {topic: fast.get(topic) or Messages.of(()) for topic in out}
         lists = {topic: [] for topic in out}

@@ -4,6 +4,7 @@ Writing rosmotor bags: :class:`BagWriter`, on the MCAP writer of :mod:`rosmotor.
 from collections.abc import Sequence
 from contextlib import suppress
 import errno
+import functools
 import glob
 from io import StringIO
 import os
@@ -33,6 +34,12 @@ def _qos(latched):
             'reliability': 'reliable', 'durability': 'transient_local',
             'deadline': dict(inf), 'lifespan': dict(inf), 'liveliness': 'automatic',
             'liveliness_lease_duration': dict(inf), 'avoid_ros_namespace_conventions': False}
+
+
+@functools.lru_cache(maxsize=None)
+def _qos_yaml(latched: bool) -> str:
+    # A channel's offered_qos_profiles, the same for every channel of a kind.
+    return _yaml([_qos(latched)]).strip()
 
 
 def _yaml(data):
@@ -97,6 +104,8 @@ class _TickPacker:
     def pack(self, stamps, values):
         """
         The records of ``len(stamps)`` ticks, tick i stamped ``stamps[i]`` with ``values[i]``.
+
+        One uint8 array, tick after tick (no copy to bytes: the writer appends it).
         """
         m = len(stamps)
         buf = np.empty((m, self.width), dtype=np.uint8)
@@ -116,7 +125,7 @@ class _TickPacker:
         values = np.ascontiguousarray(values, dtype='<f8').reshape(m, self.n).view(np.uint8)
         for off, j, k in self.runs:
             buf[:, off:off + 8 * k] = values[:, 8 * j:8 * (j + k)]
-        return buf.tobytes()
+        return buf.reshape(-1)
 
 
 class BagWriter:
@@ -185,7 +194,7 @@ class BagWriter:
                 self._w.add_schema(schemas[t.msgtype][0], t.msgtype,
                                    'ros2idl' if idl else 'ros2msg', msgdef.encode('utf-8'))
             self._w.add_channel(cid, schemas[t.msgtype][0], t.name, 'cdr', [
-                ('offered_qos_profiles', _yaml([_qos(t.latched)]).strip())])
+                ('offered_qos_profiles', _qos_yaml(t.latched))])
             self._cid[t.name] = cid
         self._digest = {t.name: schemas[t.msgtype][1] for t in self.topics}
 
