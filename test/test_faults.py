@@ -108,25 +108,36 @@ def test_node_that_cannot_start_is_named(tmp_path, ros_env, domain, monkeypatch)
     assert not [k for k in g.procs.values() if k.poll() is None]
 
 
+# An SM observer that never joins the graph, and one whose node joins but never answers.
+_ABSENT = 'import time; time.sleep(300)'
+_MUTE = ('import sys, rclpy; from rclpy.task import Future; rclpy.init(args=sys.argv); '
+         'n = rclpy.create_node("sm_observer"); '
+         'rclpy.spin_until_future_complete(n, Future(), timeout_sec=300)')
+
+
 @pytest.mark.timeout(180)
-def test_a_stuck_run_names_what_the_clock_waits_for(tmp_path, ros_env, domain, monkeypatch):
+@pytest.mark.parametrize('silent, line', [
+    (_ABSENT, 'tick 0: waiting for nodes sm_observer (not on the graph yet)'),
+    (_MUTE, 'tick 0: waiting for /sm_observer/estimate, /sm_observer/parameters'),
+], ids=['never-on-the-graph', 'on-the-graph-never-answers'])
+def test_a_stuck_run_names_what_the_clock_waits_for(silent, line, tmp_path, ros_env, domain,
+                                                    monkeypatch):
     from rosmotor import config
     from rosmotor.graph.launch import Graph
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    # The launcher's wait shorter than its default (60 s). Tick 0 waits for every node of the
-    # run to be on the graph, and the clock says every 5 s which are not, so its last line
-    # names the silent observer once every other node has started, within the launcher's 30 s.
+    # Both waits shorter than their defaults (10 s and 60 s). Tick 0 waits for every node of
+    # the run to be on the graph, then for every node's answer; the clock says again what it
+    # waits for whenever that changes, so its last line names the silent observer once every
+    # other node has started, however long that takes within the launcher's 30 s.
     cfg = config.load(overrides=[('sim_clock.duration', 2.0), ('sim_clock.stall_log', 1.0)])
-    # An SM observer that lives but never starts its node: the clock waits before tick 0.
-    silent = [sys.executable, '-c', 'import time; time.sleep(300)']
     out = io.StringIO()
-    g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': silent}, stream=out,
-              stall_timeout=30.0)
+    g = Graph(cfg, str(tmp_path / 'bag'), commands={'sm_observer': [sys.executable, '-c',
+                                                                    silent]},
+              stream=out, stall_timeout=30.0)
     assert g.run(show_progress=False) == 1
     said = out.getvalue()
     assert 'no progress for' in said, said
-    assert ('launch: sim_clock: tick 0: waiting for nodes sm_observer (not on the graph '
-            'yet)\n') in said, said
+    assert 'launch: sim_clock: %s\n' % line in said, said
     assert not [k for k in g.procs.values() if k.poll() is None]
 
 

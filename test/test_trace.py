@@ -235,13 +235,14 @@ def test_a_bag_written_in_blocks_is_the_bag_written_at_once(tmp_path, monkeypatc
     from rosmotor.wire.bag import RUN_FILE
     cfg = _cfg(3.0, ('plant.noise', 3e-4),
                ('controller.swap_schedule', '0.5:sm_observer, 1.0:ii_observer, 2.2:sm_observer'))
-    reference.run_to_bag(cfg, str(tmp_path / 'one'))
+    # One name for both bags (in two folders): the MCAP file names it, and its CRCs cover it.
+    one, two = tmp_path / 'one' / 'bag', tmp_path / 'two' / 'bag'
+    one.parent.mkdir()
+    two.parent.mkdir()
+    reference.run_to_bag(cfg, str(one))
     monkeypatch.setattr(reference, '_BLOCK', 500)    # edges on the swaps at 500 and 1000 too
     seen = []
-    n = reference.run_to_bag(cfg, str(tmp_path / 'two'),
-                             progress=lambda done, total: seen.append(done))
+    n = reference.run_to_bag(cfg, str(two), progress=lambda done, total: seen.append(done))
     assert n == 3000 and seen == list(range(500, 3001, 500))
-    for f in ('one.mcap', RUN_FILE):
-        a = (tmp_path / 'one' / f.replace('one', 'one')).read_bytes()
-        b = (tmp_path / 'two' / f.replace('one', 'two')).read_bytes()
-        assert a.replace(b'one.mcap', b'x.mcap') == b.replace(b'two.mcap', b'x.mcap'), f
+    for f in ('bag.mcap', RUN_FILE):
+        assert (one / f).read_bytes() == (two / f).read_bytes(), f

@@ -20,7 +20,7 @@ One module a concern, their public names gathered here:
 """
 from rosmotor.wire.bag.base import (
     BagError, BagWriteError, describe_failure, describe_os_error, DISK_FULL, EXIT_DISK, FAILED,
-    FAILED_MARKER, FORMAT, Layout, mark_run_failed, RUN_FILE, run_failure, write_error,
+    FAILED_MARKER, FORMAT, Layout, mark_run_failed, run_failure, RUN_FILE, write_error,
     WRITE_ERROR_MARKER)
 from rosmotor.wire.bag.lock import (
     BagInUse, BagReservation, check_bag_path, HOLDER_ENV, reserve_bag)
