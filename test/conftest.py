@@ -38,12 +38,13 @@ _HEAVY_FIXTURES = frozenset(('domain', 'ros_env', 'ros_context', 'bags', 'compar
 #: first: with a whole module to a worker, a long one started last would run on alone.
 #: A hint only; modules not listed start after these, in their usual order.
 LONGEST_FIRST = {
-    'test_bench': 160, 'test_hosts': 150, 'test_ros2cli': 150, 'test_faults': 140,
-    'test_compare': 140,
-    'test_plugin': 90, 'test_dask': 105, 'test_jit_cache': 105, 'test_oracle': 100,
-    'test_long': 80, 'test_plugin_faults': 78, 'test_live': 76, 'test_edges': 71,
-    'test_bags': 71, 'test_html_report': 62, 'test_graph': 60, 'test_crosstalk': 56,
-    'test_disk_full': 55, 'test_sweep': 53, 'test_observers': 51, 'test_colcon': 42,
+    'test_faults': 243, 'test_ros2cli': 232, 'test_long': 223, 'test_compare': 221,
+    'test_bench': 216, 'test_oracle': 170, 'test_edges': 158, 'test_dask': 154,
+    'test_jit_cache': 149, 'test_bags': 110, 'test_plugin_faults': 104, 'test_plugin': 100,
+    'test_sweep': 96, 'test_graph': 95, 'test_failed_runs': 95, 'test_html_report': 92,
+    'test_observers': 88, 'test_live': 88, 'test_crosstalk': 88, 'test_hosts': 79,
+    'test_colcon': 75, 'test_disk_full': 74, 'test_reference_bag': 53, 'test_refusals': 47,
+    'test_python_fallback': 36, 'test_ekf': 36,
 }
 #: Set by the master process: the run's own compiled cache, removed at its end.
 _OWN_CACHE = 'ROSMOTOR_TEST_OWN_CACHE'
