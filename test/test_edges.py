@@ -11,6 +11,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -131,6 +132,26 @@ def test_a_bad_ros_domain_id_is_refused_in_one_line(value, short_bag, tmp_path, 
         r = rosmotor(args, env, check=False, timeout=60)
         _one_line(r, 2, 'ROS_DOMAIN_ID=%r' % value, 'unset it')
     assert not os.path.exists(str(tmp_path / 'g')) and not os.path.exists(str(tmp_path / 'r'))
+
+
+@pytest.mark.timeout(30)
+def test_a_lease_never_hands_out_the_domain_of_a_graph_that_still_runs(tmp_path, monkeypatch):
+    # A graph can outlive the lease it was started in (a SIGKILLed Dask worker's launch).
+    from rosmotor.graph import domains
+    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))
+    others = [i for i in domains.DOMAIN_RANGE if i != 7]
+    graph = domains.hold_graph(7)
+    try:
+        with pytest.raises(RuntimeError, match='no free ROS_DOMAIN_ID'):
+            domains.lease(exclude=others)
+    finally:
+        graph.release()
+    held = domains.lease(exclude=others)
+    try:
+        assert held.domain_id == 7
+        domains.hold_graph(7).release()   # the probe left the graph lock free
+    finally:
+        held.release()
 
 
 @pytest.mark.timeout(120)

@@ -68,9 +68,23 @@ def lease(exclude=()):
     random.shuffle(ids)
     for i in ids:
         fd = _try_lock(os.path.join(_lock_dir(), '%d.lock' % i))
-        if fd is not None:
-            return DomainLease(i, fd)
+        if fd is None:
+            continue
+        # A graph may outlive the lease it was started in (its leaser was SIGKILLed, as a
+        # Dask worker can be): its domain is not free until that graph ends.
+        graph = _try_lock(_graph_lock_path(i))
+        if graph is None:
+            os.close(fd)
+            continue
+        os.close(graph)
+        return DomainLease(i, fd)
     raise RuntimeError('no free ROS_DOMAIN_ID in %d..%d' % (DOMAIN_RANGE[0], DOMAIN_RANGE[-1]))
+
+
+def _graph_lock_path(domain_id):
+    # One lock per network namespace: two halves of a graph in namespaces of one machine
+    # (the tests of a graph on two hosts) are on two hosts as far as DDS goes.
+    return os.path.join(_lock_dir(), '%d.graph%s.lock' % (domain_id, netns_tag()))
 
 
 class DomainError(RosmotorError):
@@ -127,9 +141,7 @@ def hold_graph(domain_id):
     DomainInUse
         If another rosmotor graph on this machine holds it.
     """
-    # One lock per network namespace: two halves of a graph in namespaces of one machine
-    # (the tests of a graph on two hosts) are on two hosts as far as DDS goes.
-    fd = _try_lock(os.path.join(_lock_dir(), '%d.graph%s.lock' % (domain_id, netns_tag())))
+    fd = _try_lock(_graph_lock_path(domain_id))
     if fd is None:
         others = [b for _, d, b, _ in active_runs() if d == domain_id]
         raise DomainInUse(
