@@ -26,6 +26,8 @@ _PAPER = config_mod.load()
 OBSERVERS = tuple(_PAPER['controller']['observers'])
 NODES = ('sim_clock', 'plant') + OBSERVERS + ('controller',)
 RECORDER_WINDOW = 64
+# A bound, not a wait: wait_for_all_acked returns once every subscriber has the data.
+ACK_TIMEOUT_S = 120.0
 
 
 def build(names, ticks, warm, recorder, sim_time):
@@ -339,9 +341,15 @@ def child(names, ticks, warm, recorder, sim_time, result, spin_mode='loop',
             spin_future(nodes)
         else:
             spin(nodes)
+        # A node done with its ticks stays until its last messages are acknowledged: a
+        # subscriber that lags on a loaded machine (the recorder sink, up to its window
+        # behind) would never get them from a writer that is gone.
         for n in nodes:
             for p in n.pubs:
-                p.wait_for_all_acked(Duration(seconds=5))
+                if not p.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                    print('skeleton: %s: %s not acknowledged by every subscriber within '
+                          '%.0f s' % (n.get_name(), p.topic_name, ACK_TIMEOUT_S),
+                          file=sys.stderr, flush=True)
         for n in nodes:
             if n.get_name() == 'sim_clock':
                 with open(result, 'w') as f:
