@@ -1,6 +1,7 @@
 """`rosmotor bench --quick`: completes, prints every row, writes the report."""
 import json
 import math
+import os
 import re
 import subprocess
 
@@ -12,7 +13,7 @@ ROW_LABELS = (
     'product graph', 'core compute', 'first run, fresh process', 'reference loop',
     'python-control', 'rosmotor loop alone', 'plain-Python scalar loop',
     'batch sweep', 'linearity', 'paper report: comparison', 'paper report: batch runs',
-    '`rosmotor paper` estimate',
+    '`rosmotor paper` estimate', 'graph on one host', 'the same graph on two hosts',
 )
 RATIO_LABELS = (
     'product / skeleton, multi-process', 'product / skeleton, composed',
@@ -54,6 +55,10 @@ def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
             assert verdict.startswith(('holds', 'misses')), (label, verdict)
     for label in ROW_LABELS:
         assert label in md, label
+    hosts = json.loads((tmp_path / 'bench.json').read_text())['hosts']
+    assert hosts['one_host'] > 0
+    if os.geteuid() == 0:   # network namespaces can be made: the row is measured
+        assert hosts['two_hosts'] > 0 and 'two hosts / one host' in md, hosts
 
 
 @pytest.mark.timeout(60)

@@ -10,7 +10,7 @@ import signal
 import netns
 import pytest
 
-from graphutil import alive, assert_same_bag, children, rosmotor, wait_for_ticks
+from graphutil import alive, assert_same_bag, BIN, children, rosmotor, wait_for_ticks
 from rosmotor.wire.bag import bag_holds
 
 pytestmark = pytest.mark.graph
@@ -36,7 +36,7 @@ def reference(tmp_path_factory):
 
 def start(host, nodes, env, extra, bag=None):
     args = ['launch', '--nodes', nodes, '--peers', host.peer.address] + RUN + extra
-    return host.popen(args + (['--bag', bag] if bag else []), env)
+    return host.popen([BIN] + args + (['--bag', bag] if bag else []), env)
 
 
 def last_line(p):

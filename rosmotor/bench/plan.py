@@ -32,6 +32,7 @@ class Plan(NamedTuple):
     profile_core_ticks: int
     live_s: float = 20.0         # the composed graph with and without the view (0: not run)
     live_ticks: int = 20000      # the view alone, in process
+    hosts_s: float = 15.0        # the graph split across two hosts, and on one
 
 
 FULL = Plan('full', repeat=2, pingpong_rounds=5000, pingpong_warmup=500,
@@ -49,4 +50,5 @@ QUICK = Plan('quick', repeat=1, pingpong_rounds=1000, pingpong_warmup=200,
              core_ticks=2000, reference_s=2.0, peer_s=2.0, scalar_s=1.0,
              batch_runs=(20, 256), batch_s=0.5, report_s=(0.2, 0.5), extras_s=0.2,
              linear_repeat=1,
-             profile_graph_s=1.0, profile_core_ticks=500, live_s=0.0, live_ticks=2000)
+             profile_graph_s=1.0, profile_core_ticks=500, live_s=0.0, live_ticks=2000,
+             hosts_s=0.5)

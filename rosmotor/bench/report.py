@@ -118,6 +118,10 @@ def ratios(r):
         ('paper_composed', '`rosmotor paper` estimate, composed [min]', est_comp / 60.0,
          '<= 10', est_comp <= 600),
     ]
+    h = r.get('hosts')
+    if h and h.get('two_hosts'):
+        out.append(('hosts', 'two hosts / one host, graph ticks/s', h['two_hosts'] / h['one_host'],
+                    '', None))
     lv = r.get('live')
     if lv:
         # The goal is on the tick rate; the view's own CPU against the plain tick says
@@ -243,6 +247,17 @@ def rows(r):
                         'ticks/s); client got %d of %d messages offered' % (
                             c['live'], c['plain'], c['received'], c['offered']),
                         '%.0f us' % (1e6 / c['live'])))
+    h = r.get('hosts')
+    if h:
+        per = '%g s simulated' % h['duration']
+        out.append(('graph on one host: one `rosmotor launch`, one process per node (%s)'
+                    % per, '6 processes',
+                    '%.0f ticks/s' % h['one_host'], '%.0f us' % (1e6 / h['one_host'])))
+        two = h.get('two_hosts')
+        out.append(('the same graph on two hosts over a veth pair (network namespaces): '
+                    '`launch --nodes` on each (%s)' % per, '3 + 3 processes',
+                    'not measured: %s' % h['skipped'] if two is None else
+                    '%.0f ticks/s' % two, '' if two is None else '%.0f us' % (1e6 / two)))
     from rosmotor.analysis.report import PAPER_EXTRAS_DURATION
     rp = r['report']
     out.append(('paper report: comparison of the %d bags (read, metrics, figures)'

@@ -5,7 +5,7 @@ import os
 import tempfile
 import time
 
-from rosmotor.bench import compute, graph, live, pingpong, profiling, skeleton
+from rosmotor.bench import compute, graph, hosts, live, pingpong, profiling, skeleton
 
 # Composed-skeleton variants: what each proposed change to the spin loop is worth.
 WHATIF = (
@@ -145,6 +145,11 @@ def run(plan, say=print):
         c = lv['composed'] = live.measure(plan.live_s, True, rep)
         say('live', 'composed graph with the live view: %.0f ticks/s without, %.0f with'
             % (c['plain'], c['live']))
+
+    h = r['hosts'] = hosts.measure(plan.hosts_s)
+    say('hosts', 'graph on two hosts (veth pair), one process per node: %s; on one host '
+        '%.0f ticks/s' % ('not measured: %s' % h['skipped'] if 'skipped' in h else
+                          '%.0f ticks/s' % h['two_hosts'], h['one_host']))
 
     rp = r['report'] = compute.report_time(plan.report_s, plan.extras_s)
     say('report', 'paper report at 150 s: comparison %.0f s + batch runs %.0f s = %.0f s'
