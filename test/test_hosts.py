@@ -11,7 +11,7 @@ import netns
 import pytest
 
 from graphutil import alive, assert_same_bag, BIN, children, rosmotor, wait_for_ticks
-from rosmotor.wire.bag import bag_holds
+from rosmotor.wire.bag import bag_holds, read_raw
 
 pytestmark = pytest.mark.graph
 ROBOT = 'sim_clock,plant,recorder'
@@ -105,6 +105,66 @@ def test_link_back_before_the_timeout_run_goes_on(hosts, reference, ros_env, tmp
     assert lb == 'launch: the run ended on robot; last complete tick 499', out_b
     assert la.endswith('holds 500 complete ticks'), out_a
     assert_same_bag(reference, bag)
+
+
+@pytest.mark.timeout(150)
+def test_a_swap_run_on_two_hosts_equals_the_reference(hosts, ros_env, tmp_path):
+    """A swap mid-run, the robot side composed and the desk side one process per node."""
+    robot, desk = hosts
+    swap = ['--duration', '0.5', '--param', 'controller.swap_schedule=0.25:sm_observer']
+    ref, bag = str(tmp_path / 'ref'), str(tmp_path / 'bag')
+    rosmotor(['reference', '--bag', ref] + RUN + swap, dict(os.environ))
+    a = start(robot, ROBOT, ros_env, swap + ['--composed'], bag)
+    b = start(desk, DESK, ros_env, swap)
+    try:
+        (ca, la, out_a), (cb, lb, out_b) = last_line(a), last_line(b)
+    finally:
+        for p in (a, b):
+            if p.poll() is None:
+                p.kill()
+    assert (ca, cb) == (0, 0), out_a + out_b
+    assert la.endswith('holds 500 complete ticks'), out_a
+    assert lb == 'launch: the run ended on robot; last complete tick 499', out_b
+    assert_same_bag(ref, bag)
+
+
+@pytest.mark.timeout(150)
+def test_a_foreign_node_across_the_link_stops_the_run(hosts, ros_env, tmp_path):
+    """A plant started by hand on desk, in the run's domain: robot's clock finds it."""
+    from rosmotor import config
+    from rosmotor.graph.domains import peer_env
+    robot, desk = hosts
+    bag = str(tmp_path / 'bag')
+    a = start(robot, ROBOT, ros_env, ['--duration', '3600', '--composed'], bag)
+    b = start(desk, DESK, ros_env, ['--duration', '3600', '--composed'])
+    intruder = None
+    try:
+        wait_for_ticks(a, 100)
+        params = tmp_path / 'foreign.yaml'
+        params.write_text(config.to_params_yaml(config.load(None, [('plant.noise', 1e-3)])))
+        intruder = desk.popen([os.path.join(os.path.dirname(BIN), 'plant'), '--ros-args',
+                               '--params-file', str(params)],
+                              dict(ros_env, **peer_env([robot.address])))
+        (ca, la, out_a), (_, lb, out_b) = last_line(a), last_line(b)
+    finally:
+        for p in (a, b, intruder):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+    assert ca != 0, out_a + out_b
+    assert 'another graph runs in ROS_DOMAIN_ID=%s' % ros_env['ROS_DOMAIN_ID'] in out_a, out_a
+    closed, n = bag_holds(bag, ['ii_observer', 'sm_observer'])
+    assert closed and n >= 100
+    assert la.endswith('holds %d complete ticks' % n), out_a
+    assert '; last complete tick ' in lb, out_b
+    # What the bag holds is this graph's: the first n ticks of the reference loop.
+    ref = str(tmp_path / 'ref')
+    rosmotor(['reference', '--bag', ref, '--duration', '%.3f' % ((n + 2) / 1000.0)] + RUN,
+             dict(os.environ))
+    topics = ('/clock', '/plant/measurement', '/controller/torque')
+    ra, rb = read_raw(ref, topics), read_raw(bag, topics)
+    for topic in topics:
+        assert rb[topic] == ra[topic][:len(rb[topic])], topic
 
 
 def _fault(kind, robot, desk, a, b):
