@@ -96,19 +96,6 @@ def _choice(*names):
     return check
 
 
-def _vector(length, elem):
-    def check(v):
-        if len(v) != length:
-            return 'must be a list of %d numbers' % length
-        for x in v:
-            err = elem(x)
-            if err:
-                return 'every element ' + err
-        return None
-    check.rule = 'a list of %d numbers, each %s' % (length, elem.rule)
-    return check
-
-
 def _dt(v):
     err = _positive(v)
     if err:

@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 
 from rosmotor import config
-from rosmotor.core.ekf import ekf_predict, ekf_update, EKFParams
+from rosmotor.core.ekf import ekf_advance, ekf_update, EKFParams
 from rosmotor.core.loop import Controller, DivergenceError, Plant
 from rosmotor.observers.ekf import EKFObserver
 from rosmotor.sim.reference import simulate
@@ -43,6 +43,16 @@ SPEC_R = 3e-8
 SPEC_P0 = [1e-6, 1.0, 1.0, 1.0]
 THETA = (0.4, 1.0)
 DT, SUBSTEPS, VARTHETA = 1e-3, 10, 100.0
+
+
+def ekf_predict(t0, z, P, u, p, substeps):
+    """The EKF's predict over [t0, t0 + dt] with u held, on tuples: ``(z, P)``."""
+    x = np.array(tuple(z) + tuple(P), dtype=float)
+    ekf_advance(x, p, t0, 0.0, u[0], 0.0, p.dt, substeps)
+    v = x.tolist()
+    return tuple(v[:4]), tuple(v[4:])
+
+
 RECORD_S = 55.0
 
 

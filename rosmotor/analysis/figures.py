@@ -9,7 +9,6 @@ drawing every tick. The PNGs and report.html draw the same :class:`Figure`
 specs.
 """
 from dataclasses import dataclass, field
-import os
 import re
 import warnings
 
@@ -294,52 +293,6 @@ def overlay_specs(runs, noise):
             Panel(sub[0], a, error=key == 'F4'), Panel(sub[1], b, error=True)],
             late=key in ('F2', 'F3')))
     return out
-
-
-def run_figures(run, out_dir, stem):
-    """
-    The paper's F1-F4 of one run; returns the four PNG paths.
-
-    Parameters
-    ----------
-    run : rosmotor.analysis.metrics.RunData
-        The run.
-    out_dir : str
-        Directory of the PNG files.
-    stem : str
-        File name prefix.
-
-    Returns
-    -------
-    list of str
-        ``STEM_F1.png`` (r, x1; r - x1), ``_F2`` (x2, xh2; x2 - xh2; x2 - xh2 over
-        t >= 10 s), ``_F3`` (u; u - u*; u - u* over t >= 10 s), ``_F4`` (th1 - theta1;
-        th2 - theta2), active observer.
-    """
-    return [draw_png(s, os.path.join(out_dir, '%s_%s.png' % (stem, s.key)))
-            for s in run_specs(run)]
-
-
-def overlay_figures(runs, out_dir, stem, noise):
-    """
-    F1-F4 with several runs (I&I and SM) on the same axes; returns the PNG paths.
-
-    Parameters
-    ----------
-    runs : list of rosmotor.analysis.metrics.RunData
-        Runs at one noise level, one per observer.
-    out_dir, stem : str
-        Where, and the file name prefix (``STEM_F1.png`` ...).
-    noise : float
-        The noise level, for the titles.
-
-    Returns
-    -------
-    list of str
-        Four paths.
-    """
-    return [draw_png(s, os.path.join(out_dir, '%s_%s.png' % (stem, s.key)))
-            for s in overlay_specs(runs, noise)]
 
 
 def band_percentiles(v, q):

@@ -12,8 +12,6 @@ them is the plugin :mod:`rosmotor.observers.ekf`, whose state is ``x = z + P``
 import math
 from typing import Any, NamedTuple, Tuple
 
-import numpy as np
-
 from rosmotor.core.integrate import rk4_of
 from rosmotor.core.jit import jitable
 
@@ -158,20 +156,6 @@ def ekf_update(z: Any, P: Any, y: float,
 
 
 _mean_rk4 = rk4_of(ekf_f)
-
-
-def ekf_predict(t0: float, z: Any, P: Any, u: Tuple[float], p: EKFParams,
-                substeps: int) -> Tuple[Tuple[float, ...], Tuple[float, ...]]:
-    """
-    Predict over [t0, t0 + dt] with u held: ``(z, P)``, the prior of the next tick.
-
-    Phi comes from the incoming (posterior) z; the mean is integrated by
-    ``substeps`` RK4 steps of :func:`ekf_f` (:func:`ekf_advance` on tuples).
-    """
-    x = np.array(tuple(z) + tuple(P), dtype=float)
-    ekf_advance(x, p, t0, 0.0, u[0], 0.0, p.dt, substeps)
-    v = x.tolist()
-    return tuple(v[:4]), tuple(v[4:])
 
 
 # -- the observer's step on its whole state x = z + P (14 numbers) ----------

@@ -673,22 +673,6 @@ def _grid_lost(client, runs, out_dir, bags):
     return ClusterLost(_address(client), 'grid', len(done), len(runs), done)
 
 
-def scheduler_listens(address, timeout=1.0):
-    """
-    Whether a TCP connection to the scheduler's port opens (False: it is gone).
-    """
-    import socket
-    from distributed.comm.addressing import parse_address, parse_host_port
-    try:
-        scheme, loc = parse_address(address)
-        if scheme != 'tcp':
-            return True
-        with socket.create_connection(parse_host_port(loc), timeout=timeout):
-            return True
-    except (OSError, ValueError):
-        return False
-
-
 def _drain(futures, names, out_dir, bags):
     # After a stop: every task ends soon (queued ones at once); keep what finished meanwhile.
     deadline = time.monotonic() + STOP_TIMEOUT_S + 10.0
