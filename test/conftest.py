@@ -38,13 +38,13 @@ _HEAVY_FIXTURES = frozenset(('domain', 'ros_env', 'ros_context', 'bags', 'compar
 #: first: with a whole module to a worker, a long one started last would run on alone.
 #: A hint only; modules not listed start after these, in their usual order.
 LONGEST_FIRST = {
-    'test_faults': 243, 'test_ros2cli': 232, 'test_long': 223, 'test_compare': 221,
-    'test_bench': 216, 'test_oracle': 170, 'test_edges': 158, 'test_dask': 154,
-    'test_jit_cache': 149, 'test_bags': 110, 'test_plugin_faults': 104, 'test_plugin': 100,
-    'test_sweep': 96, 'test_graph': 95, 'test_failed_runs': 95, 'test_html_report': 92,
-    'test_observers': 88, 'test_live': 88, 'test_crosstalk': 88, 'test_hosts': 79,
-    'test_colcon': 75, 'test_disk_full': 74, 'test_reference_bag': 53, 'test_refusals': 47,
-    'test_python_fallback': 36, 'test_ekf': 36,
+    'test_faults': 347, 'test_ros2cli': 329, 'test_failed_runs': 263, 'test_long': 191,
+    'test_compare': 179, 'test_bench': 210, 'test_jit_cache': 172, 'test_dask': 162,
+    'test_plugin': 162, 'test_oracle': 160, 'test_graph': 143, 'test_edges': 143, 'test_live': 141,
+    'test_sweep': 141, 'test_html_report': 130, 'test_crosstalk': 109, 'test_reference_bag': 100,
+    'test_observers': 96, 'test_ekf': 95, 'test_plugin_faults': 90, 'test_disk_full': 87,
+    'test_bags': 86, 'test_colcon': 79, 'test_hosts': 125, 'test_refusals': 60,
+    'test_python_fallback': 45, 'test_fastpath': 32, 'test_trace': 30,
 }
 #: Set by the master process: the run's own compiled cache, removed at its end.
 _OWN_CACHE = 'ROSMOTOR_TEST_OWN_CACHE'
