@@ -32,3 +32,14 @@ def test_mypy_on_the_plugin_interface():
                         '--disallow-untyped-defs'] + TYPED,
                        cwd=ROOT, capture_output=True, text=True, timeout=590)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_pinned_rclpy_still_has_the_two_private_attributes_rosmotor_reads():
+    """Node._parameter_overrides (nodes/base.py) and Node._time_source (nodes/composed.py)."""
+    import inspect
+    from rclpy.node import Node
+    from rclpy.time_source import TimeSource
+    src = inspect.getsource(Node.__init__)
+    assert 'self._parameter_overrides = self.__node.get_parameters(Parameter)' in src
+    assert 'self._time_source = TimeSource(node=self)' in src
+    assert callable(TimeSource.detach_node) and callable(TimeSource.attach_clock)

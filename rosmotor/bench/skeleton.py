@@ -277,16 +277,6 @@ def build(names, ticks, warm, recorder, sim_time):
     return [make[n]() if n in make else Observer(n) for n in names]
 
 
-def share_time_source(nodes):
-    """
-    Let the first node's TimeSource drive every node's clock (one /clock subscription).
-    """
-    shared = nodes[0]._time_source
-    for n in nodes[1:]:
-        n._time_source.detach_node()
-        shared.attach_clock(n.get_clock())
-
-
 def spin_future(nodes):
     """
     Spin until every node is done, the event loop staying in C++.
@@ -325,7 +315,7 @@ def child(names, ticks, warm, recorder, sim_time, result, spin_mode='loop',
 
     ``spin_mode`` ``loop`` is the product's :func:`rosmotor.nodes.base.spin`,
     ``future`` is :func:`spin_future`; ``shared_clock`` uses
-    :func:`share_time_source`.
+    :func:`rosmotor.nodes.composed.share_time_source`.
     """
     import rclpy
     from rclpy.duration import Duration
@@ -336,6 +326,7 @@ def child(names, ticks, warm, recorder, sim_time, result, spin_mode='loop',
     try:
         nodes = build(names, ticks, warm, recorder, sim_time)
         if shared_clock and sim_time:
+            from rosmotor.nodes.composed import share_time_source
             share_time_source(nodes)
         if spin_mode == 'future':
             spin_future(nodes)

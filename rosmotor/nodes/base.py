@@ -167,6 +167,9 @@ class RosmotorNode(Node):
 
         rclpy would otherwise refuse it first, by the descriptor's range, with an exception.
         """
+        # rclpy has no public view of the overrides it took from the command line and the
+        # parameters file before they are declared: the private dict is the one place
+        # (test_style checks that the pinned rclpy still sets it).
         given = getattr(self, '_parameter_overrides', {})
         for pname in config_mod.SCHEMA[self.kind]:
             if pname in given:

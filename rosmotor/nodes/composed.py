@@ -77,6 +77,9 @@ def share_time_source(nodes):
     Every node keeps ``use_sim_time: true`` and its clock follows /clock as
     before; the process just stops deserialising each tick's /clock once per node.
     """
+    # A Node has no public accessor of the TimeSource it made for use_sim_time; its own one
+    # must be detached, or every node would still take each /clock (test_style checks that
+    # the pinned rclpy still has it).
     shared = nodes[0]._time_source
     for n in nodes[1:]:
         n._time_source.detach_node()
