@@ -1,7 +1,6 @@
 """`rosmotor bench --quick`: completes, prints every row, writes the report."""
 import json
 import math
-import os
 import re
 import subprocess
 
@@ -57,7 +56,9 @@ def test_bench_quick(tmp_path, ros_env, rosmotor_bin):
         assert label in md, label
     hosts = json.loads((tmp_path / 'bench.json').read_text())['hosts']
     assert hosts['one_host'] > 0
-    if os.geteuid() == 0:   # network namespaces can be made: the row is measured
+    if 'skipped' in hosts:   # no network namespaces here (as test_hosts skips): said so
+        assert 'not measured: %s' % hosts['skipped'] in md, hosts
+    else:
         assert hosts['two_hosts'] > 0 and 'two hosts / one host' in md, hosts
 
 
