@@ -14,11 +14,12 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from rosmotor import config
-from rosmotor.core import jit, models as ops, reference
+from rosmotor.core import jit, models as ops, profiles
 from rosmotor.core.integrate import rk4
 from rosmotor.core.loop import Clock, Controller, DivergenceError, Plant
 from rosmotor.core.models import (
-    control, ControlParams, ii_f, ii_output, IIParams, plant_f, PlantParams, sm_f, SMParams)
+    control, ControlParams, ii_f, ii_velocity_and_parameters, IIParams, plant_f, PlantParams, sm_f,
+    SMParams)
 from rosmotor.core.noise import Noise
 from rosmotor.observers import registry
 from rosmotor.sim.reference import simulate
@@ -130,7 +131,7 @@ def test_ii_identities_along_continuous_trajectory():
     def rhs(t, s):
         x1 = s[0]
         obs = (s[2], s[3], s[4])
-        xh2, th1, th2 = ii_output(obs, x1, ip)
+        xh2, th1, th2 = ii_velocity_and_parameters(obs, x1, ip)
         u = control(x1, xh2, th1, th2, 1.0, 0.0, 0.0, cp)
         return list(plant_f(t, (s[0], s[1]), (u,), pp)) + list(ii_f(t, obs, (x1, u), ip))
 
@@ -140,7 +141,8 @@ def test_ii_identities_along_continuous_trajectory():
     assert sol.success, sol.message
 
     def outputs(t):
-        return np.array([ii_output((s[2], s[3], s[4]), s[0], ip) for s in sol.sol(t).T])
+        return np.array([ii_velocity_and_parameters((s[2], s[3], s[4]), s[0], ip)
+                         for s in sol.sol(t).T])
 
     tc = np.linspace(0.05, 1.95, 77)
     d = 1e-5
@@ -200,7 +202,7 @@ def test_paper_reference_piecewise(t, r, dr):
     """
     The paper's r(t): steps at 0 and 50 s, ramp on [90, 110), 0.5 after; r'' = 0.
     """
-    got = reference.make('paper')(t)
+    got = profiles.make('paper')(t)
     assert got[0] == pytest.approx(r, abs=1e-12)
     assert got[1] == dr
     assert got[2] == 0.0
@@ -211,7 +213,7 @@ def test_paper_reference_derivative_on_ramp():
     """
     On the ramp r' equals the finite difference of r.
     """
-    prof = reference.make('paper')
+    prof = profiles.make('paper')
     for t in (90.5, 100.0, 109.0):
         h = 1e-4
         fd = (prof(t + h)[0] - prof(t - h)[0]) / (2 * h)
@@ -223,12 +225,12 @@ def test_sines_derivatives_match_finite_differences():
     """
     The sum of sines gives r' and r'' consistent with finite differences of r and r'.
     """
-    prof = reference.make('sines', 0.3, (0.5, 0.3), (0.5, 1.3))
+    prof = profiles.make('sines', 0.3, (0.5, 0.3), (0.5, 1.3))
     t = np.linspace(0.0, 20.0, 41)
     h = 1e-5
-    r, dr, ddr = reference.evaluate(prof, t)
-    rp, drp, _ = reference.evaluate(prof, t + h)
-    rm, drm, _ = reference.evaluate(prof, t - h)
+    r, dr, ddr = profiles.evaluate(prof, t)
+    rp, drp, _ = profiles.evaluate(prof, t + h)
+    rm, drm, _ = profiles.evaluate(prof, t - h)
     np.testing.assert_allclose(r, 0.3 + 0.5 * np.sin(0.5 * t) + 0.3 * np.sin(1.3 * t),
                                atol=1e-15)
     np.testing.assert_allclose((rp - rm) / (2 * h), dr, atol=1e-9)
@@ -240,11 +242,11 @@ def test_constant_reference_and_unknown_profile():
     """
     ``constant`` is flat; an unknown profile name is refused.
     """
-    assert reference.make('constant', 0.25)(12.0) == (0.25, 0.0, 0.0)
+    assert profiles.make('constant', 0.25)(12.0) == (0.25, 0.0, 0.0)
     with pytest.raises(ValueError, match='unknown reference'):
-        reference.make('square')
+        profiles.make('square')
     with pytest.raises(ValueError):
-        reference.make('sines', 0.0, (1.0,), (1.0, 2.0))
+        profiles.make('sines', 0.0, (1.0,), (1.0, 2.0))
 
 
 # --- logcosh ---------------------------------------------------------------------------------
@@ -389,11 +391,11 @@ def test_compiled_and_python_models_agree():
     k1 = _batch(rng, n, 0.5, 5.0)
     xi = (_batch(rng, n, -0.5, 0.5), _batch(rng, n, -2, 2), _batch(rng, n, -10, 10))
     y = _batch(rng, n, -1, 1)
-    cout, cf = _compiled(ii_output), _compiled(ii_f)
+    cout, cf = _compiled(ii_velocity_and_parameters), _compiled(ii_f)
     for i in range(n):
         ps = IIParams(k1[i], 100.0)
         xs = tuple(c[i] for c in xi)
-        close(cout(xs, y[i], ps), ii_output(xs, y[i], ps))
+        close(cout(xs, y[i], ps), ii_velocity_and_parameters(xs, y[i], ps))
         close(cf(0.0, xs, (y[i], u[i]), ps), ii_f(0.0, xs, (y[i], u[i]), ps))
 
     # SM right-hand side, both velocity sign sources, e = 0 included (sign(0) = 0)

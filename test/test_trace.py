@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from rosmotor import config
-from rosmotor.core import reference as reference_mod
+from rosmotor.core import profiles
 from rosmotor.core.loop import compiled, plant_step
 from rosmotor.core.noise import Noise
 from rosmotor.observers import registry
@@ -144,12 +144,12 @@ def test_simulate_reports_the_trace_tick_by_tick():
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize('profile', [
-    reference_mod.paper, reference_mod.make('sines', 0.5, [0.3, 0.2], [0.7, 2.1]),
-    reference_mod.make('constant', 0.25)], ids=['paper', 'sines', 'constant'])
+    profiles.paper, profiles.make('sines', 0.5, [0.3, 0.2], [0.7, 2.1]),
+    profiles.make('constant', 0.25)], ids=['paper', 'sines', 'constant'])
 def test_profiles_over_arrays_equal_their_calls(profile):
     """The compiled evaluation gives each time's call, float for float (steps and ramp too)."""
     t = np.arange(120000) * 1e-3
-    r, dr, ddr = reference_mod.evaluate(profile, t)
+    r, dr, ddr = profiles.evaluate(profile, t)
     want = [profile(k * 1e-3) for k in range(len(t))]
     assert list(zip(r.tolist(), dr.tolist(), ddr.tolist())) == want
 

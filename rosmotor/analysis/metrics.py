@@ -18,7 +18,7 @@ from typing import Optional
 
 import numpy as np
 
-from rosmotor.core import reference as reference_mod
+from rosmotor.core import profiles
 from rosmotor.core.loop import control_over, ESTIMATE
 from rosmotor.core.models import ControlParams
 from rosmotor.observers import registry
@@ -233,9 +233,9 @@ class RunData:
         cfg = self.config
         ctl = cfg['controller']
         if ddr is None:
-            profile = reference_mod.make(ctl['reference'], ctl['reference_value'],
-                                         ctl['sines_amplitudes'], ctl['sines_frequencies'])
-            ddr = reference_mod.evaluate(profile, self.t)[2]
+            profile = profiles.make(ctl['reference'], ctl['reference_value'],
+                                    ctl['sines_amplitudes'], ctl['sines_frequencies'])
+            ddr = profiles.evaluate(profile, self.t)[2]
         self.ddr = ddr
         p = cfg['plant']
         self.theta = (float(p['theta1']), float(p['theta2']))

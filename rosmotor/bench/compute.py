@@ -223,9 +223,9 @@ def python_control(duration):
     import control as ct
     import numpy as np
 
-    from rosmotor.core import reference as reference_mod
+    from rosmotor.core import profiles
     from rosmotor.core.models import control as control_law
-    from rosmotor.core.models import ControlParams, ii_f, ii_output, IIParams
+    from rosmotor.core.models import ControlParams, ii_f, ii_velocity_and_parameters, IIParams
     from rosmotor.core.models import plant_f, PlantParams
     from rosmotor.sim.reference import run_to_bag
     cfg = _ii_scenario(duration)
@@ -233,12 +233,12 @@ def python_control(duration):
     pp = PlantParams(pc['theta1'], pc['theta2'], pc['vartheta'])
     ip = IIParams(oc['k1'], oc['vartheta'])
     cp = ControlParams(cc['alpha1'], cc['alpha2'], cc['vartheta'])
-    profile = reference_mod.make(cc['reference'], cc['reference_value'],
-                                 cc['sines_amplitudes'], cc['sines_frequencies'])
+    profile = profiles.make(cc['reference'], cc['reference_value'],
+                            cc['sines_amplitudes'], cc['sines_frequencies'])
 
     def closed_loop(t, x, u_in, params):
         y = x[0]
-        xh2, th1, th2 = ii_output(x[2:], y, ip)
+        xh2, th1, th2 = ii_velocity_and_parameters(x[2:], y, ip)
         r, dr, ddr = profile(t)
         u = control_law(y, xh2, th1, th2, r, dr, ddr, cp)
         return plant_f(t, x[:2], (u,), pp) + ii_f(t, x[2:], (y, u), ip)

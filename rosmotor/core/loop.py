@@ -16,7 +16,7 @@ from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from rosmotor.core import reference as reference_mod
+from rosmotor.core import profiles
 from rosmotor.core.integrate import rk4_of
 from rosmotor.core.jit import Compiled, distinct, jitable, jitable_inline, type_of
 from rosmotor.core.models import control, ControlParams, plant_f, PlantParams
@@ -367,8 +367,8 @@ class Controller:
         self.active = c['active_observer']
         self.pending: Optional[str] = None
         self.schedule = [(float(t), str(name)) for t, name in schedule]
-        self.profile = reference_mod.make(c['reference'], c['reference_value'],
-                                          c['sines_amplitudes'], c['sines_frequencies'])
+        self.profile = profiles.make(c['reference'], c['reference_value'],
+                                     c['sines_amplitudes'], c['sines_frequencies'])
         # In Python: a call of the compiled law costs as much (about 1.3 us), and the
         # controller's process then never loads numba (about 120 MB of memory).
         self._law = control

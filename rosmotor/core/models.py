@@ -65,7 +65,7 @@ class IIParams(NamedTuple):
 
 
 @jitable
-def ii_output(x: Any, y: float, p: IIParams) -> Tuple[float, float, float]:
+def ii_velocity_and_parameters(x: Any, y: float, p: IIParams) -> Tuple[float, float, float]:
     """
     I&I output map: ``(xh2, th1, th2)`` from the state and the measurement y.
 
@@ -81,9 +81,10 @@ def ii_output(x: Any, y: float, p: IIParams) -> Tuple[float, float, float]:
 @jitable
 def ii_estimate(x: Any, y: float, p: IIParams) -> Tuple[float, float, float, float]:
     """
-    The I&I estimate ``(xh1, xh2, th1, th2)`` at t_k: xh1 = y, the rest by :func:`ii_output`.
+    The I&I estimate ``(xh1, xh2, th1, th2)`` at t_k: xh1 = y, the rest by
+    :func:`ii_velocity_and_parameters`.
     """
-    xh2, th1, th2 = ii_output(x, y, p)
+    xh2, th1, th2 = ii_velocity_and_parameters(x, y, p)
     return y, xh2, th1, th2
 
 
@@ -93,7 +94,7 @@ def ii_f(t: float, x: Any, u: Tuple[float, float], p: IIParams) -> Tuple[float, 
     I&I adaptive observer (eq. iiobs), ``u = (y, torque)``.
     """
     k1, vt = p.k1, p.vartheta
-    xh2, th1, th2 = ii_output(x, u[0], p)
+    xh2, th1, th2 = ii_velocity_and_parameters(x, u[0], p)
     tz = math.tanh(vt * xh2)
     dx2I = -(th1 + k1) * xh2 - th2 * tz + u[1]
     g = vt / k1 * (dx2I + k1 * xh2)

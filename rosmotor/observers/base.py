@@ -5,8 +5,8 @@ A subclass of :class:`Observer` declares its parameters, its states and what it
 needs each tick, and gives SPEC section 3, step 2 as two plain functions over
 floats (``math``), which numba compiles where it can:
 
-- ``advance(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps)`` integrates the
-  state array ``x`` in place over [t0, t0 + dt] with y_{k-1}, u_{k-1} and the
+- ``advance_state(x, p, t0, y_prev, u_prev, x2_prev, dt, substeps)`` integrates
+  the state array ``x`` in place over [t0, t0 + dt] with y_{k-1}, u_{k-1} and the
   true x2(t_{k-1}) held (:func:`rosmotor.core.integrate.rk4_of` gives RK4);
 - ``output(k, x, p, y, est)`` writes ``(xh1, xh2, th1, th2)`` at t_k into
   ``est``, after its output map or measurement update with y_k (a filter
@@ -111,12 +111,12 @@ class Observer:
         and ``vartheta``, shared by the whole graph.
     states : tuple of str
         Names of its state variables (divergence messages name them).
-    advance, output : staticmethod
+    advance_state, output : staticmethod
         Its step, as the module docstring says.
     output_updates_state : bool
         Whether ``output`` changes the state (a filter's update).
     needs_true_state : bool
-        Whether ``advance`` needs the true x2(t_{k-1}); :meth:`uses_true_state`
+        Whether ``advance_state`` needs the true x2(t_{k-1}); :meth:`uses_true_state`
         may decide it from the configuration instead.
     order : int
         Where it comes in listings (rosmotor's own first).

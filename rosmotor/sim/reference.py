@@ -10,7 +10,7 @@ from typing import Any, NamedTuple, Tuple
 import numpy as np
 
 from rosmotor.config import parse_schedule, ticks
-from rosmotor.core import reference as reference_mod
+from rosmotor.core import profiles
 from rosmotor.core.jit import Compiled, jit_enabled, say
 from rosmotor.core.loop import (check_finite, Clock, compiled, Controller, DivergenceError,
                                 Plant, plant_step, run_of, tick_of)
@@ -264,7 +264,7 @@ def blocks(cfg, size, compiled=True):
     for k0 in range(0, n, max(1, int(size))):
         k1 = min(n, k0 + size)
         active, changed = _selections(ctl, k0, k1, observers)
-        refs = reference_mod.evaluate(ctl.profile, np.arange(k0, k1) * ctl.dt)
+        refs = profiles.evaluate(ctl.profile, np.arange(k0, k1) * ctl.dt)
         values, done, error = runner.step(k0, k1, active, refs)
         yield Trace(observers, done, values[:done], np.column_stack(refs)[:done],
                     active[:done], changed[:done], error, k0)
