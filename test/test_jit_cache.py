@@ -116,7 +116,7 @@ def test_an_edit_in_any_file_is_what_runs_next(tree, tmp_path):
     assert glob.glob(str(cache / 'jit' / '*' / '**' / '*.nbi'), recursive=True)
     _edit(tree / 'rosmotor' / 'core' / 'models.py', 'g = vt / k1 * (dx2I + k1 * xh2)',
           'g = 1.5 * vt / k1 * (dx2I + k1 * xh2)')
-    _edit(tree / 'rosmotor' / 'core' / 'reference.py', '-0.05, 0.0', '-0.5, 0.0')
+    _edit(tree / 'rosmotor' / 'core' / 'profiles.py', '-0.05, 0.0', '-0.5, 0.0')
     _edit(tree / 'hgplug.py', 'return 2.0 / eps', 'return 3.0 / eps')
     warm, _ = _run(tree, cache, tmp_path / 'c.npy')
     cold, _ = _run(tree, tmp_path / 'cold', tmp_path / 'd.npy')
