@@ -324,3 +324,21 @@ def test_importing_the_bag_writer_or_the_configuration_loads_no_plugin():
                        timeout=50)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines() == ['[]', "('ii_observer', 'sm_observer') True"]
+
+
+@pytest.mark.parametrize('text, hosts', [
+    ('10.0.0.2', ['10.0.0.2']), ('::1', ['::1']), ('desk', ['desk']),
+    ('fe80::2,robot.local', ['fe80::2', 'robot.local']),
+])
+def test_peers_are_ip_addresses_of_either_family_or_host_names(text, hosts):
+    from rosmotor.graph.domains import parse_peers
+    assert parse_peers(text) == hosts
+
+
+@pytest.mark.parametrize('text, bad', [('a b', "'a b'"), ('-x', "'-x'"), ('a..b', "'a..b'"),
+                                       ('desk,', 'an empty entry'), (':::', "':::'")])
+def test_a_peer_that_is_no_host_is_named(text, bad):
+    from rosmotor.graph.domains import parse_peers, PeerError
+    with pytest.raises(PeerError) as e:
+        parse_peers(text)
+    assert str(e.value).startswith('--peers %s: %s is not a host name or address' % (text, bad))

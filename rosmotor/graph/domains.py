@@ -6,6 +6,7 @@ A domain is held by an flock on ``$TMPDIR/rosmotor-domains/<id>.lock`` for the
 life of the holder, so two launches (or two test runs) never share one.
 """
 import fcntl
+import ipaddress
 import os
 import random
 import re
@@ -236,7 +237,17 @@ class PeerError(RosmotorError):
     """
 
 
-_HOST = re.compile(r'^[A-Za-z0-9]([A-Za-z0-9.:-]*[A-Za-z0-9])?$')
+# A host name: dot-separated labels of letters, digits and inner hyphens (RFC 1123).
+_HOST = re.compile(r'^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?'
+                   r'(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$')
+
+
+def _is_host(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)   # IPv4, or IPv6 (``::1``, ``fe80::2``)
+        return True
+    except ValueError:
+        return bool(_HOST.match(text))
 
 
 def parse_peers(text: str) -> list:
@@ -250,7 +261,7 @@ def parse_peers(text: str) -> list:
     """
     hosts = [h.strip() for h in text.split(',')]
     for h in hosts:
-        if not _HOST.match(h):
+        if not _is_host(h):
             raise PeerError('--peers %s: %s is not a host name or address (give HOST[,HOST...],'
                             ' e.g. --peers 192.168.1.20)' % (text, repr(h) if h else 'an empty '
                                                              'entry'))
