@@ -47,6 +47,22 @@ def last_line(p):
     return p.returncode, (lines[-1] if lines else ''), out + err
 
 
+def kill_left(*launchers):
+    """Kill what is left of the launchers (after a failed assertion)."""
+    for p in launchers:
+        if p is not None and p.poll() is None:
+            p.kill()
+
+
+def assert_whole_run(ends, ref, bag):
+    """Both sides ended well after 500 ticks, and the bag is the reference loop's."""
+    (ca, la, out_a), (cb, lb, out_b) = ends
+    assert (ca, cb) == (0, 0), out_a + out_b
+    assert lb == 'launch: the run ended on robot; last complete tick 499', out_b
+    assert la.endswith('holds 500 complete ticks'), out_a
+    assert_same_bag(ref, bag)
+
+
 def nodes_of(*launchers):
     """PIDs of the node processes the launchers started."""
     return [c for p in launchers for c in children(p.pid)]
@@ -96,15 +112,10 @@ def test_link_back_before_the_timeout_run_goes_on(hosts, reference, ros_env, tmp
                 wait_for_ticks(a, 500, timeout=1.5)
         finally:
             robot.link(True)
-        (ca, la, out_a), (cb, lb, out_b) = last_line(a), last_line(b)
+        ends = last_line(a), last_line(b)
     finally:
-        for p in (a, b):
-            if p.poll() is None:
-                p.kill()
-    assert (ca, cb) == (0, 0), out_a + out_b
-    assert lb == 'launch: the run ended on robot; last complete tick 499', out_b
-    assert la.endswith('holds 500 complete ticks'), out_a
-    assert_same_bag(reference, bag)
+        kill_left(a, b)
+    assert_whole_run(ends, reference, bag)
 
 
 @pytest.mark.timeout(150)
@@ -117,15 +128,10 @@ def test_a_swap_run_on_two_hosts_equals_the_reference(hosts, ros_env, tmp_path):
     a = start(robot, ROBOT, ros_env, swap + ['--composed'], bag)
     b = start(desk, DESK, ros_env, swap)
     try:
-        (ca, la, out_a), (cb, lb, out_b) = last_line(a), last_line(b)
+        ends = last_line(a), last_line(b)
     finally:
-        for p in (a, b):
-            if p.poll() is None:
-                p.kill()
-    assert (ca, cb) == (0, 0), out_a + out_b
-    assert la.endswith('holds 500 complete ticks'), out_a
-    assert lb == 'launch: the run ended on robot; last complete tick 499', out_b
-    assert_same_bag(ref, bag)
+        kill_left(a, b)
+    assert_whole_run(ends, ref, bag)
 
 
 @pytest.mark.timeout(150)
