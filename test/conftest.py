@@ -9,6 +9,7 @@ needs many runs first.
 """
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -126,6 +127,38 @@ def pytest_terminal_summary(terminalreporter, config):
     if warm is not None:
         terminalreporter.write_line('rosmotor: compiled cache warmed in %.1f s before the '
                                     'first test' % warm)
+
+
+def _sigint_masks():
+    # Whether this process ignores or blocks SIGINT, as the kernel has it (C code can set
+    # either without Python knowing); a child inherits both across exec.
+    bit = 1 << (int(signal.SIGINT) - 1)
+    out = {}
+    with open('/proc/self/status') as f:
+        for line in f:
+            key = line.split(':')[0]
+            if key in ('SigIgn', 'SigBlk'):
+                out[key] = bool(int(line.split()[1], 16) & bit)
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _sigint_as_it_was(request):
+    """
+    Every test starts with SIGINT heard, so that the commands it starts stop on Ctrl-C.
+
+    A test whose code leaves SIGINT ignored or blocked in this worker would otherwise pass
+    that on to every process the later tests start: it is restored, and the test is named.
+    """
+    yield
+    left = {k for k, v in _sigint_masks().items() if v}
+    handler = signal.getsignal(signal.SIGINT)
+    if left or handler is not signal.default_int_handler:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        import warnings
+        warnings.warn('%s left SIGINT %s in the worker; restored' % (
+            request.node.nodeid, ', '.join(sorted(left)) or 'handled by %r' % (handler,)))
 
 
 @pytest.fixture
