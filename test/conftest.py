@@ -61,7 +61,16 @@ def _warm():
     return os.environ.get('ROSMOTOR_TEST_WARMUP', '1') != '0'
 
 
+def _hear_sigint():
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def pytest_configure(config):
+    # The tests stop their commands with SIGINT, as a terminal's Ctrl-C: those must hear it
+    # even when the suite itself was started with SIGINT ignored (a shell's background job,
+    # nohup), which every child would inherit.
+    _hear_sigint()
     if _is_worker(config):
         # Each worker's own domain, for the rclpy of its own process and as the one that
         # the `domain` fixture never hands out; tests that start graphs lease further ones.
@@ -154,8 +163,7 @@ def _sigint_as_it_was(request):
     left = {k for k, v in _sigint_masks().items() if v}
     handler = signal.getsignal(signal.SIGINT)
     if left or handler is not signal.default_int_handler:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        _hear_sigint()
         import warnings
         warnings.warn('%s left SIGINT %s in the worker; restored' % (
             request.node.nodeid, ', '.join(sorted(left)) or 'handled by %r' % (handler,)))
