@@ -10,22 +10,17 @@ reports, after the first tenth of the run (start-up and discovery excluded).
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from typing import Dict, List, Sequence, Tuple
 
 from rosmotor.bench import procs
 from rosmotor.bench.netns import NetnsUnavailable, two_hosts
+from rosmotor.graph import processes
 
 ROBOT = 'sim_clock,plant,recorder'
 DESK = 'ii_observer,sm_observer,controller'
 RUN_TIMEOUT_S = 300.0
-
-
-def _exe() -> str:
-    exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
-    return exe if os.path.exists(exe) else (shutil.which('rosmotor') or exe)
 
 
 def _run(ps: Sequence['subprocess.Popen[str]'], what: str, n: int) -> float:
@@ -76,8 +71,8 @@ def measure(duration: float) -> Dict[str, object]:
     """
     from rosmotor import config as config_mod
     n = int(round(duration / config_mod.load()['sim_clock']['dt']))
-    base = [_exe(), 'launch', '--duration', '%g' % duration, '--quiet', '--observer',
-            'ii_observer']
+    base = [processes.rosmotor_exe(), 'launch', '--duration', '%g' % duration, '--quiet',
+            '--observer', 'ii_observer']
     out: Dict[str, object] = {'duration': duration}
     tmp = tempfile.mkdtemp(prefix='rosmotor-bench-')
     try:

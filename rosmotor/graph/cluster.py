@@ -422,10 +422,7 @@ def graph_run(name, cfg, composed, out_dir, probe=None, stop=None, topic=None):
             f.write(config_mod.to_params_yaml(cfg))
         bag = os.path.join(work, name)
         log = os.path.join(work, 'launch.log')
-        exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
-        if not os.path.exists(exe):
-            exe = shutil.which('rosmotor') or exe
-        cmd = [exe, 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
+        cmd = [processes.rosmotor_exe(), 'launch', '--config', cfg_file, '--bag', bag, '--quiet']
         if composed:
             cmd.append('--composed')
         report(0)

@@ -11,14 +11,24 @@ process started here is found again by its session id and ended before its
 starter returns, ``ros2 run`` grandchildren included.
 """
 import os
+import shutil
 import signal
 import subprocess
+import sys
 import time
 
 from rosmotor.nodes.env import die_with_parent, DIE_WITH_PARENT_ENV, prctl
 
 PR_SET_CHILD_SUBREAPER = 36
 POLL_S = 0.02
+
+
+def rosmotor_exe():
+    """
+    The ``rosmotor`` command of this environment (beside this Python), else the one on PATH.
+    """
+    exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
+    return exe if os.path.exists(exe) else (shutil.which('rosmotor') or exe)
 
 
 def become_subreaper():
