@@ -11,7 +11,7 @@ from typing import Any, Callable, Dict, Sequence, Tuple
 
 import numpy as np
 
-from rosmotor.core.jit import compiled_as, jitable, jitable_inline, stage_array
+from rosmotor.core.jit import compiled_as, jitable, stage_array
 
 _RK4: Dict[Callable, Callable] = {}
 
@@ -56,7 +56,7 @@ def rk4_of(f: Callable) -> Callable:
         return _RK4[f]
     jitable(f)
 
-    @jitable_inline
+    @jitable
     def rk4(t0: float, x: Any, u: Tuple[float, ...], p: Any, dt: float,
             substeps: int) -> None:
         h = dt / substeps

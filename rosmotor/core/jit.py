@@ -39,10 +39,11 @@ def jitable_inline(fn: Callable) -> Callable:
     :func:`jitable`, and compiled into the body of each compiled caller (numba's inlining).
 
     For the few functions whose call, with its arrays passed field by field and
-    their references counted, costs more than their body: RK4, an observer's step
-    and the chain of a tick's observers (together 8 % of a tick's instructions).
-    Each caller compiles longer: into an empty cache, the nodes' steps and the paper's
-    run take two to three times as long (BENCHMARKS.md).
+    their references counted, costs more than their body: an observer's step and the
+    chain of a tick's observers (3 % of the paper tick's instructions). Each caller
+    compiles longer, as numba types the body again at each call site. RK4 is not
+    inlined: that saved 0.2 % of a tick and cost a third of every cold compile
+    (BENCHMARKS.md).
     """
     return _mark(fn, 'always')
 
