@@ -6,7 +6,8 @@ the loop that every bag and graph run is compared with) is run on the paper
 scenario and on the sines reference, and every recorded series is recomputed
 here by code that shares nothing with rosmotor.core: the scenario, the
 references, the models, RK4, the noise draws and the control law are written
-out again below from the SPEC and config/paper.yaml.
+out again below from the SPEC and config/paper.yaml (and compiled by numba's njit
+from that source, so that the whole runs take seconds).
 
 What is compared, and why there:
 
@@ -107,6 +108,7 @@ sines      sin(w t) -> sin(t)                          W, U[sines-sm]
 """
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -144,7 +146,24 @@ RUNS = {
 
 
 # --- An independent implementation of SPEC sections 1-3 ------------------------------------
+#
+# Compiled by numba's njit from the source below (nothing of rosmotor.core is used): the
+# floats are those of the same code run by Python, and a 150 s run takes a fraction of a
+# second instead of half a minute. ``independent.py_func`` is the plain-Python function.
 
+_TH1, _TH2, _VT = PAPER['theta1'], PAPER['theta2'], PAPER['vartheta']
+_K1, _C1, _C2 = PAPER['k1'], PAPER['c1'], PAPER['c2']
+_TB1, _TB2 = PAPER['theta_bar']
+_A1, _A2 = PAPER['alpha1'], PAPER['alpha2']
+_DT, _N_SUB = PAPER['dt'], PAPER['substeps']
+_OFFSET, _AMPS, _FREQS = SINES['offset'], SINES['amplitudes'], SINES['frequencies']
+
+
+def _njit(fn):
+    return numba.njit(cache=False)(fn)
+
+
+@_njit
 def paper_reference(t):
     """
     SPEC section 2: ``(r, r', r'')`` of the paper's reference at time t.
@@ -158,12 +177,14 @@ def paper_reference(t):
     return 0.5, 0.0, 0.0
 
 
+@_njit
 def sines_reference(t):
     """
     ``r = offset + sum a sin(w t)`` with its first and second derivatives.
     """
-    r, dr, ddr = SINES['offset'], 0.0, 0.0
-    for a, w in zip(SINES['amplitudes'], SINES['frequencies']):
+    r, dr, ddr = _OFFSET, 0.0, 0.0
+    for i in range(len(_AMPS)):
+        a, w = _AMPS[i], _FREQS[i]
         r += a * math.sin(w * t)
         dr += a * w * math.cos(w * t)
         ddr += -a * w * w * math.sin(w * t)
@@ -171,52 +192,57 @@ def sines_reference(t):
 
 
 REFERENCES = {'paper': paper_reference, 'sines': sines_reference}
+#: The references by number, for the compiled loop.
+_REFERENCE_KIND = {'paper': 0, 'sines': 1}
 
 
+@_njit
 def _logcosh(z):
     a = abs(z)
     return a + math.log1p(math.exp(-2.0 * a)) - math.log(2.0)
 
 
+@_njit
 def _ii_map(x2i, t1i, t2i, y):
     """
     I&I output map: ``(xh2, th1, th2)``.
     """
-    k1, v = PAPER['k1'], PAPER['vartheta']
-    xh2 = x2i + k1 * y
-    return xh2, t1i - v / (2.0 * k1) * xh2 * xh2, t2i - _logcosh(v * xh2) / k1
+    xh2 = x2i + _K1 * y
+    return xh2, t1i - _VT / (2.0 * _K1) * xh2 * xh2, t2i - _logcosh(_VT * xh2) / _K1
 
 
+@_njit
+def _sm_f(xh1, xh2, d1, d2, g11, g12, g22, y, u, phi2):
+    e = y - xh1
+    sg = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
+    phi1 = -xh2
+    gp1 = g11 * phi1 + g12 * phi2
+    gp2 = g12 * phi1 + g22 * phi2
+    w = _C1 * sg - (phi1 * d1 + phi2 * d2)
+    return (xh2 + _C2 * math.sqrt(abs(e)) * sg, u + phi1 * _TB1 + phi2 * _TB2 + _C1 * sg,
+            gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
+
+
+@_njit
 def _sm_advance(s, y, u, x2):
     """
     The SM observer state ``(xh1, xh2, d1, d2, G11, G12, G22)`` over one tick, inputs held.
     """
-    c1, c2, v = PAPER['c1'], PAPER['c2'], PAPER['vartheta']
-    tb1, tb2 = PAPER['theta_bar']
-    phi2 = -math.tanh(v * x2)       # the true-velocity sign source (paper, comment C1)
-    sqrt = math.sqrt
-
-    def f(xh1, xh2, d1, d2, g11, g12, g22):
-        e = y - xh1
-        sg = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
-        phi1 = -xh2
-        gp1 = g11 * phi1 + g12 * phi2
-        gp2 = g12 * phi1 + g22 * phi2
-        w = c1 * sg - (phi1 * d1 + phi2 * d2)
-        return (xh2 + c2 * sqrt(abs(e)) * sg, u + phi1 * tb1 + phi2 * tb2 + c1 * sg,
-                gp1 * w, gp2 * w, -gp1 * gp1, -gp1 * gp2, -gp2 * gp2)
-
-    h = PAPER['dt'] / PAPER['substeps']
+    phi2 = -math.tanh(_VT * x2)       # the true-velocity sign source (paper, comment C1)
+    h = _DT / _N_SUB
     h2, h6 = 0.5 * h, h / 6.0
     x0, x1, x2_, x3, x4, x5, x6 = s
-    for _ in range(PAPER['substeps']):
-        a0, a1, a2, a3, a4, a5, a6 = f(x0, x1, x2_, x3, x4, x5, x6)
-        b0, b1, b2, b3, b4, b5, b6 = f(x0 + h2 * a0, x1 + h2 * a1, x2_ + h2 * a2, x3 + h2 * a3,
-                                       x4 + h2 * a4, x5 + h2 * a5, x6 + h2 * a6)
-        c0, c1_, c2_, c3, c4, c5, c6 = f(x0 + h2 * b0, x1 + h2 * b1, x2_ + h2 * b2,
-                                         x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5, x6 + h2 * b6)
-        d0, d1, d2, d3, d4, d5, d6 = f(x0 + h * c0, x1 + h * c1_, x2_ + h * c2_, x3 + h * c3,
-                                       x4 + h * c4, x5 + h * c5, x6 + h * c6)
+    for _ in range(_N_SUB):
+        a0, a1, a2, a3, a4, a5, a6 = _sm_f(x0, x1, x2_, x3, x4, x5, x6, y, u, phi2)
+        b0, b1, b2, b3, b4, b5, b6 = _sm_f(x0 + h2 * a0, x1 + h2 * a1, x2_ + h2 * a2,
+                                           x3 + h2 * a3, x4 + h2 * a4, x5 + h2 * a5,
+                                           x6 + h2 * a6, y, u, phi2)
+        c0, c1_, c2_, c3, c4, c5, c6 = _sm_f(x0 + h2 * b0, x1 + h2 * b1, x2_ + h2 * b2,
+                                             x3 + h2 * b3, x4 + h2 * b4, x5 + h2 * b5,
+                                             x6 + h2 * b6, y, u, phi2)
+        d0, d1, d2, d3, d4, d5, d6 = _sm_f(x0 + h * c0, x1 + h * c1_, x2_ + h * c2_,
+                                           x3 + h * c3, x4 + h * c4, x5 + h * c5, x6 + h * c6,
+                                           y, u, phi2)
         x0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
         x1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1_ + d1)
         x2_ = x2_ + h6 * (a2 + 2.0 * b2 + 2.0 * c2_ + d2)
@@ -228,65 +254,93 @@ def _sm_advance(s, y, u, x2):
 
 
 def _sm_initial():
-    tb1, tb2 = PAPER['theta_bar']
     th0, g0 = PAPER['theta_hat_0'], PAPER['gamma_0']
-    return PAPER['xh1_0'], PAPER['xh2_0'], th0[0] - tb1, th0[1] - tb2, g0[0], 0.0, g0[1]
+    return (float(PAPER['xh1_0']), float(PAPER['xh2_0']), th0[0] - _TB1, th0[1] - _TB2,
+            float(g0[0]), 0.0, float(g0[1]))
 
 
+@_njit
+def _plant_f(w, u):
+    return -_TH1 * w - _TH2 * math.tanh(_VT * w) + u
+
+
+@_njit
 def _plant_advance(x1, x2, u):
     """
     The plant over one tick with u held: ``substeps`` RK4 steps, written out.
     """
-    th1, th2, v = PAPER['theta1'], PAPER['theta2'], PAPER['vartheta']
-    tanh = math.tanh
-    h = PAPER['dt'] / PAPER['substeps']
-    for _ in range(PAPER['substeps']):
-        fa = -th1 * x2 - th2 * tanh(v * x2) + u
+    h = _DT / _N_SUB
+    for _ in range(_N_SUB):
+        fa = _plant_f(x2, u)
         wb = x2 + 0.5 * h * fa
-        fb = -th1 * wb - th2 * tanh(v * wb) + u
+        fb = _plant_f(wb, u)
         wc = x2 + 0.5 * h * fb
-        fc = -th1 * wc - th2 * tanh(v * wc) + u
+        fc = _plant_f(wc, u)
         wd = x2 + h * fc
-        fd = -th1 * wd - th2 * tanh(v * wd) + u
+        fd = _plant_f(wd, u)
         x1 = x1 + h / 6.0 * (x2 + 2.0 * wb + 2.0 * wc + wd)
         x2 = x2 + h / 6.0 * (fa + 2.0 * fb + 2.0 * fc + fd)
     return x1, x2
 
 
+@_njit
+def _ii_f(a, b, c, y, u):
+    xh2, th1, th2 = _ii_map(a, b, c, y)
+    tz = math.tanh(_VT * xh2)
+    dx2i = -(th1 + _K1) * xh2 - th2 * tz + u
+    g = _VT / _K1 * (dx2i + _K1 * xh2)
+    return dx2i, g * xh2, g * tz
+
+
+@_njit
 def _ii_advance(s, y, u):
     """
     The I&I observer state ``(x2I, theta1I, theta2I)`` over one tick, y and u held.
     """
-    k1, v = PAPER['k1'], PAPER['vartheta']
-
-    def f(a, b, c):
-        xh2, th1, th2 = _ii_map(a, b, c, y)
-        tz = math.tanh(v * xh2)
-        dx2i = -(th1 + k1) * xh2 - th2 * tz + u
-        g = v / k1 * (dx2i + k1 * xh2)
-        return dx2i, g * xh2, g * tz
-
-    h = PAPER['dt'] / PAPER['substeps']
+    h = _DT / _N_SUB
     h2, h6 = 0.5 * h, h / 6.0
     x0, x1, x2 = s
-    for _ in range(PAPER['substeps']):
-        a0, a1, a2 = f(x0, x1, x2)
-        b0, b1, b2 = f(x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2)
-        c0, c1, c2 = f(x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2)
-        d0, d1, d2 = f(x0 + h * c0, x1 + h * c1, x2 + h * c2)
+    for _ in range(_N_SUB):
+        a0, a1, a2 = _ii_f(x0, x1, x2, y, u)
+        b0, b1, b2 = _ii_f(x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, y, u)
+        c0, c1, c2 = _ii_f(x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, y, u)
+        d0, d1, d2 = _ii_f(x0 + h * c0, x1 + h * c1, x2 + h * c2, y, u)
         x0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
         x1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
         x2 = x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
     return x0, x1, x2
 
 
+@_njit
 def _control(y, xh2, th1, th2, r, dr, ddr):
     """
     SPEC section 1, the certainty-equivalent law, e1 = y - r.
     """
-    v = PAPER['vartheta']
-    return (th1 * xh2 + th2 * math.tanh(v * xh2) + ddr - PAPER['alpha1'] * (y - r)
-            - PAPER['alpha2'] * (xh2 - dr))
+    return (th1 * xh2 + th2 * math.tanh(_VT * xh2) + ddr - _A1 * (y - r)
+            - _A2 * (xh2 - dr))
+
+
+@_njit
+def _loop(kind, draws, ii_active, noise, x1, x2, sm, out):
+    # The closed loop over len(draws) ticks into out (COLUMNS); see independent_loop.
+    ii = (0.0, 0.0, 0.0)
+    u = y_prev = x2_prev = 0.0
+    for k in range(len(draws)):
+        if k:
+            x1, x2 = _plant_advance(x1, x2, u)
+            ii = _ii_advance(ii, y_prev, u)
+            sm = _sm_advance(sm, y_prev, u, x2_prev)
+        y = x1 + noise * x1 * draws[k]
+        iie = _ii_map(ii[0], ii[1], ii[2], y)
+        sme = (sm[1], sm[2] + _TB1, sm[3] + _TB2)
+        t = k * _DT
+        r, dr, ddr = paper_reference(t) if kind == 0 else sines_reference(t)
+        e = iie if ii_active else sme
+        u = _control(y, e[0], e[1], e[2], r, dr, ddr)
+        row = (y, x1, x2, u, r, dr, iie[0], iie[1], iie[2], sm[0], sme[0], sme[1], sme[2])
+        for c in range(13):
+            out[k, c] = row[c]
+        y_prev, x2_prev = y, x2
 
 
 def independent_loop(reference, n, active, noise):
@@ -295,8 +349,8 @@ def independent_loop(reference, n, active, noise):
 
     Parameters
     ----------
-    reference : callable
-        ``t -> (r, r', r'')``.
+    reference : str
+        ``'paper'`` or ``'sines'`` (:data:`REFERENCES`).
     n : int
         Number of ticks.
     active : str
@@ -310,39 +364,28 @@ def independent_loop(reference, n, active, noise):
         Shape ``(n, len(COLUMNS))``, one column per name of COLUMNS.
     """
     rng = np.random.default_rng(PAPER['seed'])
-    draws = [rng.uniform(-1.0, 1.0) for _ in range(n)]
-    tb1, tb2 = PAPER['theta_bar']
-    x1, x2 = PAPER['x1_0'], PAPER['x2_0']
-    ii = (0.0, 0.0, 0.0)
-    sm = _sm_initial()
+    draws = np.array([rng.uniform(-1.0, 1.0) for _ in range(n)])
     out = np.empty((n, len(COLUMNS)))
-    u = y_prev = x2_prev = None
-    for k in range(n):
-        if k:
-            x1, x2 = _plant_advance(x1, x2, u)
-            ii = _ii_advance(ii, y_prev, u)
-            sm = _sm_advance(sm, y_prev, u, x2_prev)
-        y = x1 + noise * x1 * draws[k]
-        iie = _ii_map(ii[0], ii[1], ii[2], y)
-        sme = (sm[1], sm[2] + tb1, sm[3] + tb2)
-        r, dr, ddr = reference(k * PAPER['dt'])
-        u = _control(y, *(iie if active == 'ii_observer' else sme), r, dr, ddr)
-        out[k] = (y, x1, x2, u, r, dr) + iie + (sm[0],) + sme
-        y_prev, x2_prev = y, x2
+    _loop(_REFERENCE_KIND[reference], draws, active == 'ii_observer', float(noise),
+          float(PAPER['x1_0']), float(PAPER['x2_0']), _sm_initial(), out)
     return out
+
+
+@_njit
+def _sm_open_loop(y, u, x2, s, out):
+    for k in range(len(y)):
+        if k:
+            s = _sm_advance(s, y[k - 1], u[k - 1], x2[k - 1])
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = s[0], s[1], s[2] + _TB1, s[3] + _TB2
 
 
 def independent_sm_open_loop(y, u, x2):
     """
     The SM observer alone, driven by recorded y_k, u_k, x2(t_k): ``(xh1, xh2, th1, th2)``.
     """
-    tb1, tb2 = PAPER['theta_bar']
-    s = _sm_initial()
     out = np.empty((len(y), 4))
-    for k in range(len(y)):
-        if k:
-            s = _sm_advance(s, y[k - 1], u[k - 1], x2[k - 1])
-        out[k] = s[0], s[1], s[2] + tb1, s[3] + tb2
+    _sm_open_loop(np.asarray(y, dtype=float), np.asarray(u, dtype=float),
+                  np.asarray(x2, dtype=float), _sm_initial(), out)
     return out
 
 
@@ -396,7 +439,7 @@ def independent():
     def get(name):
         if name not in cache:
             reference, duration, active, noise = RUNS[name]
-            cache[name] = independent_loop(REFERENCES[reference],
+            cache[name] = independent_loop(reference,
                                            int(round(duration / PAPER['dt'])), active, noise)
         return cache[name]
     return get
