@@ -152,6 +152,27 @@ def _plot(ax, t, v, **kw):
     ax.plot(tt, vv, linewidth=0.8, **kw)
 
 
+#: Margins [in] around the axes of a PNG: room for the tick labels, an axis label, the titles.
+MARGIN_IN = {'left': 0.75, 'ylabel': 0.3, 'right': 0.2, 'bottom': 0.55, 'gap': 0.85,
+             'top': 0.3, 'title_line': 0.2}
+
+
+def _layout(fig, axes, title):
+    # Fixed margins in inches instead of tight_layout, which drew every figure once more
+    # to measure its texts (a third of a PNG's time); tick labels stay short (matplotlib
+    # moves a common factor into the axis' offset text).
+    w, h = fig.get_size_inches()
+    m = MARGIN_IN
+    ylabel = m['ylabel'] if any(ax.get_ylabel() for ax in axes) else 0.0
+    left, right = (m['left'] + ylabel) / w, 1.0 - m['right'] / w
+    top = 1.0 - (m['top'] + m['title_line'] * (title.count('\n') + 1)) / h
+    n = len(axes)
+    gap = m['gap'] + ylabel
+    width = (right - left) * w - gap * (n - 1)
+    fig.subplots_adjust(left=left, right=right, bottom=m['bottom'] / h, top=top,
+                        wspace=gap * n / width if n > 1 else 0.2)
+
+
 def _finish(fig, axes, path, title, xlabel='t [s]'):
     for ax in axes:
         ax.grid(True, alpha=0.3)
@@ -160,7 +181,7 @@ def _finish(fig, axes, path, title, xlabel='t [s]'):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc='best', fontsize=8)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    _layout(fig, axes, title)
     import matplotlib.pyplot as plt
     try:
         fig.savefig(path, dpi=90)
