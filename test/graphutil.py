@@ -161,6 +161,18 @@ def scalar_rows(cfg):
     return np.array(rows)
 
 
+def simulated_run(cfg, label):
+    """
+    The :class:`~rosmotor.analysis.metrics.RunData` of the reference loop's run of ``cfg``.
+    """
+    from rosmotor.analysis.metrics import RunData
+    from rosmotor.sim.reference import trace
+    tr = trace(cfg)
+    if tr.error is not None:
+        raise tr.error
+    return RunData.from_trace(cfg, tr, label)
+
+
 def mounted_tmpfs(path, size):
     """
     A real tmpfs of ``size`` (mount's ``size=``, as ``1m``) at ``path``, for a fixture.

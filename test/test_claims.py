@@ -13,8 +13,9 @@ import multiprocessing
 import numpy as np
 import pytest
 
+from graphutil import simulated_run
 from rosmotor.analysis import claims
-from rosmotor.analysis.metrics import run_metrics, RunData
+from rosmotor.analysis.metrics import run_metrics
 from rosmotor.analysis.report import paper_configs
 
 pytestmark = pytest.mark.slow
@@ -22,7 +23,7 @@ pytestmark = pytest.mark.slow
 
 def _run(item):
     name, cfg = item
-    run = RunData.from_simulation(cfg, name)
+    run = simulated_run(cfg, name)
     m = run_metrics(run)
     w = run.t >= m['window_start']
     # Measurement noise actually added, for the feed-through bound of the I&I estimate.

@@ -98,15 +98,15 @@ def test_plant_component_is_rk4_of_the_model():
     """
     c = dict(config.load()['plant'], theta2=0.0)
     plant = Plant(c)
-    assert plant.measure() == c['x1_0']
+    assert plant.step(0, 0.0) == c['x1_0']
     u = 0.3
-    for _ in range(5):
-        plant.advance(u)
+    for k in range(1, 6):
+        y = plant.step(k, u)
     exact = linear_plant_exact(5 * c['dt'], c['x1_0'], c['x2_0'], c['theta1'], u)
     assert plant.k == 5
     assert abs(plant.x[0] - exact[0]) < 1e-13
     assert abs(plant.x[1] - exact[1]) < 1e-13
-    assert plant.measure() == plant.x[0]
+    assert y == plant.x[0]
 
 
 # --- The I&I identities in continuous time ---------------------------------------------------
@@ -172,14 +172,11 @@ def test_sm_gamma_stays_symmetric_positive_definite(noise):
     sm = registry.make('sm_observer', cfg['sm_observer'])
     ctl = Controller(cfg['controller'])
     g0 = max(cfg['sm_observer']['gamma_0'])
-    u = y_prev = x2_prev = None
+    u = y_prev = x2_prev = 0.0
     lam_min = []
     for k in range(config.ticks(cfg)):
-        if k:
-            plant.advance(u)
-            sm.advance(y_prev, u, x2_prev)
-        y = plant.measure()
-        est = sm.estimate(y)
+        y = plant.step(k, u)
+        est = sm.tick(k, y_prev, u, x2_prev, y)
         u = ctl.torque(k, y, est, ctl.reference(k))
         g11, g12, g22 = sm.x[4:7]
         lam = np.linalg.eigvalsh(np.array([[g11, g12], [g12, g22]]))

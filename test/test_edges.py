@@ -313,9 +313,10 @@ def short_paper_metrics():
     """
     Metrics of the paper's runs shortened to 2 s (reference loop).
     """
-    from rosmotor.analysis.metrics import run_metrics, RunData
+    from graphutil import simulated_run
+    from rosmotor.analysis.metrics import run_metrics
     from rosmotor.analysis.report import paper_configs
-    return [run_metrics(RunData.from_simulation(cfg, name))
+    return [run_metrics(simulated_run(cfg, name))
             for name, cfg in paper_configs(overrides=[('sim_clock.duration', 2.0)])]
 
 

@@ -84,9 +84,7 @@ def _run_component(y, u, c):
     o = EKFObserver(c)
     est, states = [], []
     for k in range(len(y)):
-        if k:
-            o.advance(y[k - 1], u[k - 1])
-        est.append(o.estimate(y[k]))
+        est.append(o.tick(k, y[k - 1] if k else 0.0, u[k - 1] if k else 0.0, None, y[k]))
         states.append(o.x)
     return np.array(est), np.array(states)
 
@@ -272,13 +270,10 @@ def _closed_loop(noise, duration, every=10):
     i, j = np.triu_indices(4)
     out = np.empty((n, 6))
     min_eig, max_cond = math.inf, 0.0
-    u = y_prev = None
+    u = y_prev = 0.0
     for k in range(n):
-        if k:
-            plant.advance(u)
-            obs.advance(y_prev, u)
-        y = plant.measure()
-        est = obs.estimate(y)
+        y = plant.step(k, u)
+        est = obs.tick(k, y_prev, u, None, y)
         ref = ctl.reference(k)
         u = ctl.torque(k, y, est, ref)
         out[k] = (plant.x[0], plant.x[1], est[1], est[2], est[3], ref[0])
@@ -358,28 +353,26 @@ def test_linear_case_is_the_closed_form_kalman_filter():
 
 
 @pytest.mark.timeout(30)
-def test_tick0_update_and_idempotent_estimate():
+def test_tick0_update_then_a_tick():
     y0, y1 = 0.1003, 0.1007
     c = _ekf_config(xh2_0=0.2, theta_hat_0=[0.3, 0.6])
     o = EKFObserver(c)
-    e = o.estimate(y0)
+    e = o.tick(0, 0.0, 0.0, None, y0)
     # Tick 0: prior (y0, xh2_0, theta_hat_0) with diag(p0), then the update with y0: zero
     # innovation, so the mean stays and only P11 shrinks to p0 r / (p0 + r).
     assert e == (y0, 0.2, 0.3, 0.6)
     assert math.isclose(o.x[4], SPEC_P0[0] * SPEC_R / (SPEC_P0[0] + SPEC_R), rel_tol=1e-12)
     assert o.x[5:] == (0.0, 0.0, 0.0, SPEC_P0[1], 0.0, 0.0, SPEC_P0[2], 0.0, SPEC_P0[3])
-    assert o.estimate(y0) == e
-    o.advance(y0, 0.5)
-    e1 = o.estimate(y1)
+    e1 = o.tick(1, y0, 0.5, None, y1)
     x1 = o.x
-    assert o.estimate(y1) == e1 and o.x == x1
-    # The same ticks without the repeated calls, and without calling estimate at tick 0.
+    # The same ticks in a fresh observer: the same numbers.
     o2 = EKFObserver(c)
-    o2.advance(y0, 0.5)
-    assert o2.estimate(y1) == e1 and o2.x == x1
-    # A different y at the same tick starts again from the prior.
-    assert o.estimate(y1 + 1e-4) != e1
-    assert o.estimate(y1) == e1
+    o2.tick(0, 0.0, 0.0, None, y0)
+    assert o2.tick(1, y0, 0.5, None, y1) == e1 and o2.x == x1
+    # Another y at tick 1 gives another estimate.
+    o3 = EKFObserver(c)
+    o3.tick(0, 0.0, 0.0, None, y0)
+    assert o3.tick(1, y0, 0.5, None, y1 + 1e-4) != e1
     # The predict moved x1 by about dt*xh2 and changed the covariance.
     assert abs(e1[0] - y0) > 0.0 and x1[4] != SPEC_P0[0]
 
@@ -387,15 +380,14 @@ def test_tick0_update_and_idempotent_estimate():
 @pytest.mark.timeout(30)
 def test_divergence_names_observer_and_tick():
     o = EKFObserver(_ekf_config())
-    o.estimate(0.1)
-    o.advance(0.1, 0.0)
+    o.tick(0, 0.0, 0.0, None, 0.1)
     with pytest.raises(DivergenceError) as info:
-        o.estimate(float('nan'))
+        o.tick(1, 0.1, 0.0, None, float('nan'))
     assert info.value.node == 'ekf_observer' and info.value.tick == 1
     o = EKFObserver(_ekf_config())
-    o.estimate(0.1)
+    o.tick(0, 0.0, 0.0, None, 0.1)
     with pytest.raises(DivergenceError) as info:
-        o.advance(0.1, float('inf'))
+        o.tick(1, 0.1, float('inf'), None, 0.1)
     assert info.value.tick == 1 and info.value.variable in EKFObserver.states
 
 
@@ -425,16 +417,15 @@ def test_parameters_declare_the_spec_defaults():
 @pytest.mark.timeout(30)
 def test_cost_per_tick():
     o = EKFObserver(_ekf_config())
-    o.estimate(1.0)
+    o.tick(0, 0.0, 0.0, None, 1.0)
     ys = [1.0 + 1e-5 * math.sin(k) for k in range(2001)]
     k = [0]
 
     def tick():
         i = k[0]
-        o.advance(ys[i], 0.1)
-        o.estimate(ys[i + 1])
+        o.tick(i + 1, ys[i], 0.1, None, ys[i + 1])
         k[0] = i + 1
 
     us = timeit.timeit(tick, number=2000) / 2000 * 1e6
-    print('\nEKF advance + estimate: %.1f us per tick' % us)
+    print('\nEKF tick: %.1f us per tick' % us)
     assert np.all(np.isfinite(o.x))

@@ -11,7 +11,7 @@ import os
 import numpy as np
 import pytest
 
-from graphutil import assert_same_bag, rosmotor, scalar_rows as _scalar
+from graphutil import assert_same_bag, rosmotor, scalar_rows as _scalar, simulated_run
 from rosmotor import config
 from rosmotor.analysis import sweep
 from rosmotor.observers import registry
@@ -80,7 +80,7 @@ def test_batch_metrics_are_those_of_the_runs_compared_one_by_one():
                                                                  (1, 'ekf_observer'))]
     res = simulate_batch(cfgs, record=SIGNALS, window_start=0.5)
     for i, cfg in enumerate(cfgs):
-        m = metrics.run_metrics(metrics.RunData.from_simulation(cfg, 'run'), window_start=0.5)
+        m = metrics.run_metrics(simulated_run(cfg, 'run'), window_start=0.5)
         for key in ('rms_tracking_error', 'rms_velocity_error', 'chattering'):
             assert res.metrics[key][i] == m[key], key
         for o in THREE:

@@ -116,29 +116,6 @@ class RunData:
                            % (path, type(e).__name__, e))
 
     @classmethod
-    def from_simulation(cls, cfg, label):
-        """
-        Run the reference loop on ``cfg`` (no bag) and keep its series.
-
-        Parameters
-        ----------
-        cfg : dict
-            A validated configuration.
-        label : str
-            Name of the run in tables and figures.
-
-        Returns
-        -------
-        RunData
-            The same series a bag of the run would give.
-        """
-        from rosmotor.sim.reference import trace
-        tr = trace(cfg)
-        if tr.error is not None:
-            raise tr.error
-        return cls.from_trace(cfg, tr, label)
-
-    @classmethod
     def from_trace(cls, cfg, tr, label, ticks=None):
         """
         The series of a :class:`rosmotor.sim.reference.Trace` of ``cfg``.

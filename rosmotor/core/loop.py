@@ -316,22 +316,6 @@ class Plant:
             check_finite('plant', k, ('y',), (y,), self.dt)
         return y
 
-    def advance(self, u_prev):
-        """
-        Integrate from t_{k} to t_{k+1} with the held torque; returns the new tick.
-        """
-        self._run(self.k + 1, u_prev, 0.0, 0.0)
-        self.k += 1
-        return self.k
-
-    def measure(self):
-        """
-        y_k (consumes the tick's noise draw); call once per tick.
-        """
-        y = self.noise.sample(float(self.state[0]))
-        check_finite('plant', self.k, ('y',), (y,), self.dt)
-        return y
-
     def step(self, k, u_prev):
         """
         Tick k (integrated from tick k - 1 with u_{k-1} held, for k > 0) and its y_k.

@@ -113,8 +113,6 @@ class Observer:
         Names of its state variables (divergence messages name them).
     advance_state, output : staticmethod
         Its step, as the module docstring says.
-    output_updates_state : bool
-        Whether ``output`` changes the state (a filter's update).
     needs_true_state : bool
         Whether ``advance_state`` needs the true x2(t_{k-1}); :meth:`uses_true_state`
         may decide it from the configuration instead.
@@ -133,7 +131,6 @@ class Observer:
     states: ClassVar[Tuple[str, ...]] = ()
     advance_state: ClassVar[Optional[Callable[..., None]]] = None
     output: ClassVar[Optional[Callable[..., None]]] = None
-    output_updates_state: ClassVar[bool] = False
     needs_true_state: ClassVar[bool] = False
     order: ClassVar[int] = 100
     #: Colour in figures (None: one of a palette).
@@ -154,8 +151,6 @@ class Observer:
             raise ObserverError('observer %s: initial() gives %d values for %d states'
                                 % (self.name, len(self.state), len(self.states)))
         self.est = np.zeros(4)
-        self._estimated: Optional[Tuple[int, float]] = None    # (tick, y) of the estimate
-        self._prior = self.state.copy()
         self._step: Any = None
 
     def params(self, c: Dict[str, Any]) -> Any:
@@ -203,7 +198,7 @@ class Observer:
     @property
     def x(self) -> Tuple[float, ...]:
         """
-        The state: the posterior of the current tick once estimated, else the prior.
+        The state after the last tick (a filter's posterior).
         """
         return tuple(self.state.tolist())
 
@@ -232,49 +227,14 @@ class Observer:
             return e
         return DivergenceError(self.name, k, names[0], float('nan'), self.dt)
 
-    def advance(self, y_prev: float, u_prev: float, x2_prev: Optional[float] = None) -> int:
-        """
-        Integrate over [t_{k-1}, t_k] with the held inputs; returns the new tick.
-
-        A filter first updates with y_{k-1} = ``y_prev`` unless :meth:`estimate`
-        has already done so at that tick.
-        """
-        if self.output_updates_state and self._estimated != (self.k, y_prev):
-            self.estimate(y_prev)
-        self._call(self.k + 1, y_prev, u_prev, x2_prev, 0.0, True, False)
-        self.k += 1
-        return self.k
-
-    def estimate(self, y: float) -> Tuple[float, float, float, float]:
-        """
-        ``(xh1, xh2, th1, th2)`` at the current tick, from the measurement y_k.
-
-        A second call at the same tick starts again from the same state, so
-        it returns the same numbers for the same y.
-        """
-        if self._estimated is not None and self._estimated[0] == self.k:
-            self.state[:] = self._prior
-        else:
-            self._prior[:] = self.state
-        self._call(self.k, 0.0, 0.0, None, y, False, True)
-        self._estimated = (self.k, y)
-        e = self.est.tolist()
-        return e[0], e[1], e[2], e[3]
-
     def tick(self, k: int, y_prev: float, u_prev: float, x2_prev: Optional[float],
              y: float) -> Tuple[float, float, float, float]:
         """
         Tick k in one call of the step: advance (k > 0), then the estimate with y_k.
+
+        Returns ``(xh1, xh2, th1, th2)`` at t_k.
         """
-        if self.output_updates_state:
-            # Two calls, so that a second estimate() starts from the prior.
-            self._call(k, y_prev, u_prev, x2_prev, 0.0, True, False)
-            self.k = k
-            self._estimated = None
-            return self.estimate(y)
         self._call(k, y_prev, u_prev, x2_prev, y, True, True)
-        self._prior[:] = self.state
         self.k = k
-        self._estimated = (k, y)
         e = self.est.tolist()
         return e[0], e[1], e[2], e[3]

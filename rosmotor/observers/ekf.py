@@ -17,9 +17,8 @@ class EKFObserver(Observer):
     """
     Extended Kalman filter observer; estimate = posterior (xh1, xh2, th1, th2).
 
-    ``x`` is ``(x1, x2, theta1, theta2, P11, ..., P44)``: the posterior of the
-    current tick once :meth:`estimate` has run, else the prior left by
-    :meth:`advance`. Before y_0 its x1 is NaN: SPEC takes it from y_0.
+    ``x`` is ``(x1, x2, theta1, theta2, P11, ..., P44)``: after a tick, its
+    posterior. Before y_0 its x1 is NaN: SPEC takes it from y_0.
 
     Tick 0, as SPEC section 1 reads: the prior is z = (y_0, xh2_0, theta_hat_0)
     with P = diag(p0), and the update of "every tick" applies to it too. Its
@@ -49,7 +48,6 @@ class EKFObserver(Observer):
     }
     advance_state = staticmethod(ekf_advance)
     output = staticmethod(ekf_output)
-    output_updates_state = True
     # Kept for readers of the component alone.
     NAMES = states
 
