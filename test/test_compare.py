@@ -250,15 +250,24 @@ def test_bad_bags_raise_bag_error(bad_bags, kind):
 
 
 @pytest.mark.timeout(300)
-def test_paper_report_with_reference_bags(tmp_path):
-    """The paper report records the six runs with the reference loop and checks the claims."""
-    from rosmotor.analysis.report import paper_report
+def test_paper_report_with_reference_bags(tmp_path, rosmotor_bin):
+    """
+    The paper report records the six runs with the reference loop and checks the claims.
+
+    Its runs are shorter than the paper's, so no claim is judged on them.
+    """
     out = tmp_path / 'paper'
-    path = paper_report(None, str(out), reference=True,
-                        overrides=[('sim_clock.duration', 3.0)], seeds=2, extras_duration=3.0)
-    assert path == str(out / 'report.md')
+    r = subprocess.run([rosmotor_bin, 'paper-report', '--reference', '--duration', '3',
+                        '--seeds', '2', '--extras-duration', '3', '--quiet', '--out', str(out)],
+                       capture_output=True, text=True, timeout=280)
+    assert r.returncode == 0, r.stderr
+    assert str(out / 'report.md') in r.stdout, r.stdout
     text = (out / 'report.md').read_text()
     assert "## The paper's claims (section 3.4)" in text
+    claims_part = text.split("## The paper's claims")[1].split('\n## ')[0]
+    assert '| holds |' not in claims_part and '**differs**' not in claims_part
+    assert claims_part.count('| not judged |') == 18
+    assert 'No claim is judged on these runs. 18 not judged' in claims_part
     assert '## Beyond the paper' in text and '## I&I vs SM vs EKF' in text
     assert '## The EKF against I&I and SM' in text
     assert sorted(os.listdir(out / 'bags')) == [

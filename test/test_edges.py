@@ -354,14 +354,3 @@ def test_a_claim_is_judged_when_its_own_runs_cover_the_window(short_paper_metric
     assert claims.summary(list(rows.values())).startswith(
         '%d of 9 claims hold on these runs. 9 not judged'
         % sum(rows[i]['holds'] for i in judged))
-
-
-@pytest.mark.timeout(600)
-def test_the_paper_report_of_short_runs_judges_no_claim(tmp_path, ros_env):
-    rosmotor(['paper-report', '--reference', '--duration', '2', '--no-extras', '--quiet',
-              '--out', str(tmp_path / 'r')], ros_env)
-    md = (tmp_path / 'r' / 'report.md').read_text()
-    claims_part = md.split("## The paper's claims")[1].split('\n## ')[0]
-    assert '| holds |' not in claims_part and '**differs**' not in claims_part
-    assert claims_part.count('| not judged |') == 18
-    assert 'No claim is judged on these runs. 18 not judged' in claims_part
