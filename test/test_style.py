@@ -19,9 +19,9 @@ def test_flake8_clean():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-#: The interface a plugin implements and calls, with the example plugin written on it.
-TYPED = ['rosmotor/observers/base.py', 'rosmotor/core/jit.py', 'rosmotor/core/integrate.py',
-         'rosmotor/core/models.py', 'rosmotor/core/ekf.py',
+#: The interface a plugin implements and calls (the whole core), with the example plugin
+#: written on it.
+TYPED = ['rosmotor/core', 'rosmotor/errors.py', 'rosmotor/observers/base.py',
          'examples/rosmotor_hg_observer/rosmotor_hg_observer/hg.py']
 
 

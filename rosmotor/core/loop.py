@@ -35,12 +35,13 @@ class DivergenceError(RosmotorError):
 
     exit_code = 3
 
-    def __init__(self, node, tick, variable, value, dt=None):
+    def __init__(self, node: str, tick: int, variable: str, value: float,
+                 dt: Optional[float] = None):
         super().__init__(node, tick, variable, value)
         self.node, self.tick, self.variable, self.value = node, tick, variable, value
         self.dt = dt
 
-    def describe(self, dt=None):
+    def describe(self, dt: Optional[float] = None) -> str:
         """
         Human-readable message with the simulated time of the tick.
         """
@@ -49,11 +50,12 @@ class DivergenceError(RosmotorError):
         return '%s diverged at tick %d%s: %s = %r' % (
             self.node, self.tick, when, self.variable, self.value)
 
-    def __str__(self):
+    def __str__(self) -> str:
         return self.describe()
 
 
-def check_finite(node, tick, names, values, dt=None):
+def check_finite(node: str, tick: int, names: Sequence[str], values: Sequence[float],
+                 dt: Optional[float] = None) -> None:
     """
     Raise :class:`DivergenceError` naming the first non-finite value of ``values``.
     """
@@ -71,24 +73,24 @@ class Clock:
     Tick arithmetic: t_k = k*dt, stamps in integer nanoseconds.
     """
 
-    def __init__(self, dt, duration):
+    def __init__(self, dt: float, duration: float):
         self.dt = dt
         self.dt_ns = int(round(dt * _NS))
         self.n = int(round(duration / dt))
 
-    def stamp(self, k):
+    def stamp(self, k: int) -> int:
         """
         Header stamp [ns] of tick k.
         """
         return k * self.dt_ns
 
-    def tick(self, stamp_ns):
+    def tick(self, stamp_ns: int) -> int:
         """
         Tick index of a stamp (stamps are whole multiples of dt).
         """
         return stamp_ns // self.dt_ns
 
-    def time(self, k):
+    def time(self, k: int) -> float:
         """
         t_k = k*dt, the time the models see.
         """
@@ -181,13 +183,15 @@ def _observers_of(steps: Sequence[Callable], i: int = 0) -> Callable:
     # parameters as a nested pair (p_i, (p_i+1, ...)): they differ in type.
     if i == len(steps):
         @jitable_inline
-        def none(k, xs, ps, ests, y_prev, u_prev, x2_prev, y, dt, substeps):
+        def none(k: int, xs: Any, ps: Any, ests: Any, y_prev: float, u_prev: float,
+                 x2_prev: float, y: float, dt: float, substeps: int) -> int:
             return -1
         return none
     step, rest = steps[i], _observers_of(steps, i + 1)
 
     @jitable_inline
-    def observers(k, xs, ps, ests, y_prev, u_prev, x2_prev, y, dt, substeps):
+    def observers(k: int, xs: Any, ps: Any, ests: Any, y_prev: float, u_prev: float,
+                  x2_prev: float, y: float, dt: float, substeps: int) -> int:
         code = step(k, xs[i], ps[0], y_prev, u_prev, x2_prev, y, dt, substeps, ests[i],
                     True, True)
         if code >= 0:
@@ -218,8 +222,9 @@ def tick_of(steps: Sequence[Callable], plant: Callable = plant_step,
     n = len(steps)
 
     @jitable
-    def tick(k, xp, pp, draw, a, kind, xs, ps, ests, held, act, r, dr, ddr, cp, dt, substeps,
-             row):
+    def tick(k: int, xp: Any, pp: PlantParams, draw: float, a: float, kind: int, xs: Any,
+             ps: Any, ests: Any, held: Any, act: int, r: float, dr: float, ddr: float,
+             cp: ControlParams, dt: float, substeps: int, row: Any) -> int:
         code, y = plant(k, xp, pp, held[0], draw, a, kind, dt, substeps)
         row[0] = y
         if code >= 0:
@@ -255,8 +260,9 @@ def run_of(steps: Sequence[Callable], plant: Callable = plant_step,
     """
     tick = tick_of(steps, plant, law)
 
-    def run(k0, k1, xp, pp, draws, a, kind, xs, ps, ests, held, active, r, dr, ddr, cp, dt,
-            substeps, out):
+    def run(k0: int, k1: int, xp: Any, pp: PlantParams, draws: Any, a: float, kind: int,
+            xs: Any, ps: Any, ests: Any, held: Any, active: Any, r: Any, dr: Any, ddr: Any,
+            cp: ControlParams, dt: float, substeps: int, out: Any) -> Tuple[int, int]:
         for k in range(k0, k1):
             j = k - k0
             code = tick(k, xp, pp, draws[j], a, kind, xs, ps, ests, held, active[j], r[j],
@@ -292,7 +298,7 @@ class Plant:
 
     NAMES = ('x1', 'x2')
 
-    def __init__(self, c):
+    def __init__(self, c: Dict[str, Any]):
         self.p = PlantParams(float(c['theta1']), float(c['theta2']), float(c['vartheta']))
         self.dt, self.substeps = float(c['dt']), int(c['substeps'])
         self.state = np.array([c['x1_0'], c['x2_0']], dtype=float)
@@ -301,13 +307,13 @@ class Plant:
         self._step = compiled(plant_step, 'the plant', self.p, fixed_types=True)
 
     @property
-    def x(self):
+    def x(self) -> Tuple[float, ...]:
         """
         ``(x1, x2)`` at the current tick.
         """
         return tuple(self.state.tolist())
 
-    def _run(self, k, u_prev, draw, a):
+    def _run(self, k: int, u_prev: float, draw: float, a: float) -> float:
         code, y = self._step(k, self.state, self.p, float(u_prev), draw, a, self.noise.kind,
                              self.dt, self.substeps)
         if code == 0:
@@ -316,7 +322,7 @@ class Plant:
             check_finite('plant', k, ('y',), (y,), self.dt)
         return y
 
-    def step(self, k, u_prev):
+    def step(self, k: int, u_prev: float) -> float:
         """
         Tick k (integrated from tick k - 1 with u_{k-1} held, for k > 0) and its y_k.
 
@@ -334,7 +340,8 @@ class Controller:
     A swap (scheduled or requested) takes effect at the next tick computed.
     """
 
-    def __init__(self, c, schedule=None):
+    def __init__(self, c: Dict[str, Any],
+                 schedule: Optional[Sequence[Tuple[float, str]]] = None):
         """
         ``c``: the controller's configuration; ``schedule``: its ``swap_schedule``
         parsed, ``[(t, observer), ...]`` (rosmotor.config.parse_schedule), which
@@ -357,20 +364,20 @@ class Controller:
         # controller's process then never loads numba (about 120 MB of memory).
         self._law = control
 
-    def request(self, observer):
+    def request(self, observer: str) -> None:
         """
         Ask for ``observer`` from the next tick on.
         """
         self.pending = observer
 
-    def _due(self, k):
+    def _due(self, k: int) -> int:
         t = k * self.dt
         n = 0
         while n < len(self.schedule) and self.schedule[n][0] <= t + 1e-12:
             n += 1
         return n
 
-    def peek(self, k):
+    def peek(self, k: int) -> str:
         """
         The observer tick k would use, without committing to it.
         """
@@ -379,7 +386,7 @@ class Controller:
         n = self._due(k)
         return self.schedule[n - 1][1] if n else self.active
 
-    def select(self, k):
+    def select(self, k: int) -> Tuple[str, bool]:
         """
         The observer used at tick k (applies due swaps); returns (name, changed).
         """
@@ -392,13 +399,14 @@ class Controller:
         self.active = new
         return new, changed
 
-    def reference(self, k):
+    def reference(self, k: int) -> Tuple[float, float, float]:
         """
         ``(r, dr, ddr)`` at t_k.
         """
         return self.profile(k * self.dt)
 
-    def torque(self, k, y, est, ref):
+    def torque(self, k: int, y: float, est: Sequence[float],
+               ref: Sequence[float]) -> float:
         """
         u_k from y_k, the active observer's estimate ``(xh1, xh2, th1, th2)`` and the reference.
         """
@@ -408,12 +416,14 @@ class Controller:
         return u
 
 
-def _control_each(x1, x2, theta1, theta2, r, dr, ddr, p, out):
+def _control_each(x1: Any, x2: Any, theta1: float, theta2: float, r: Any, dr: Any, ddr: Any,
+                  p: ControlParams, out: Any) -> None:
     for i in range(len(out)):
         out[i] = control(x1[i], x2[i], theta1, theta2, r[i], dr[i], ddr[i], p)
 
 
-def control_over(x1, x2, theta1, theta2, r, dr, ddr, p):
+def control_over(x1: Any, x2: Any, theta1: float, theta2: float, r: Any, dr: Any, ddr: Any,
+                 p: ControlParams) -> Any:
     """
     The control law at every element of the arrays (u*: the true states and parameters).
     """

@@ -5,6 +5,8 @@ One draw per tick, in tick order, from ``numpy.random.default_rng(seed)``.
 Draws are taken in blocks, which yields exactly the sequence of one-at-a-time
 draws (tested) at a fraction of the cost.
 """
+from typing import Any, List
+
 import numpy as np
 
 from rosmotor.core.jit import jitable
@@ -57,29 +59,29 @@ class Noise:
         Seed of ``numpy.random.default_rng``.
     """
 
-    def __init__(self, model, amplitude, seed):
+    def __init__(self, model: str, amplitude: float, seed: int):
         if model not in MODELS:
             raise ValueError('unknown noise model %r (%s)' % (model, ', '.join(MODELS)))
         self.model = model
         self.kind = MODELS.index(model)
         self.amplitude = float(amplitude)
         self._rng = np.random.default_rng(int(seed))
-        self._block = []
+        self._block: List[float] = []
         self._i = 0
         self._measure = MEASUREMENT[model]
 
-    def _take(self, n):
+    def _take(self, n: int) -> Any:
         # The generator's next n draws, as an array: how they are split into calls
         # changes no draw (each value consumes its own outputs of the bit generator).
         if self.model == 'paper':
             return self._rng.uniform(-1.0, 1.0, size=n)
         return self._rng.standard_normal(size=n)
 
-    def _refill(self):
+    def _refill(self) -> None:
         self._block = self._take(_BLOCK).tolist()
         self._i = 0
 
-    def draw(self):
+    def draw(self) -> float:
         """
         The next draw (the one :meth:`sample` would consume).
         """
@@ -91,13 +93,13 @@ class Noise:
 
     _draw = draw
 
-    def sample(self, x1):
+    def sample(self, x1: float) -> float:
         """
         Return the measurement y_k = x1 + n_k (consumes one draw).
         """
         return self._measure(x1, self.draw(), self.amplitude)
 
-    def draws(self, n):
+    def draws(self, n: int) -> Any:
         """
         The next ``n`` draws as an array (the ones ``n`` calls of :meth:`sample` consume).
         """

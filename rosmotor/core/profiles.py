@@ -5,7 +5,7 @@ Each profile maps a float time to ``(r, dr, ddr)``; :func:`evaluate` applies
 one to an array of times.
 """
 import math
-from typing import Any, Callable, Sequence, Tuple
+from typing import Any, Callable, Dict, Sequence, Tuple
 
 import numpy as np
 
@@ -101,7 +101,7 @@ def fill_sines(t: Any, out: Any, offset: float, amplitudes: Any, frequencies: An
         out[i, 0], out[i, 1], out[i, 2] = sum_of_sines(t[i], offset, amplitudes, frequencies)
 
 
-_FILL = {}
+_FILL: Dict[Callable, Compiled] = {}
 
 
 def evaluate(profile: Callable, t: Any) -> Tuple[Any, Any, Any]:

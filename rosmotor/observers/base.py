@@ -221,11 +221,12 @@ class Observer:
         The error for the step's ``code`` at tick k, naming the first non-finite value.
         """
         names, values = (ESTIMATE, self.est) if code == 2 else (self.states, self.state)
+        node = self.name or type(self).__name__     # unregistered: its class
         try:
-            check_finite(self.name, k, names, values.tolist(), self.dt)
+            check_finite(node, k, names, values.tolist(), self.dt)
         except DivergenceError as e:
             return e
-        return DivergenceError(self.name, k, names[0], float('nan'), self.dt)
+        return DivergenceError(node, k, names[0], float('nan'), self.dt)
 
     def tick(self, k: int, y_prev: float, u_prev: float, x2_prev: Optional[float],
              y: float) -> Tuple[float, float, float, float]:
