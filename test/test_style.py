@@ -19,14 +19,14 @@ def test_flake8_clean():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-#: The interface a plugin implements and calls (the whole core), with the example plugin
-#: written on it.
-TYPED = ['rosmotor/core', 'rosmotor/errors.py', 'rosmotor/observers/base.py',
+#: Checked with every function annotated: the core, the command line, and the interface a
+#: plugin implements and calls, with the example plugin written on it.
+TYPED = ['rosmotor/core', 'rosmotor/cli', 'rosmotor/errors.py', 'rosmotor/observers/base.py',
          'examples/rosmotor_hg_observer/rosmotor_hg_observer/hg.py']
 
 
 @pytest.mark.timeout(600)
-def test_mypy_on_the_plugin_interface():
+def test_mypy_on_the_typed_modules():
     r = subprocess.run([sys.executable, '-m', 'mypy', '--follow-imports=silent',
                         '--ignore-missing-imports', '--no-incremental',
                         '--disallow-untyped-defs'] + TYPED,

@@ -1,13 +1,15 @@
 """
 ``rosmotor bag info``: what a bag holds, readable or damaged.
 """
+import argparse
 import os
 
+from rosmotor.cli.common import Subparsers
 from rosmotor.wire.bag import BagError, RUN_FILE
 from rosmotor.wire.baginfo import bag_info
 
 
-def _refuse_non_bag(path):
+def _refuse_non_bag(path: str) -> None:
     # What the readers say of such a directory points to ``bag info``: say here what it is.
     if not os.path.isdir(path):
         return
@@ -20,7 +22,7 @@ def _refuse_non_bag(path):
                        'whose recorder stopped before it began' % (path, what, RUN_FILE))
 
 
-def cmd_bag(args):
+def cmd_bag(args: argparse.Namespace) -> int:
     """
     ``rosmotor bag info BAG``.
     """
@@ -28,7 +30,7 @@ def cmd_bag(args):
     return bag_info(args.bag)
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``bag`` to the subcommand parsers ``sub``.
     """

@@ -4,14 +4,18 @@
 The bench writes measured numbers only; the prose of BENCHMARKS.md is written by
 hand from them.
 """
+import argparse
 import json
 import os
 import sys
+from typing import Optional
+
+from rosmotor.cli.common import Subparsers
 
 DEFAULT_OUT = 'bench-results.md'
 
 
-def cmd_bench(args):
+def cmd_bench(args: argparse.Namespace) -> int:
     """
     ``rosmotor bench [--quick] [--out FILE]``.
     """
@@ -27,7 +31,7 @@ def cmd_bench(args):
         ' --repeat %d' % args.repeat if args.repeat else '') + (
         ' --out %s' % args.out if args.out != DEFAULT_OUT else '')
 
-    def say(key, text):
+    def say(key: str, text: str) -> None:
         print('bench: %s' % text, flush=True)
     try:
         results = runner.run(plan, say)
@@ -46,7 +50,7 @@ def cmd_bench(args):
     return 0
 
 
-def _out_problem(path):
+def _out_problem(path: str) -> Optional[str]:
     # Why the report could not be written at ``path`` once measured, or None.
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
@@ -59,7 +63,7 @@ def _out_problem(path):
     return None
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``bench`` to the subcommand parsers ``sub``.
     """

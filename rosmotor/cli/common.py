@@ -1,12 +1,17 @@
 """
 What the commands share: the run flags, the run configuration, the usage error.
 """
+import argparse
 import os
 import re
 import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple, TypeAlias
 
 from rosmotor import config as config_mod
 from rosmotor.errors import RosmotorError
+
+#: The subcommand parsers each command module adds itself to (argparse's own type).
+Subparsers: TypeAlias = 'argparse._SubParsersAction[argparse.ArgumentParser]'
 
 
 class UsageError(RosmotorError):
@@ -15,7 +20,7 @@ class UsageError(RosmotorError):
     """
 
 
-def add_run_flags(p):
+def add_run_flags(p: argparse.ArgumentParser) -> None:
     """
     The flags shared by ``launch`` and ``reference`` (SPEC section 5).
     """
@@ -32,7 +37,8 @@ def add_run_flags(p):
                    help='set any node parameter (repeatable)')
 
 
-def run_config(args, base=None):
+def run_config(args: argparse.Namespace,
+               base: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """
     The validated configuration asked for by the run flags.
     """
@@ -49,7 +55,7 @@ def run_config(args, base=None):
     return config_mod.load(args.config, overrides, base=base)
 
 
-def default_bag(kind, cfg):
+def default_bag(kind: str, cfg: Dict[str, Any]) -> str:
     """
     A fresh bag path under ./bags named after the run.
     """
@@ -64,14 +70,14 @@ def default_bag(kind, cfg):
     return path
 
 
-def overrides(items):
+def overrides(items: Sequence[str]) -> List[Tuple[str, Any]]:
     """
     ``[('NODE.NAME', value), ...]`` from ``NODE.NAME=VALUE`` items.
     """
     return [config_mod.parse_override(p) for p in items]
 
 
-def check_jobs(value):
+def check_jobs(value: Optional[int]) -> int:
     """
     ``--jobs``: None or 0 when not given (the command's default), else at least 1.
     """
@@ -88,7 +94,7 @@ NEGATIVE_OK = ('--values',)
 _NEGATIVE = re.compile(r'^-(\d|\.\d|inf)')
 
 
-def join_negative_values(argv):
+def join_negative_values(argv: Sequence[str]) -> List[str]:
     """
     ``['--values', '-5,10']`` as ``['--values=-5,10']``, so argparse takes it as the value.
 

@@ -3,10 +3,13 @@
 
 matplotlib and the analysis modules are imported inside the handler only.
 """
+import argparse
 import os
 
+from rosmotor.cli.common import Subparsers
 
-def cmd_compare(args):
+
+def cmd_compare(args: argparse.Namespace) -> int:
     """
     ``rosmotor compare BAG... --out DIR``.
     """
@@ -25,7 +28,7 @@ def cmd_compare(args):
     return 0
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``compare`` to the subcommand parsers ``sub``.
     """

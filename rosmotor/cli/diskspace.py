@@ -9,6 +9,7 @@ one that passes may still meet a full disk, which stops it with one line and
 keeps every tick written.
 """
 import os
+from typing import Any, Dict, Sequence, Tuple
 
 from rosmotor.cli.common import UsageError
 from rosmotor.config import ticks
@@ -27,7 +28,7 @@ class NoRoom(UsageError):
     exit_code = EXIT_DISK
 
 
-def bag_bytes_at_least(cfg):
+def bag_bytes_at_least(cfg: Dict[str, Any]) -> int:
     """
     A lower bound of the size [bytes] of the bag of run ``cfg``.
     """
@@ -35,7 +36,7 @@ def bag_bytes_at_least(cfg):
     return ticks(cfg) * lockstep * INDEX_BYTES
 
 
-def _free_bytes(path):
+def _free_bytes(path: str) -> Tuple[int, str]:
     # The free space of the existing directory nearest to ``path``.
     d = os.path.dirname(os.path.abspath(path))
     while not os.path.isdir(d):
@@ -44,14 +45,15 @@ def _free_bytes(path):
     return st.f_bavail * st.f_frsize, d
 
 
-def _size(n):
-    for unit in ('bytes', 'kB', 'MB', 'GB', 'TB', 'PB'):
-        if n < 1000.0 or unit == 'PB':
+def _size(n: float) -> str:
+    for unit in ('bytes', 'kB', 'MB', 'GB', 'TB'):
+        if n < 1000.0:
             return ('%.0f %s' if unit == 'bytes' else '%.3g %s') % (n, unit)
         n /= 1000.0
+    return '%.3g PB' % n
 
 
-def check_room(runs):
+def check_room(runs: Sequence[Tuple[Dict[str, Any], str]]) -> None:
     """
     Refuse runs whose bags cannot fit together on the disk that is to hold them.
 
@@ -65,7 +67,7 @@ def check_room(runs):
     NoRoom
         Naming the duration, the least size of the bags and the free space.
     """
-    need = {}
+    need: Dict[str, Any] = {}
     for cfg, bag in runs:
         free, where = _free_bytes(bag)
         total, _, durations = need.get(where, (0, free, set()))

@@ -1,13 +1,15 @@
 """
 ``rosmotor grid FILE``: a list of graph runs, on a Dask cluster or a local pool, then the report.
 """
+import argparse
 import os
 import re
 import sys
 import time
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from rosmotor import config as config_mod
-from rosmotor.cli.common import check_jobs
+from rosmotor.cli.common import check_jobs, Subparsers
 from rosmotor.cli.diskspace import check_room
 from rosmotor.errors import RosmotorError
 
@@ -23,18 +25,18 @@ class GridError(RosmotorError):
     """
 
 
-def _where(path, i):
+def _where(path: str, i: int) -> str:
     return '%s: run %d' % (path, i + 1)
 
 
-def _number(path, i, key, value, kind):
+def _number(path: str, i: int, key: str, value: Any, kind: Callable[[Any], Any]) -> Any:
     if isinstance(value, bool) or not isinstance(value, (int, float) if kind is float else int):
         raise GridError('%s: %s must be %s, not %r' % (
             _where(path, i), key, 'a number' if kind is float else 'an integer', value))
     return kind(value)
 
 
-def run_name(i, cfg):
+def run_name(i: int, cfg: Dict[str, Any]) -> str:
     """
     The deterministic name of run ``i`` (from 0) when the grid file gives none.
 
@@ -45,7 +47,7 @@ def run_name(i, cfg):
                                        cfg['plant']['noise'], cfg['plant']['seed'])
 
 
-def load_grid(path, config=None):
+def load_grid(path: str, config: Optional[str] = None) -> List[Any]:
     """
     Read and validate a grid file: a YAML list of graph runs.
 
@@ -133,7 +135,7 @@ def load_grid(path, config=None):
     return runs
 
 
-def make_client(scheduler, jobs):
+def make_client(scheduler: Optional[str], jobs: int) -> Tuple[Any, str]:
     """
     A Dask client: of the scheduler at ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``), else
     of a local pool of ``jobs`` workers. Returns ``(client, where)``.
@@ -147,7 +149,7 @@ def make_client(scheduler, jobs):
     return cluster.local_client(jobs), 'a local pool of %d' % jobs
 
 
-def cmd_grid(args):
+def cmd_grid(args: argparse.Namespace) -> int:
     """
     ``rosmotor grid FILE --out DIR``.
     """
@@ -196,7 +198,7 @@ def cmd_grid(args):
     return 0
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``grid`` to the subcommand parsers ``sub``.
     """

@@ -1,11 +1,13 @@
 """
 ``rosmotor launch``: the node graph, one process per node (or composed), to a bag.
 """
+import argparse
 import os
 import signal
 import sys
+from typing import Any, Dict, Optional, Tuple
 
-from rosmotor.cli.common import add_run_flags, default_bag, run_config, UsageError
+from rosmotor.cli.common import add_run_flags, default_bag, run_config, Subparsers, UsageError
 from rosmotor.cli.diskspace import check_room
 from rosmotor.config import run_nodes
 from rosmotor.graph import processes
@@ -14,7 +16,7 @@ from rosmotor.nodes.live import summary_lines
 from rosmotor.wire.bag import bag_holds, failed_bag
 
 
-def cmd_launch(args):
+def cmd_launch(args: argparse.Namespace) -> int:
     """
     ``rosmotor launch``.
     """
@@ -41,6 +43,7 @@ def cmd_launch(args):
         raise
     if g.partial:
         return _end_part(g, code)
+    assert bag is not None      # a whole graph records: --bag, or the default bag
     observers = cfg['controller']['observers']
     # Read once: scanning an unclosed bag takes a while.
     holds = bag_holds(bag, observers) if os.path.isdir(bag) else None
@@ -73,7 +76,7 @@ def cmd_launch(args):
     return code
 
 
-def split_flags(args, cfg):
+def split_flags(args: argparse.Namespace, cfg: Dict[str, Any]) -> Tuple[Any, Any]:
     """
     ``(nodes, peers)`` of ``--nodes`` and ``--peers`` (None when not given), checked.
     """
@@ -104,7 +107,7 @@ def split_flags(args, cfg):
     return nodes, peers
 
 
-def _end_part(g, code):
+def _end_part(g: Graph, code: int) -> int:
     """
     The one line of a launch that ran part of the graph; returns the exit code.
     """
@@ -136,7 +139,7 @@ def _end_part(g, code):
     return code
 
 
-def parse_live(value):
+def parse_live(value: Optional[str]) -> Optional[Tuple[str, int]]:
     """
     ``(host, port)`` of ``--live``, or None without it.
     """
@@ -146,7 +149,7 @@ def parse_live(value):
     return parse_address(value)
 
 
-def add_live_flag(p):
+def add_live_flag(p: argparse.ArgumentParser) -> None:
     """
     ``--live [[HOST:]PORT]``: serve the run to Foxglove (launch and replay).
     """
@@ -158,7 +161,7 @@ def add_live_flag(p):
                    % (DEFAULT_HOST, DEFAULT_PORT))
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``launch`` to the subcommand parsers ``sub``.
     """

@@ -9,6 +9,7 @@ handlers only.
 import argparse
 import os
 import sys
+from typing import Optional, Sequence
 
 from rosmotor.cli import (bag, bench, common, compare, grid, launch, paper, paper_report,
                           param, reference, replay, sweep)
@@ -22,7 +23,7 @@ COMMANDS = (reference, launch, paper, param, bag, replay, compare, sweep, grid, 
 JOIN_USER_DOMAIN = ('launch', 'replay', 'param')
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """
     The argument parser of every subcommand.
     """
@@ -36,7 +37,7 @@ def build_parser():
     return p
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """
     Entry point of the ``rosmotor`` console script.
     """

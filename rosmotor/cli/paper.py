@@ -1,21 +1,24 @@
 """
 ``rosmotor paper``: the paper runs through the ROS 2 graph, then the report.
 """
+import argparse
 import functools
 import os
 import signal
 import sys
 import time
+from typing import Any, Dict, List, Sequence, Tuple
 
 from rosmotor import config as config_mod
 from rosmotor.analysis.report import PAPER_EXTRAS_DURATION, PAPER_SEEDS
+from rosmotor.cli.common import Subparsers
 from rosmotor.cli.diskspace import check_room
 from rosmotor.graph import domains, processes
 from rosmotor.graph.launch import LaunchError
 from rosmotor.progress import RunsProgress
 
 
-def cmd_paper(args):
+def cmd_paper(args: argparse.Namespace) -> int:
     """
     ``rosmotor paper``: the paper runs through the ROS 2 graph, then the report.
     """
@@ -57,7 +60,8 @@ def cmd_paper(args):
     return 0
 
 
-def _runs_on_cluster(client, address, runs, out, multi_process):
+def _runs_on_cluster(client: Any, address: str, runs: Sequence[Tuple[str, Dict[str, Any]]],
+                     out: str, multi_process: bool) -> List[str]:
     """
     The graph runs as tasks on the Dask cluster of ``client``; returns the bags.
     """
@@ -71,20 +75,21 @@ def _runs_on_cluster(client, address, runs, out, multi_process):
     return list(bags.values())
 
 
-def _runs_here(runs, out, args):
+def _runs_here(runs: Sequence[Tuple[str, Dict[str, Any]]], out: str,
+               args: argparse.Namespace) -> List[str]:
     """
     The graph runs on this machine, ``--jobs`` at a time; returns the bags.
     """
     exe = os.path.join(os.path.dirname(sys.executable), 'rosmotor')
     jobs = max(1, args.jobs or min(len(runs), os.cpu_count() or 1))
     pending = list(runs)
-    active = {}
+    active: Dict[str, Any] = {}
     bags, failed = [], []
     env = dict(os.environ)
     env.pop('ROS_DOMAIN_ID', None)  # each run leases a domain of its own
     show = RunsProgress(sys.stderr, 'paper')
     sizes = {name: (config_mod.ticks(cfg), cfg['sim_clock']['dt']) for name, cfg in runs}
-    seen = {}
+    seen: Dict[str, int] = {}
     try:
         while pending or active:
             while pending and len(active) < jobs:
@@ -122,7 +127,8 @@ def _runs_here(runs, out, args):
     return bags
 
 
-def _progress(active, sizes, seen):
+def _progress(active: Dict[str, Any], sizes: Dict[str, Tuple[Any, ...]],
+              seen: Dict[str, int]) -> List[Tuple[Any, ...]]:
     # Ticks recorded by each running launch, from the marker it keeps up to date (gone
     # once its run ends: the last value seen stays).
     done = {os.path.abspath(bag): ticks for _, _, bag, ticks in domains.active_runs()}
@@ -131,7 +137,7 @@ def _progress(active, sizes, seen):
     return [(name, seen[name]) + sizes[name] for name in active]
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``paper`` to the subcommand parsers ``sub``.
     """

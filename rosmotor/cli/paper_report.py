@@ -1,13 +1,14 @@
 """
 ``rosmotor paper-report``: the paper's report from bags or reference runs.
 """
+import argparse
 import os
 import sys
 
-from rosmotor.cli.common import overrides, UsageError
+from rosmotor.cli.common import overrides, Subparsers, UsageError
 
 
-def cmd_paper_report(args):
+def cmd_paper_report(args: argparse.Namespace) -> int:
     """
     ``rosmotor paper-report [BAG...] --out DIR``: the paper report.
     """
@@ -19,7 +20,7 @@ def cmd_paper_report(args):
     if args.duration is not None:
         over.append(('sim_clock.duration', args.duration))
 
-    def say(text):
+    def say(text: str) -> None:
         if not args.quiet:
             print('paper-report: %s' % text, file=sys.stderr)
 
@@ -31,7 +32,7 @@ def cmd_paper_report(args):
     return 0
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``paper-report`` to the subcommand parsers ``sub``.
     """

@@ -4,12 +4,14 @@
 ``param set`` changes one of a running node, as ``ros2 param set`` does;
 ``param list`` lists them with their kinds, values and what each allows.
 """
+import argparse
 import sys
+from typing import Any, List, Optional, Sequence, Tuple
 
-from rosmotor.cli.common import UsageError
+from rosmotor.cli.common import Subparsers, UsageError
 
 
-def cmd_param(args):
+def cmd_param(args: argparse.Namespace) -> int:
     """
     ``rosmotor param set NODE NAME VALUE``.
     """
@@ -17,7 +19,7 @@ def cmd_param(args):
     return set_parameter(args.node, args.name, args.value, timeout=args.timeout)
 
 
-def _text(value):
+def _text(value: Any) -> str:
     if isinstance(value, str):
         return value if value else "''"
     if isinstance(value, (list, tuple)):
@@ -25,7 +27,8 @@ def _text(value):
     return repr(value)
 
 
-def offline_rows(node=None, path=None):
+def offline_rows(node: Optional[str] = None,
+                 path: Optional[str] = None) -> List[Tuple[Any, ...]]:
     """
     ``[(node, name, kind, value, allowed, change, description), ...]`` from the schema.
 
@@ -47,7 +50,7 @@ def offline_rows(node=None, path=None):
             for n in nodes for name, spec in config_mod.SCHEMA[n].items()]
 
 
-def table(rows):
+def table(rows: Sequence[Sequence[str]]) -> str:
     """
     The rows as aligned text, one parameter a line.
     """
@@ -59,7 +62,7 @@ def table(rows):
                      for line in cells)
 
 
-def cmd_list(args):
+def cmd_list(args: argparse.Namespace) -> int:
     """
     ``rosmotor param list [NODE] [--live]``.
     """
@@ -80,7 +83,7 @@ def cmd_list(args):
     return 0
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``param`` to the subcommand parsers ``sub``.
     """

@@ -1,16 +1,18 @@
 """
 ``rosmotor reference``: the in-process reference loop, recorded to a bag.
 """
+import argparse
 import sys
 import time
+from typing import Sequence
 
 from rosmotor import signals
-from rosmotor.cli.common import add_run_flags, default_bag, run_config
+from rosmotor.cli.common import add_run_flags, default_bag, run_config, Subparsers
 from rosmotor.cli.diskspace import check_room
 from rosmotor.progress import TickProgress
 
 
-def cmd_reference(args):
+def cmd_reference(args: argparse.Namespace) -> int:
     """
     ``rosmotor reference``: the in-process reference loop, recorded to a bag.
     """
@@ -23,7 +25,7 @@ def cmd_reference(args):
     t0 = time.monotonic()
     prog = None if args.quiet else TickProgress(sys.stderr, cfg['sim_clock']['dt'], 'reference')
 
-    def progress(done, total):
+    def progress(done: int, total: int) -> None:
         if prog is not None:
             prog(done, total)
         # After a whole block is in the bag: SIGTERM stops the run here.
@@ -58,7 +60,8 @@ def cmd_reference(args):
     return 0
 
 
-def stopped(label, interrupt, bag, observers):
+def stopped(label: str, interrupt: BaseException, bag: str,
+            observers: Sequence[str]) -> int:
     """
     One line for a run stopped by Ctrl-C or SIGTERM, read from its bag; the exit code.
     """
@@ -72,7 +75,7 @@ def stopped(label, interrupt, bag, observers):
     return signals.EXIT_SIGTERM if term else 130
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``reference`` to the subcommand parsers ``sub``.
     """

@@ -1,12 +1,14 @@
 """
 ``rosmotor replay``: a bag on the sim clock, or an observer re-run on its data.
 """
+import argparse
+
 from rosmotor import config as config_mod, signals
-from rosmotor.cli.common import UsageError
+from rosmotor.cli.common import Subparsers, UsageError
 from rosmotor.cli.launch import add_live_flag, parse_live
 
 
-def cmd_replay(args):
+def cmd_replay(args: argparse.Namespace) -> int:
     """
     ``rosmotor replay BAG``: publish, or re-estimate with ``--observer``.
     """
@@ -29,7 +31,7 @@ def cmd_replay(args):
                           live=parse_live(args.live))
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``replay`` to the subcommand parsers ``sub``.
     """

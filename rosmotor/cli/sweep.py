@@ -1,15 +1,16 @@
 """
 ``rosmotor sweep``: batch runs of the reference loop over a parameter grid.
 """
+import argparse
 import os
 import sys
 
 from rosmotor import config as config_mod
-from rosmotor.cli.common import check_jobs, overrides, UsageError
+from rosmotor.cli.common import check_jobs, overrides, Subparsers, UsageError
 from rosmotor.progress import TickProgress
 
 
-def cmd_sweep(args):
+def cmd_sweep(args: argparse.Namespace) -> int:
     """
     ``rosmotor sweep --param NODE.NAME --values V1,V2,... --out DIR``.
     """
@@ -66,7 +67,7 @@ def cmd_sweep(args):
     return 0
 
 
-def register(sub):
+def register(sub: 'Subparsers') -> None:
     """
     Add ``sweep`` to the subcommand parsers ``sub``.
     """
