@@ -182,7 +182,7 @@ def test_components_step_as_rk4(f, n, m, p):
         for t0, x, u in _random_cases(n, m, 11, 50):
             comp.state[:] = x
             comp.k = int(round(t0 / 1e-3))
-            comp.advance(u[0])
+            comp.step(comp.k + 1, u[0])
             assert comp.x == rk4(f, comp.k * 1e-3 - 1e-3, x, u, comp.p, 1e-3, 10)
         return
     name = 'ii_observer' if f is models.ii_f else 'sm_observer'
@@ -190,7 +190,7 @@ def test_components_step_as_rk4(f, n, m, p):
     for t0, x, u in _random_cases(n, m, 11, 50):
         o.state[:] = x
         o.k = 0
-        o.advance(*u)
+        o.tick(1, u[0], u[1], u[2] if m == 3 else None, 0.0)
         assert o.x == rk4(f, 0.0, x, u + (0.0,) * (3 - m) if m < 3 else u, o.p, 1e-3, 10)[:n]
     assert o.compiled_step().is_compiled
 
