@@ -6,13 +6,14 @@ returns, so one plain line is printed every few seconds and a summary at the end
 """
 import sys
 import time
+from typing import Optional, Sequence, TextIO, Tuple
 
 from tqdm import tqdm
 
 LINE_PERIOD_S = 5.0
 
 
-def _isatty(stream):
+def _isatty(stream: TextIO) -> bool:
     try:
         return stream.isatty()
     except (AttributeError, ValueError):
@@ -36,24 +37,24 @@ class TickProgress:
         What is running (``launch``, ``reference``, ...).
     """
 
-    def __init__(self, stream=None, dt=1e-3, label='sim'):
+    def __init__(self, stream: Optional[TextIO] = None, dt: float = 1e-3, label: str = 'sim'):
         self.stream = stream if stream is not None else sys.stderr
         self.dt, self.label = dt, label
         self.start = time.monotonic()
         self.last_line = self.start
         self.done = 0
         self.closed = False
-        self._bar = None
+        self._bar: Optional[tqdm] = None
         self._tty = _isatty(self.stream)
 
-    def _text(self, done, total):
+    def _text(self, done: int, total: int) -> str:
         wall = max(time.monotonic() - self.start, 1e-9)
         rate = done / wall
         eta = (total - done) / rate if rate > 0 else float('inf')
         return ('%s t = %.3f / %.3f s, %.0f ticks/s, RTF %.2f, ETA %.0f s'
                 % (self.label, done * self.dt, total * self.dt, rate, rate * self.dt, eta))
 
-    def __call__(self, done, total, final=False):
+    def __call__(self, done: int, total: int, final: bool = False) -> None:
         """
         Show ``done`` of ``total`` ticks.
         """
@@ -61,17 +62,19 @@ class TickProgress:
             return
         final = final or done >= total
         if self._tty:
-            if self._bar is None:
-                self._bar = tqdm(total=total, desc=self.label, unit='tick', file=self.stream,
-                                 mininterval=0.5, dynamic_ncols=True, leave=True)
+            bar = self._bar
+            if bar is None:
+                bar = self._bar = tqdm(total=total, desc=self.label, unit='tick',
+                                       file=self.stream, mininterval=0.5, dynamic_ncols=True,
+                                       leave=True)
             if done > self.done:
-                self._bar.set_postfix_str('t=%.3f s, RTF %.2f' % (
-                    done * self.dt, self._bar.format_dict['rate'] * self.dt
-                    if self._bar.format_dict.get('rate') else 0.0), refresh=False)
-                self._bar.update(done - self.done)
+                bar.set_postfix_str('t=%.3f s, RTF %.2f' % (
+                    done * self.dt, bar.format_dict['rate'] * self.dt
+                    if bar.format_dict.get('rate') else 0.0), refresh=False)
+                bar.update(done - self.done)
             self.done = done
             if final:
-                self._bar.close()
+                bar.close()
                 self.closed = True
             return
         self.done = done
@@ -103,18 +106,20 @@ class RunsProgress:
         Seconds between lines.
     """
 
-    def __init__(self, stream=None, label='runs', period=LINE_PERIOD_S):
+    def __init__(self, stream: Optional[TextIO] = None, label: str = 'runs',
+                 period: float = LINE_PERIOD_S):
         self.stream = stream if stream is not None else sys.stderr
         self.label, self.period = label, period
         self.last_line = time.monotonic()
 
-    def due(self):
+    def due(self) -> bool:
         """
         Whether a line is due (call :meth:`__call__` then).
         """
         return time.monotonic() - self.last_line >= self.period
 
-    def __call__(self, running, finished, total):
+    def __call__(self, running: Sequence[Tuple[str, int, int, float]], finished: int,
+                 total: int) -> None:
         """
         Show ``running``: ``[(name, ticks done, ticks, dt), ...]``.
 

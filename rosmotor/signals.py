@@ -10,11 +10,13 @@ default dies on the spot and leaves the bag unclosed. Inside
 """
 import contextlib
 import signal
+from types import FrameType
+from typing import Iterator, List, Optional
 
 #: Exit status of a run stopped by SIGTERM (as a shell reports it).
 EXIT_SIGTERM = 128 + int(signal.SIGTERM)
 
-_requested = []
+_requested: List[int] = []
 
 
 class Terminated(KeyboardInterrupt):
@@ -23,19 +25,19 @@ class Terminated(KeyboardInterrupt):
     """
 
 
-def _note(signum, frame):
+def _note(signum: int, frame: Optional[FrameType]) -> None:
     # Only a flag: raising here could cut a message in half inside the bag writer.
     _requested.append(signum)
 
 
-def requested():
+def requested() -> bool:
     """
     Whether SIGTERM arrived since :func:`stop_on_sigterm` was entered.
     """
     return bool(_requested)
 
 
-def check():
+def check() -> None:
     """
     Raise :class:`Terminated` if SIGTERM arrived.
     """
@@ -44,7 +46,7 @@ def check():
 
 
 @contextlib.contextmanager
-def stop_on_sigterm():
+def stop_on_sigterm() -> Iterator[None]:
     """
     Within the block, SIGTERM sets the flag that :func:`check` reads.
 

@@ -21,7 +21,8 @@ def test_flake8_clean():
 
 #: Checked with every function annotated: the core, the command line, and the interface a
 #: plugin implements and calls, with the example plugin written on it.
-TYPED = ['rosmotor/core', 'rosmotor/cli', 'rosmotor/errors.py', 'rosmotor/observers/base.py',
+TYPED = ['rosmotor/core', 'rosmotor/cli', 'rosmotor/observers', 'rosmotor/errors.py',
+         'rosmotor/signals.py', 'rosmotor/progress.py', 'rosmotor/sim/batch.py',
          'examples/rosmotor_hg_observer/rosmotor_hg_observer/hg.py']
 
 

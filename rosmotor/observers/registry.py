@@ -12,19 +12,20 @@ that names it is refused; every other run goes on as if it were not installed.
 """
 from importlib import metadata
 import math
+from typing import Any, Dict, List, Optional, Tuple, Type
 import zlib
 
-from rosmotor.observers.base import Observer, ObserverError
+from rosmotor.observers.base import Observer, ObserverError, ObserverParam
 
 GROUP = 'rosmotor.observers'
 #: The distribution of rosmotor's own observers.
 OWN = 'rosmotor'
 _KINDS = ('float', 'int', 'str', 'float[]')
-_LOADED = None
-_BROKEN = {}
+_LOADED: Optional[Dict[str, Type[Observer]]] = None
+_BROKEN: Dict[str, str] = {}
 
 
-def _dist(ep):
+def _dist(ep: metadata.EntryPoint) -> str:
     """
     The name of the distribution that declares entry point ``ep``.
     """
@@ -33,15 +34,15 @@ def _dist(ep):
     return name or 'an unnamed distribution (%s)' % ep.value
 
 
-def _oneline(text):
+def _oneline(text: Any) -> str:
     return ' '.join(str(text).split())
 
 
-def _is_number(v):
+def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _declaration_error(op):
+def _declaration_error(op: ObserverParam) -> Optional[str]:
     """
     None if an ObserverParam is well formed and its default obeys its own rule, else why.
     """
@@ -78,7 +79,7 @@ def _declaration_error(op):
     return None if err is None else 'its default %r breaks its own rule: %s' % (d, err)
 
 
-def _check_class(cls, value):
+def _check_class(cls: Any, value: str) -> Optional[str]:
     """
     None if ``cls`` (loaded from entry point value ``value``) is a usable observer, else why.
     """
@@ -98,11 +99,11 @@ def _check_class(cls, value):
     return None
 
 
-def _load():
+def _load() -> Dict[str, Type[Observer]]:
     global _LOADED
     if _LOADED is not None:
         return _LOADED
-    claims = {}
+    claims: Dict[str, List[metadata.EntryPoint]] = {}
     for ep in metadata.entry_points(group=GROUP):
         claims.setdefault(ep.name, []).append(ep)
     found, dists = {}, {}
@@ -133,7 +134,7 @@ def _load():
                                                       item[0]))
     # A label names an observer in every report: two observers under one label would be
     # told apart by nobody. rosmotor's own keep theirs; plugins that share one lose it.
-    by_label = {}
+    by_label: Dict[str, List[str]] = {}
     for name, cls in ordered:
         by_label.setdefault(cls.label or name, []).append(name)
     for text, holders in by_label.items():
@@ -150,14 +151,14 @@ def _load():
     return _LOADED
 
 
-def names():
+def names() -> Tuple[str, ...]:
     """
     The registered observers' node names, rosmotor's own first.
     """
     return tuple(_load())
 
 
-def broken():
+def broken() -> Dict[str, str]:
     """
     ``{name: why}`` of the installed observer plugins that cannot be used.
     """
@@ -165,7 +166,7 @@ def broken():
     return dict(_BROKEN)
 
 
-def problem(name):
+def problem(name: str) -> Optional[str]:
     """
     None if ``name`` is a usable registered observer, else the one line that says why not.
     """
@@ -180,7 +181,7 @@ def problem(name):
     return line + ')'
 
 
-def get(name):
+def get(name: str) -> Type[Observer]:
     """
     The observer class registered as ``name``.
 
@@ -192,10 +193,10 @@ def get(name):
     err = problem(name)
     if err:
         raise ObserverError(err)
-    return _LOADED[name]
+    return _load()[name]
 
 
-def label(name):
+def label(name: str) -> str:
     """
     The short label of an observer for reports (its name if it declares none).
     """
@@ -209,7 +210,7 @@ def label(name):
 _PALETTE = ('#ff7f0e', '#8c564b', '#e377c2', '#7f7f7f', '#bcbd22', '#17becf')
 
 
-def colour(name):
+def colour(name: str) -> str:
     """
     The colour of an observer in figures.
     """
@@ -225,21 +226,21 @@ def colour(name):
     return _PALETTE[plain.index(name) % len(_PALETTE)]
 
 
-def by_label(text):
+def by_label(text: str) -> Optional[str]:
     """
     The node name of the registered observer labelled ``text`` (e.g. "I&I"), or None.
     """
     return next((n for n in names() if get(n).label == text), None)
 
 
-def in_paper():
+def in_paper() -> Tuple[str, ...]:
     """
     The observers ``rosmotor paper`` runs: those that declare ``paper = True``.
     """
     return tuple(n for n in names() if get(n).paper)
 
 
-def make(name, c):
+def make(name: str, c: Dict[str, Any]) -> Observer:
     """
     A new observer ``name`` built from its node configuration ``c``.
     """

@@ -65,7 +65,7 @@ def pieces(n: int, parts: int) -> List[range]:
 
 
 def run_local(cfgs: Sequence[dict], reduce: Callable[..., Any], jobs: int = 1,
-              progress: Optional[Callable[[int, int], None]] = None, **kw) -> List[Any]:
+              progress: Optional[Callable[[int, int], None]] = None, **kw: Any) -> List[Any]:
     """
     :func:`run_chunk` over ``cfgs``, on ``jobs`` processes of this machine.
 
