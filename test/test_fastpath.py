@@ -189,7 +189,6 @@ def test_components_step_as_rk4(f, n, m, p):
     o = registry.make(name, cfg[name])
     for t0, x, u in _random_cases(n, m, 11, 50):
         o.state[:] = x
-        o.k = 0
         o.tick(1, u[0], u[1], u[2] if m == 3 else None, 0.0)
         assert o.x == rk4(f, 0.0, x, u + (0.0,) * (3 - m) if m < 3 else u, o.p, 1e-3, 10)[:n]
     assert o.compiled_step().is_compiled

@@ -143,7 +143,6 @@ class Observer:
     def __init__(self, c: Dict[str, Any]):
         self.c = c
         self.dt, self.substeps = float(c['dt']), int(c['substeps'])
-        self.k = 0
         self.needs_state = self.uses_true_state(c)
         self.p = self.params(c)
         self.state = np.array(self.initial(c), dtype=float)
@@ -236,6 +235,5 @@ class Observer:
         Returns ``(xh1, xh2, th1, th2)`` at t_k.
         """
         self._call(k, y_prev, u_prev, x2_prev, y, True, True)
-        self.k = k
         e = self.est.tolist()
         return e[0], e[1], e[2], e[3]
